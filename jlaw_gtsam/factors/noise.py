@@ -1,0 +1,95 @@
+"""Noise models for the six J-LAW terms, with the paper's weights expressed as sigmas.
+
+The paper writes the objective as a weighted sum ``lambda_k * Phi_k`` with
+``Phi_k = sum ||r||^2``. GTSAM minimises ``0.5 * sum ||r / sigma||^2``, so a
+term of weight ``lambda`` on a residual with base standard deviation ``s`` is
+the noise model with ``sigma = s / sqrt(lambda)`` (a constant factor of 0.5 on
+every term does not move the optimum). `weight_to_sigma` and
+`sigma_to_weight` do that conversion and nothing else.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+
+from jlaw_gtsam.errors import JlawError
+
+
+def _positive(name: str, value: float) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise JlawError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0.0:
+        raise JlawError(f"{name} must be positive and finite, got {value!r}")
+    return v
+
+
+def weight_to_sigma(weight: float, base_sigma: float = 1.0) -> float:
+    """sigma such that GTSAM's 0.5*||r/sigma||^2 equals the paper's weight * ||r/base_sigma||^2 (up to 0.5)."""
+    return _positive("base_sigma", base_sigma) / math.sqrt(_positive("weight", weight))
+
+
+def sigma_to_weight(sigma: float, base_sigma: float = 1.0) -> float:
+    return (_positive("base_sigma", base_sigma) / _positive("sigma", sigma)) ** 2
+
+
+def gaussian(dim: int, sigma) -> gtsam.noiseModel.Base:
+    """Isotropic (scalar sigma) or diagonal (vector of sigmas) Gaussian noise."""
+    if int(dim) <= 0:
+        raise JlawError(f"noise dimension must be positive, got {dim}")
+    s = np.asarray(sigma, dtype=float)
+    if s.ndim == 0:
+        return gtsam.noiseModel.Isotropic.Sigma(int(dim), _positive("sigma", float(s)))
+    if s.shape != (int(dim),):
+        raise JlawError(f"sigmas have shape {s.shape}, expected ({dim},)")
+    if not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise JlawError("every sigma must be positive and finite")
+    return gtsam.noiseModel.Diagonal.Sigmas(s)
+
+
+def cauchy(dim: int, sigma, scale: float) -> gtsam.noiseModel.Base:
+    """Gaussian noise wrapped in GTSAM's Cauchy M-estimator of scale ``scale`` (on the whitened norm)."""
+    return gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Cauchy.Create(_positive("Cauchy scale", scale)), gaussian(dim, sigma)
+    )
+
+
+def maybe_robust(dim: int, sigma, scale: float | None) -> gtsam.noiseModel.Base:
+    """Cauchy-robust if ``scale`` is given, plain Gaussian if it is None."""
+    return gaussian(dim, sigma) if scale is None else cauchy(dim, sigma, scale)
+
+
+def check_noise_model(model, dim: int | None, what: str) -> gtsam.noiseModel.Base:
+    if not isinstance(model, gtsam.noiseModel.Base):
+        raise JlawError(f"{what}: noise_model must be a gtsam.noiseModel, got {type(model).__name__}")
+    if dim is not None and model.dim() != dim:
+        raise JlawError(f"{what}: noise model has dimension {model.dim()}, expected {dim}")
+    sig = np.asarray(base_gaussian(model).sigmas())
+    if not np.all(np.isfinite(sig)) or np.any(sig <= 0):
+        raise JlawError(f"{what}: noise model has non-positive or non-finite sigmas {sig}")
+    return model
+
+
+def base_gaussian(model):
+    """The Gaussian inside a robust model, or the model itself."""
+    return model.noise() if isinstance(model, gtsam.noiseModel.Robust) else model
+
+
+def scaled(model, factor: float):
+    """The same noise model with every sigma multiplied by ``factor`` (robust kernel kept).
+
+    Used by IRLS: a weight ``c`` on a term is ``scaled(model, 1/sqrt(c))``.
+    """
+    f = _positive("scale factor", factor)
+    base = base_gaussian(model)
+    if isinstance(base, gtsam.noiseModel.Diagonal) or type(base) is gtsam.noiseModel.Isotropic:
+        new = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(base.sigmas()) * f)
+    else:
+        new = gtsam.noiseModel.Gaussian.SqrtInformation(np.asarray(base.R()) / f)
+    if isinstance(model, gtsam.noiseModel.Robust):
+        return gtsam.noiseModel.Robust.Create(model.robust(), new)
+    return new

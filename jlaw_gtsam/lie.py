@@ -1,0 +1,47 @@
+"""SE(3) in GTSAM's convention, for torch.
+
+GTSAM retracts a Pose3 with the full exponential on the right,
+``X.retract(xi) == X * Expmap(xi)``, tangent order ``xi = [omega, v]``
+(rotation first). The first-order change of a pose matrix ``T`` along tangent
+direction ``e_i`` is therefore ``T @ G_i`` with ``G_i`` the se(3) generator,
+which is all a learned factor needs to hand GTSAM exact pose Jacobians.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def se3_generators(dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+    """(6, 4, 4) generators of se(3) in GTSAM order [omega_x, omega_y, omega_z, v_x, v_y, v_z]."""
+    g = torch.zeros(6, 4, 4, dtype=dtype, device=device)
+    # hat(omega): skew-symmetric rotation part
+    g[0, 1, 2], g[0, 2, 1] = -1.0, 1.0
+    g[1, 0, 2], g[1, 2, 0] = 1.0, -1.0
+    g[2, 0, 1], g[2, 1, 0] = -1.0, 1.0
+    # translation part
+    g[3, 0, 3] = 1.0
+    g[4, 1, 3] = 1.0
+    g[5, 2, 3] = 1.0
+    return g
+
+
+def tangent_directions(T: torch.Tensor) -> torch.Tensor:
+    """d/dxi (T @ Exp(xi)) at xi = 0, as (6, B, 4, 4) matrices, for T of shape (B, 4, 4)."""
+    g = se3_generators(T.dtype, T.device)
+    return torch.einsum("bij,kjl->kbil", T, g)
+
+
+def hat(xi: np.ndarray) -> np.ndarray:
+    """4x4 matrix of a twist xi = [omega, v] (numpy, for tests and tools)."""
+    w, v = xi[:3], xi[3:]
+    m = np.zeros((4, 4))
+    m[:3, :3] = [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]
+    m[:3, 3] = v
+    return m
+
+
+def pose_matrices(poses) -> np.ndarray:
+    """Stack gtsam.Pose3 objects into a (B, 4, 4) float64 array."""
+    return np.stack([p.matrix() for p in poses]) if len(poses) else np.zeros((0, 4, 4))
