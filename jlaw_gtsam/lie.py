@@ -45,3 +45,52 @@ def hat(xi: np.ndarray) -> np.ndarray:
 def pose_matrices(poses) -> np.ndarray:
     """Stack gtsam.Pose3 objects into a (B, 4, 4) float64 array."""
     return np.stack([p.matrix() for p in poses]) if len(poses) else np.zeros((0, 4, 4))
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula (numpy)."""
+    theta = float(np.linalg.norm(w))
+    K = hat(np.r_[w, 0, 0, 0])[:3, :3]
+    if theta < 1e-10:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(theta) / theta * K + (1 - np.cos(theta)) / theta**2 * K @ K
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """4x4 exponential of xi = [omega, v], equal to gtsam.Pose3.Expmap(xi).matrix()."""
+    w, v = np.asarray(xi[:3], float), np.asarray(xi[3:], float)
+    theta = float(np.linalg.norm(w))
+    K = hat(np.r_[w, 0, 0, 0])[:3, :3]
+    if theta < 1e-10:
+        V = np.eye(3) + 0.5 * K
+    else:
+        V = np.eye(3) + (1 - np.cos(theta)) / theta**2 * K + (theta - np.sin(theta)) / theta**3 * K @ K
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(w)
+    T[:3, 3] = V @ v
+    return T
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """Inverse of `se3_exp` for rotations below pi."""
+    R, t = T[:3, :3], T[:3, 3]
+    cos = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+    theta = float(np.arccos(cos))
+    if theta < 1e-10:
+        w = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    else:
+        w = theta / (2 * np.sin(theta)) * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    K = hat(np.r_[w, 0, 0, 0])[:3, :3]
+    if theta < 1e-10:
+        Vinv = np.eye(3) - 0.5 * K
+    else:
+        Vinv = np.eye(3) - 0.5 * K + (1 / theta**2) * (1 - theta * np.sin(theta) / (2 * (1 - np.cos(theta)))) * K @ K
+    return np.r_[w, Vinv @ t]
+
+
+def relative(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
+    """Ta^-1 Tb for 4x4 rigid transforms."""
+    inv = np.eye(4)
+    inv[:3, :3] = Ta[:3, :3].T
+    inv[:3, 3] = -Ta[:3, :3].T @ Ta[:3, 3]
+    return inv @ Tb

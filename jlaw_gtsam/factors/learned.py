@@ -18,6 +18,7 @@ Residual conventions (unwhitened; GTSAM applies the noise model):
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable, ClassVar
 
@@ -59,18 +60,34 @@ def read_pose_matrix(values: gtsam.Values, key: int) -> np.ndarray:
 # Batched network evaluation with forward-mode Jacobians.
 
 
-def network_dtype(network: torch.nn.Module) -> torch.dtype:
-    """Inputs are cast to the dtype of the network's parameters (float64 if it has none)."""
-    for p in network.parameters():
+def _tensors(network):
+    if isinstance(network, torch.nn.Module):
+        yield from network.parameters()
+        yield from network.buffers()
+
+
+def network_dtype(network) -> torch.dtype:
+    """Inputs are cast to the dtype of the network's parameters or buffers (float64 if it has none)."""
+    for p in _tensors(network):
         if p.is_floating_point():
             return p.dtype
     return torch.float64
 
 
-def network_device(network: torch.nn.Module) -> torch.device:
-    for p in network.parameters():
+def network_device(network) -> torch.device:
+    for p in _tensors(network):
         return p.device
     return torch.device("cpu")
+
+
+def _call(fn, x, what, shapes):
+    """Run a network; turn any failure inside it into a message naming the factor and input shapes."""
+    try:
+        return fn(x)
+    except JlawError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the user's network failed on our inputs
+        raise JlawError(f"{what} failed on inputs of shape {shapes}: {type(exc).__name__}: {exc}") from None
 
 
 def _check_output(out, batch: int, dim: int, what: str) -> torch.Tensor:
@@ -92,13 +109,15 @@ def jvp_columns(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, dir
         out = fn(x)
     if not isinstance(out, torch.Tensor) or out.ndim != 2:
         return out, None  # the caller reports the bad shape
-    try:
-        cols = torch.func.vmap(lambda v: torch.func.jvp(fn, (x,), (v,))[1])(directions)
-    except Exception:  # noqa: BLE001 - not vmap-able; try slower exact paths
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch's own deprecation notices must not switch paths under -W error
         try:
-            cols = torch.stack([torch.func.jvp(fn, (x,), (v,))[1] for v in directions])
-        except Exception:  # noqa: BLE001 - no forward-mode support
-            cols = _reverse_columns(fn, x, directions)
+            cols = torch.func.vmap(lambda v: torch.func.jvp(fn, (x,), (v,))[1])(directions)
+        except Exception:  # noqa: BLE001 - not vmap-able; try slower exact paths
+            try:
+                cols = torch.stack([torch.func.jvp(fn, (x,), (v,))[1] for v in directions])
+            except Exception:  # noqa: BLE001 - no forward-mode support
+                cols = _reverse_columns(fn, x, directions)
     return out, cols.permute(1, 2, 0)  # (k, B, D) -> (B, D, k)
 
 
@@ -135,11 +154,13 @@ def predict_latents(network, z: np.ndarray, a: np.ndarray, jacobian: bool, what:
     def fn(zz):
         return network(zz, at)
 
+    shapes = f"z {tuple(zt.shape)}, a {tuple(at.shape)}"
     if jacobian:
-        out, cols = jvp_columns(fn, zt, _identity_directions(batch, dim, dtype, device))
+        out, cols = _call(lambda x: jvp_columns(fn, x, _identity_directions(batch, dim, dtype, device)),
+                          zt, what, shapes)
     else:
         with torch.no_grad():
-            out, cols = fn(zt), None
+            out, cols = _call(fn, zt, what, shapes), None
     _check_output(out, batch, dim, what)
     return _to_numpy(out), (None if cols is None else _to_numpy(cols))
 
@@ -149,11 +170,12 @@ def decode_poses(network, T: np.ndarray, dim: int, jacobian: bool, what: str = "
     dtype, device = network_dtype(network), network_device(network)
     Tt = torch.as_tensor(T, dtype=dtype, device=device)
     batch = Tt.shape[0]
+    shapes = f"T {tuple(Tt.shape)}"
     if jacobian:
-        out, cols = jvp_columns(network, Tt, tangent_directions(Tt))
+        out, cols = _call(lambda x: jvp_columns(network, x, tangent_directions(x)), Tt, what, shapes)
     else:
         with torch.no_grad():
-            out, cols = network(Tt), None
+            out, cols = _call(network, Tt, what, shapes), None
     _check_output(out, batch, dim, what)
     return _to_numpy(out), (None if cols is None else _to_numpy(cols))
 
@@ -163,7 +185,7 @@ def decode_measurements(network, s: np.ndarray, dim: int, what: str = "decoder")
     dtype, device = network_dtype(network), network_device(network)
     st = torch.as_tensor(s, dtype=dtype, device=device)
     with torch.no_grad():
-        out = network(st)
+        out = _call(network, st, what, f"s {tuple(st.shape)}")
     _check_output(out, st.shape[0], dim, what)
     return _to_numpy(out)
 

@@ -1,0 +1,43 @@
+"""Error metrics, pure numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jlaw_gtsam.errors import JlawError
+
+
+def _pair(est, ref, what):
+    e, r = np.asarray(est, float), np.asarray(ref, float)
+    if e.shape != r.shape:
+        raise JlawError(f"{what}: estimate has shape {e.shape}, reference {r.shape}")
+    return e, r
+
+
+def latent_rmse(est, ref, mask=None) -> float:
+    """Root mean square over steps and dimensions of z_t - z*_t (optionally over masked steps only)."""
+    e, r = _pair(est, ref, "latent_rmse")
+    d = e - r
+    if mask is not None:
+        d = d[np.asarray(mask, bool)]
+    return float(np.sqrt(np.mean(d**2))) if d.size else float("nan")
+
+
+def endpoint_error(est, ref) -> float:
+    """||z_T - z*_T||: the drift at the end of the window."""
+    e, r = _pair(est, ref, "endpoint_error")
+    return float(np.linalg.norm(e[-1] - r[-1]))
+
+
+def translation_rmse(est_poses, ref_poses) -> float:
+    """RMSE of pose positions (no alignment: use when both share the anchor of the first pose)."""
+    e, r = _pair(est_poses, ref_poses, "translation_rmse")
+    return float(np.sqrt(np.mean(np.sum((e[:, :3, 3] - r[:, :3, 3]) ** 2, axis=1))))
+
+
+def relative_residual(latents, pairs) -> float:
+    """Mean ||z_i - z_j|| over revisit pairs (the quantity latent loops pull down)."""
+    z = np.asarray(latents, float)
+    if not len(pairs):
+        return float("nan")
+    return float(np.mean([np.linalg.norm(z[i] - z[j]) for i, j in pairs]))

@@ -1,0 +1,177 @@
+"""From arrays to a J-LAW factor graph and its initial values.
+
+Every input is optional: give latent targets and a predictor for the latent
+chain, odometry and a prior pose for the pose chain, a decoder to couple
+them, and loop / landmark lists for revisits. The weight of each term is a
+sigma (see `jlaw_gtsam.factors.noise` for the lambda <-> sigma mapping).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.factors.latent import landmark_factor, latent_loop_factor, observation_factor
+from jlaw_gtsam.factors.learned import CouplingFactor, TransitionFactor, predict_latents
+from jlaw_gtsam.factors.noise import gaussian, maybe_robust
+from jlaw_gtsam.factors.pose import motion_factor, pose_loop_factor, pose_prior
+from jlaw_gtsam.keys import M, X, Z
+
+
+@dataclass
+class TermWeights:
+    """Sigmas of every term; a Cauchy scale of None means a plain Gaussian term."""
+
+    obs_sigma: float = 0.1
+    obs_cauchy: float | None = 2.0
+    pred_sigma: float = 0.05
+    mot_sigmas: tuple = (0.005, 0.005, 0.005, 0.01, 0.01, 0.01)
+    couple_sigma: float = 0.1
+    loop_sigma: float = 0.1
+    loop_cauchy: float | None = 1.0
+    loop_x_sigmas: tuple = (0.02, 0.02, 0.02, 0.05, 0.05, 0.05)
+    loop_x_cauchy: float | None = None
+    lmk_sigma: float = 0.1
+    prior_x_sigma: float = 1e-3
+
+
+@dataclass
+class BuiltGraph:
+    graph: gtsam.NonlinearFactorGraph
+    initial: gtsam.Values
+    terms: list[str]
+    steps: int
+    has_poses: bool
+    has_latents: bool
+
+    def latent_keys(self):
+        return [Z(t) for t in range(self.steps)]
+
+    def pose_keys(self):
+        return [X(t) for t in range(self.steps)]
+
+
+def _array(a, name, ndim, length=None):
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.ndim != ndim:
+        raise JlawError(f"{name} must have {ndim} dimensions, got shape {arr.shape}")
+    if length is not None and arr.shape[0] != length:
+        raise JlawError(f"{name} has {arr.shape[0]} rows, expected {length}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.nonzero(~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1))[0]
+        raise JlawError(f"{name} contains NaN or Inf at rows {bad[:5].tolist()}")
+    return arr
+
+
+def build_graph(*, steps: int, predictor=None, decoder=None, targets=None, observed=None, actions=None,
+                odometry=None, prior_pose=None, latent_loops=(), pose_loops=(), landmarks=(),
+                weights: TermWeights | None = None, initial_latents=None, initial_poses=None) -> BuiltGraph:
+    """Assemble the graph. ``landmarks`` is a list of (t, k): latent z_t sees landmark m_k."""
+    w = weights or TermWeights()
+    T = int(steps)
+    if T < 2:
+        raise JlawError(f"a window needs at least 2 steps, got {steps}")
+    g = gtsam.NonlinearFactorGraph()
+    v = gtsam.Values()
+    terms: list[str] = []
+
+    def add(f, term):
+        g.add(f)
+        terms.append(term)
+
+    has_latents = targets is not None or initial_latents is not None
+    has_poses = odometry is not None or prior_pose is not None or initial_poses is not None
+
+    if has_latents:
+        if targets is not None:
+            tg = _array(np.where(np.asarray(observed if observed is not None else np.ones(T), bool)[:, None],
+                                 targets, 0.0), "targets", 2, T)
+            obs = np.ones(T, bool) if observed is None else np.asarray(observed, bool)
+            if obs.shape != (T,):
+                raise JlawError(f"observed mask has shape {obs.shape}, expected ({T},)")
+        D = (tg if targets is not None else np.asarray(initial_latents)).shape[1]
+        if targets is not None:
+            obs_model = maybe_robust(D, w.obs_sigma, w.obs_cauchy)
+            for t in np.nonzero(obs)[0]:
+                add(observation_factor(Z(int(t)), tg[t], noise_model=obs_model), "obs")
+        if predictor is not None:
+            A = _array(actions, "actions", 2, T - 1)
+            pred_model = gaussian(D, w.pred_sigma)
+            for t in range(T - 1):
+                add(TransitionFactor(predictor, Z(t), Z(t + 1), A[t], pred_model), "pred")
+        loop_model = maybe_robust(D, w.loop_sigma, w.loop_cauchy)
+        for i, j in latent_loops:
+            _check_step(i, T, "latent loop"), _check_step(j, T, "latent loop")
+            add(latent_loop_factor(Z(int(i)), Z(int(j)), D, noise_model=loop_model), "loop")
+        lmk_model = gaussian(D, w.lmk_sigma)
+        for t, k in landmarks:
+            _check_step(t, T, "landmark association")
+            add(landmark_factor(Z(int(t)), M(int(k)), D, noise_model=lmk_model), "lmk")
+        if initial_latents is not None:
+            Z0 = _array(initial_latents, "initial_latents", 2, T)
+        else:
+            if not obs[0]:
+                raise JlawError("the first step must be observed when no initial latents are given")
+            Z0 = _initial_latents(tg, obs, predictor, actions)
+        for t in range(T):
+            v.insert(Z(t), Z0[t])
+        for k in sorted({int(k) for _, k in landmarks}):
+            members = [int(t) for t, kk in landmarks if int(kk) == k]
+            v.insert(M(k), Z0[members].mean(axis=0))
+
+    if has_poses:
+        if initial_poses is not None:
+            P0 = _array(initial_poses, "initial_poses", 3, T)
+        else:
+            if odometry is None or prior_pose is None:
+                raise JlawError("poses need initial_poses, or odometry and a prior pose to dead-reckon from")
+            P0 = _dead_reckon(np.asarray(prior_pose, float), _array(odometry, "odometry", 3, T - 1))
+        if prior_pose is not None:
+            add(pose_prior(X(0), np.asarray(prior_pose, float), sigmas=w.prior_x_sigma), "prior")
+        if odometry is not None:
+            O = _array(odometry, "odometry", 3, T - 1)
+            mot_model = gaussian(6, np.asarray(w.mot_sigmas, float))
+            for t in range(T - 1):
+                add(motion_factor(X(t), X(t + 1), O[t], noise_model=mot_model), "mot")
+        lx_model = maybe_robust(6, np.asarray(w.loop_x_sigmas, float), w.loop_x_cauchy)
+        for i, j, rel in pose_loops:
+            _check_step(i, T, "pose loop"), _check_step(j, T, "pose loop")
+            add(pose_loop_factor(X(int(i)), X(int(j)), rel, noise_model=lx_model), "loop_x")
+        for t in range(T):
+            v.insert(X(t), gtsam.Pose3(P0[t]))
+
+    if decoder is not None:
+        if not (has_latents and has_poses):
+            raise JlawError("coupling needs both latents and poses")
+        c_model = gaussian(D, w.couple_sigma)
+        for t in range(T):
+            add(CouplingFactor(decoder, X(t), Z(t), c_model), "couple")
+    return BuiltGraph(g, v, terms, T, has_poses, has_latents)
+
+
+def _check_step(t, T, what):
+    if not 0 <= int(t) < T:
+        raise JlawError(f"{what} refers to step {t}, outside the window of {T} steps")
+
+
+def _initial_latents(targets, observed, predictor, actions):
+    """Observed targets where there are any, else roll the predictor from the last estimate."""
+    Z0 = np.array(targets, dtype=float)
+    for t in range(1, len(Z0)):
+        if not observed[t]:
+            if predictor is None:
+                Z0[t] = Z0[t - 1]
+            else:
+                Z0[t] = predict_latents(predictor, Z0[t - 1][None], np.asarray(actions[t - 1], float)[None],
+                                        False)[0][0]
+    return Z0
+
+
+def _dead_reckon(prior, odometry):
+    P = [prior]
+    for o in odometry:
+        P.append(P[-1] @ o)
+    return np.stack(P)

@@ -1,0 +1,104 @@
+"""Online smoothing with iSAM2, one call per time step, from Python.
+
+`IncrementalSmoother.step` takes the factors and new variables of one time
+step (the learned factors of this package work inside iSAM2 like any other),
+updates the Bayes tree and returns the current estimate. With ``lag`` set it
+runs GTSAM's ``IncrementalFixedLagSmoother`` instead, which marginalises
+variables older than ``lag`` steps so each step costs the same however long
+the run. `finish` runs extra iSAM2 iterations, after which the estimate of
+the full (no-lag) smoother matches the batch solution.
+"""
+
+from __future__ import annotations
+
+import time
+
+import gtsam
+import numpy as np
+
+from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.keys import key_name
+
+
+class IncrementalSmoother:
+    def __init__(self, relinearize_threshold: float = 0.01, relinearize_skip: int = 1, lag: float | None = None):
+        if relinearize_threshold < 0:
+            raise JlawError(f"relinearize_threshold must be >= 0, got {relinearize_threshold}")
+        if int(relinearize_skip) < 1:
+            raise JlawError(f"relinearize_skip must be >= 1, got {relinearize_skip}")
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(float(relinearize_threshold))
+        params.relinearizeSkip = int(relinearize_skip)
+        self.lag = None if lag is None else float(lag)
+        if self.lag is not None and self.lag <= 0:
+            raise JlawError(f"lag must be positive, got {lag}")
+        self._isam = gtsam.ISAM2(params) if self.lag is None else gtsam.IncrementalFixedLagSmoother(self.lag, params)
+        self._known: set[int] = set()
+        self.steps = 0
+        self.step_seconds: list[float] = []
+
+    def step(self, new_factors: gtsam.NonlinearFactorGraph, new_values: gtsam.Values,
+             time_stamp: float | None = None) -> gtsam.Values:
+        """Add one step's factors and variables; return the current estimate.
+
+        Checked before GTSAM sees anything, so a rejected step leaves the
+        smoother as it was: every factor key must be known or new, and no new
+        variable may already exist.
+        """
+        if not isinstance(new_factors, gtsam.NonlinearFactorGraph) or not isinstance(new_values, gtsam.Values):
+            raise JlawError("step() takes a gtsam.NonlinearFactorGraph and a gtsam.Values")
+        new_keys = set(new_values.keys())
+        dup = new_keys & self._known
+        if dup:
+            raise JlawError(f"variables already in the smoother: {', '.join(key_name(k) for k in sorted(dup)[:8])}")
+        available = self._known | new_keys
+        for i in range(new_factors.size()):
+            f = new_factors.at(i)
+            if f is None:
+                continue
+            missing = [k for k in f.keys() if k not in available]
+            if missing:
+                raise JlawError(f"factor {i} of this step uses unknown variables "
+                                f"{', '.join(key_name(k) for k in missing)}")
+        t0 = time.perf_counter()
+        try:
+            if self.lag is None:
+                self._isam.update(new_factors, new_values)
+            else:
+                stamp = float(self.steps if time_stamp is None else time_stamp)
+                self._isam.update(new_factors, new_values, {k: stamp for k in new_keys})
+        except RuntimeError as exc:
+            raise JlawError(f"iSAM2 update failed at step {self.steps}: {exc}") from None
+        self.step_seconds.append(time.perf_counter() - t0)
+        self._known |= new_keys
+        if self.lag is not None:  # marginalised variables are no longer available to new factors
+            self._known = set(self._isam.calculateEstimate().keys())
+        self.steps += 1
+        return self.estimate()
+
+    def estimate(self) -> gtsam.Values:
+        return self._isam.calculateEstimate()
+
+    def marginal_covariance(self, key: int) -> np.ndarray:
+        if key not in self._known:
+            raise JlawError(f"no variable {key_name(key)} in the smoother")
+        return np.asarray(self._isam.marginalCovariance(key))
+
+    def finish(self, max_updates: int = 20, tolerance: float = 1e-10) -> gtsam.Values:
+        """Extra iSAM2 iterations (relinearizing) until the estimate stops moving."""
+        if self.lag is not None:
+            return self.estimate()
+        prev = self.estimate()
+        for _ in range(int(max_updates)):
+            self._isam.update()
+            cur = self.estimate()
+            change = _max_change(prev, cur)
+            prev = cur
+            if change <= tolerance:
+                break
+        return prev
+
+
+def _max_change(a: gtsam.Values, b: gtsam.Values) -> float:
+    delta = a.localCoordinates(b)
+    return max((float(np.abs(delta.at(k)).max()) for k in b.keys()), default=0.0)
