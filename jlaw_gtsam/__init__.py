@@ -12,6 +12,9 @@ from jlaw_gtsam.factors.learned import (CouplingFactor, ProprioCouplingFactor, T
 from jlaw_gtsam.factors.noise import cauchy, gaussian, sigma_to_weight, weight_to_sigma
 from jlaw_gtsam.factors.pose import motion_factor, odometry_motion, pose_loop_factor, pose_prior
 from jlaw_gtsam.keys import M, X, Z
+from jlaw_gtsam.solvers.alternating import alternating
+from jlaw_gtsam.solvers.baselines import joint, lbfgs, open_loop, pose_only
+from jlaw_gtsam.solvers.incremental import IncrementalSmoother
 from jlaw_gtsam.solvers.lm import LMParams, optimize
 from jlaw_gtsam.solvers.report import SolveReport
 
@@ -21,5 +24,6 @@ __all__ = [
     "observation_factor", "latent_loop_factor", "landmark_factor", "latent_prior",
     "motion_factor", "pose_loop_factor", "pose_prior", "odometry_motion",
     "gaussian", "cauchy", "weight_to_sigma", "sigma_to_weight",
-    "optimize", "LMParams", "SolveReport",
+    "optimize", "LMParams", "SolveReport", "alternating", "IncrementalSmoother",
+    "joint", "open_loop", "pose_only", "lbfgs",
 ]
