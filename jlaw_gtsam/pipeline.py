@@ -73,13 +73,13 @@ def fit_world_models(world: WorldLatentMap, seed: int = 100, walks: int = 24, wa
     if say:
         say(f"fitted predictor (MSE {loss_p:.2e}) and pose decoder (MSE {loss_h:.2e}) on {len(z)} transitions "
             f"in {time.perf_counter() - t0:.1f} s")
-    return predictor, decoder
+    return predictor, decoder, float(np.sqrt(loss_p)), float(np.sqrt(loss_h))
 
 
 def run_synthetic_demo(seed: int = 0, steps: int = 160, latent_dim: int = 8, rounds: int = 6,
                        say: Say | None = None) -> DemoResult:
     world = WorldLatentMap(latent_dim, seed=0)
-    predictor, decoder = fit_world_models(world, say=say)
+    predictor, decoder, pred_rms, dec_rms = fit_world_models(world, say=say)
     rec = record(world, circuit(steps, laps=2.0, seed=seed), seed=seed)
     rng = np.random.default_rng(seed + 1)
     pose_loops = [(i, j, relative(rec.poses[i], rec.poses[j]) @ se3_exp(rng.normal(0, [0.005] * 3 + [0.02] * 3)))
@@ -87,7 +87,10 @@ def run_synthetic_demo(seed: int = 0, steps: int = 160, latent_dim: int = 8, rou
     if say:
         say(f"test circuit: {rec.length} steps, {len(rec.revisits)} revisits, "
             f"{int((~rec.observed).sum())} steps without a visual observation")
-    w = TermWeights()
+    # sigmas from what is known before seeing the test circuit: the networks' training residuals and the
+    # sensor noise levels of the recording
+    w = TermWeights(obs_sigma=0.05, pred_sigma=pred_rms, couple_sigma=dec_rms,
+                    mot_sigmas=(0.006, 0.006, 0.006, 0.01, 0.01, 0.01))
     common = dict(steps=rec.length, targets=rec.targets, observed=rec.observed, weights=w)
     rows = []
 
