@@ -85,13 +85,19 @@ def build_graph(*, steps: int, predictor=None, decoder=None, targets=None, obser
     has_latents = targets is not None or initial_latents is not None
     has_poses = odometry is not None or prior_pose is not None or initial_poses is not None
 
+    if not has_latents and (len(latent_loops) or len(landmarks) or predictor is not None):
+        raise JlawError("latent loops, landmarks and a predictor need latents: give targets or initial_latents")
+    if not has_poses and len(pose_loops):
+        raise JlawError("pose loops need poses: give odometry and a prior pose, or initial_poses")
     if has_latents:
         if targets is not None:
-            tg = _array(np.where(np.asarray(observed if observed is not None else np.ones(T), bool)[:, None],
-                                 targets, 0.0), "targets", 2, T)
             obs = np.ones(T, bool) if observed is None else np.asarray(observed, bool)
             if obs.shape != (T,):
                 raise JlawError(f"observed mask has shape {obs.shape}, expected ({T},)")
+            raw = np.asarray(targets, dtype=np.float64)
+            if raw.ndim != 2 or raw.shape[0] != T:
+                raise JlawError(f"targets must have shape ({T}, D), got {raw.shape}")
+            tg = _array(np.where(obs[:, None], raw, 0.0), "targets", 2, T)  # unobserved rows may hold NaN
         D = (tg if targets is not None else np.asarray(initial_latents)).shape[1]
         if targets is not None:
             obs_model = maybe_robust(D, w.obs_sigma, w.obs_cauchy)

@@ -30,6 +30,10 @@ def run(args) -> int:
         raise JlawError(f"--steps must be at least 40 so the circuit has revisits, got {args.steps}")
     if args.latent_dim < 1 or args.rounds < 1:
         raise JlawError("--latent-dim and --rounds must be positive")
+    from pathlib import Path
+    for out in (args.json, args.plot):  # fail before the work, not after it
+        if out and not Path(out).resolve().parent.is_dir():
+            raise JlawError(f"output directory {Path(out).resolve().parent} does not exist")
     from jlaw_gtsam.pipeline import run_synthetic_demo
 
     def say(msg):

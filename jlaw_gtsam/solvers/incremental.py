@@ -26,9 +26,8 @@ class IncrementalSmoother:
             raise JlawError(f"relinearize_threshold must be >= 0, got {relinearize_threshold}")
         if int(relinearize_skip) < 1:
             raise JlawError(f"relinearize_skip must be >= 1, got {relinearize_skip}")
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(float(relinearize_threshold))
-        params.relinearizeSkip = int(relinearize_skip)
+        self._threshold, self._skip = float(relinearize_threshold), int(relinearize_skip)
+        params = self._params(self._threshold)
         self.lag = None if lag is None else float(lag)
         if self.lag is not None and self.lag <= 0:
             raise JlawError(f"lag must be positive, got {lag}")
@@ -36,6 +35,12 @@ class IncrementalSmoother:
         self._known: set[int] = set()
         self.steps = 0
         self.step_seconds: list[float] = []
+
+    def _params(self, threshold: float) -> gtsam.ISAM2Params:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(threshold)
+        params.relinearizeSkip = self._skip
+        return params
 
     def step(self, new_factors: gtsam.NonlinearFactorGraph, new_values: gtsam.Values,
              time_stamp: float | None = None) -> gtsam.Values:
@@ -52,14 +57,20 @@ class IncrementalSmoother:
         if dup:
             raise JlawError(f"variables already in the smoother: {', '.join(key_name(k) for k in sorted(dup)[:8])}")
         available = self._known | new_keys
+        used: set[int] = set()
         for i in range(new_factors.size()):
             f = new_factors.at(i)
             if f is None:
                 continue
+            used.update(f.keys())
             missing = [k for k in f.keys() if k not in available]
             if missing:
                 raise JlawError(f"factor {i} of this step uses unknown variables "
                                 f"{', '.join(key_name(k) for k in missing)}")
+        unused = new_keys - used
+        if unused:
+            raise JlawError(f"new variables without any factor in this step (they would be unconstrained): "
+                            f"{', '.join(key_name(k) for k in sorted(unused)[:8])}")
         t0 = time.perf_counter()
         try:
             if self.lag is None:
@@ -85,17 +96,35 @@ class IncrementalSmoother:
         return np.asarray(self._isam.marginalCovariance(key))
 
     def finish(self, max_updates: int = 20, tolerance: float = 1e-10) -> gtsam.Values:
-        """Extra iSAM2 iterations (relinearizing) until the estimate stops moving."""
+        """Iterate to the batch optimum of everything added so far, and return it.
+
+        iSAM2 never relinearizes a variable whose update is below the
+        relinearization threshold, so extra ``update()`` calls alone stop short
+        of the optimum. Here the factors are re-solved by an iSAM2 with
+        threshold 0 until the estimate stops moving; the smoother then restarts
+        from that point with its own parameters, so later steps still work.
+        (Fixed-lag mode returns its current estimate: marginalised variables
+        cannot be revisited.)
+        """
         if self.lag is not None:
             return self.estimate()
-        prev = self.estimate()
+        factors = gtsam.NonlinearFactorGraph()
+        held = self._isam.getFactorsUnsafe()
+        for i in range(held.size()):
+            if held.at(i) is not None:
+                factors.add(held.at(i))
+        exact = gtsam.ISAM2(self._params(0.0))
+        exact.update(factors, self.estimate())
+        prev = exact.calculateEstimate()
         for _ in range(int(max_updates)):
-            self._isam.update()
-            cur = self.estimate()
+            exact.update()
+            cur = exact.calculateEstimate()
             change = _max_change(prev, cur)
             prev = cur
             if change <= tolerance:
                 break
+        self._isam = gtsam.ISAM2(self._params(self._threshold))
+        self._isam.update(factors, prev)
         return prev
 
 
