@@ -8,9 +8,21 @@ import sys
 from jlaw_gtsam.errors import JlawError
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from jlaw_gtsam.commands import demo, posegraph
+def _command_modules():
+    """Every module in jlaw_gtsam.commands with a ``register(subparsers)`` function, by name."""
+    import importlib
+    import pkgutil
 
+    import jlaw_gtsam.commands as pkg
+
+    for info in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
+        if not info.name.startswith("_"):
+            module = importlib.import_module(f"{pkg.__name__}.{info.name}")
+            if hasattr(module, "register"):
+                yield module
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jlaw",
         description="J-LAW on GTSAM: joint pose / latent world-model factor graphs.",
@@ -18,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for module in (demo, posegraph):
+    for module in _command_modules():
         module.register(sub)
     return parser
 
