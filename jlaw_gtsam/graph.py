@@ -14,7 +14,7 @@ import gtsam
 import numpy as np
 
 from jlaw_gtsam.errors import JlawError
-from jlaw_gtsam.factors.latent import landmark_factor, latent_loop_factor, observation_factor
+from jlaw_gtsam.factors.latent import landmark_factor, latent_loop_factor, latent_prior, observation_factor
 from jlaw_gtsam.factors.learned import CouplingFactor, TransitionFactor, predict_latents
 from jlaw_gtsam.factors.noise import gaussian, maybe_robust
 from jlaw_gtsam.factors.pose import motion_factor, pose_loop_factor, pose_prior
@@ -36,6 +36,9 @@ class TermWeights:
     loop_x_cauchy: float | None = None
     lmk_sigma: float = 0.1
     prior_x_sigma: float = 1e-3
+    #: a weak prior (at the initial guess) on latents that have no observation; None = no prior, and a latent
+    #: left without any factor is reported by the solver instead of silently keeping its initial value
+    weak_prior_sigma: float | None = None
 
 
 @dataclass
@@ -118,12 +121,17 @@ def build_graph(*, steps: int, predictor=None, decoder=None, targets=None, obser
             add(landmark_factor(Z(int(t)), M(int(k)), D, noise_model=lmk_model), "lmk")
         if initial_latents is not None:
             Z0 = _array(initial_latents, "initial_latents", 2, T)
+            if targets is None:
+                obs = np.zeros(T, bool)
         else:
             if not obs[0]:
                 raise JlawError("the first step must be observed when no initial latents are given")
             Z0 = _initial_latents(tg, obs, predictor, actions)
         for t in range(T):
             v.insert(Z(t), Z0[t])
+        if w.weak_prior_sigma is not None:
+            for t in np.nonzero(~obs)[0]:
+                add(latent_prior(Z(int(t)), Z0[t], sigma=w.weak_prior_sigma), "prior")
         for k in sorted({int(k) for _, k in landmarks}):
             members = [int(t) for t, kk in landmarks if int(kk) == k]
             v.insert(M(k), Z0[members].mean(axis=0))

@@ -240,7 +240,7 @@ def test_cauchy_loops_reject_false_loop_closures(seed):
 # Variables no factor touches
 
 
-def test_untouched_values_pass_through_unchanged():
+def _with_extras():
     graph, initial, T, D = (*_linear_problem(0)[:2], 8, 3)
     extra_pose = nets.random_pose(np.random.default_rng(1))
     extra_vec = np.array([1.5, -2.0, 3.25, 7.0])
@@ -248,7 +248,18 @@ def test_untouched_values_pass_through_unchanged():
     initial.insert(X(99), extra_pose)
     initial.insert(Z(99), extra_vec)
     initial.insert(M(42), extra_rot)
-    est, report = jl.optimize(graph, initial)
+    return graph, initial, extra_pose, extra_vec, extra_rot
+
+
+def test_untouched_values_are_an_error_by_default():
+    graph, initial, *_ = _with_extras()
+    with pytest.raises(jl.JlawError, match=r"variables m42, x99, z99 have initial values but no factor"):
+        jl.optimize(graph, initial)
+
+
+def test_untouched_values_pass_through_unchanged_when_allowed():
+    graph, initial, extra_pose, extra_vec, extra_rot = _with_extras()
+    est, report = jl.optimize(graph, initial, allow_unused=True)
     assert report.iterations >= 1
     assert set(est.keys()) == set(initial.keys())
     assert np.array_equal(est.atPose3(X(99)).matrix(), extra_pose.matrix())
@@ -267,3 +278,21 @@ def test_already_optimal_initial_is_returned():
     assert report2.final_error == pytest.approx(graph.error(est), rel=1e-12)
     for k in est.keys():
         np.testing.assert_allclose(est2.atVector(k), est.atVector(k), rtol=0, atol=1e-10)
+
+
+def test_gauge_free_group_is_reported_by_name():
+    """Two latents tied only by a loop, and a pose pair only by odometry: free offsets, named."""
+    graph, initial, *_ = _linear_problem(0)
+    initial.insert(Z(50), np.zeros(3))
+    initial.insert(Z(51), np.ones(3))
+    graph.add(jl.latent_loop_factor(Z(50), Z(51), 3, cauchy_scale=None))
+    initial.insert(X(7), gtsam.Pose3())
+    initial.insert(X(8), gtsam.Pose3())
+    graph.add(jl.motion_factor(X(7), X(8), gtsam.Pose3()))
+    with pytest.raises(jl.JlawError, match=r"under-constrained graph: variables x7, x8, z50, z51"):
+        jl.optimize(graph, initial)
+    # anchoring one of each group with a prior makes the problem well posed
+    graph.add(jl.latent_prior(Z(50), np.zeros(3), sigma=10.0))
+    graph.add(jl.pose_prior(X(7), gtsam.Pose3()))
+    est, _ = jl.optimize(graph, initial)
+    np.testing.assert_allclose(est.atVector(Z(50)), est.atVector(Z(51)), atol=1e-6)

@@ -167,8 +167,8 @@ def test_alternating_fixed_point_is_block_optimal(converged_alternating):
     ones = np.ones(p.T)
     assert len(split.couplings) == p.T
     assert split.pose.size() == len(p.pose_factors) and split.latent.size() == len(p.latent_factors)
-    pose_est, _ = jl.optimize(split.pose_block(est, ones), est, TIGHT)
-    lat_est, _ = jl.optimize(split.latent_block(est, ones), est, TIGHT)
+    pose_est, _ = jl.optimize(split.pose_block(est, ones), est, TIGHT, allow_unused=True)
+    lat_est, _ = jl.optimize(split.latent_block(est, ones), est, TIGHT, allow_unused=True)
     d_pose = max_change(est, pose_est)
     d_lat = max_change(est, lat_est)
     print(f"\nre-solving the pose block moves {d_pose:.2e}, the latent block {d_lat:.2e}")

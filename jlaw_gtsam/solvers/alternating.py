@@ -114,7 +114,7 @@ def solve_block(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, block_s
                 lm_params: LMParams | None, isam2_updates: int = 10) -> tuple[gtsam.Values, int]:
     """Solve one block; return the full Values with the block's variables updated, and iterations."""
     if block_solver == "lm":
-        est, rep = optimize(graph, values, lm_params)
+        est, rep = optimize(graph, values, lm_params, allow_unused=True)
         return est, rep.iterations
     keys = sorted({k for i in range(graph.size()) for k in graph.at(i).keys()})
     params = gtsam.ISAM2Params()

@@ -52,7 +52,7 @@ def open_loop(predictor, z0, actions) -> np.ndarray:
 def pose_only(graph, initial, params: LMParams | None = None):
     """Optimize the pose factors alone, then set each coupled latent to h(x_t)."""
     split = BlockSplit(graph)
-    est, rep = optimize(split.pose, initial, params)
+    est, rep = optimize(split.pose, initial, params, allow_unused=True)
     for rec, h in zip(split.couplings, split.decoded(est)):
         est.insert_or_assign(rec.key_z, h)
     rep.method = "pose_only"

@@ -20,6 +20,7 @@ import numpy as np
 
 from jlaw_gtsam.errors import JlawError
 from jlaw_gtsam.linearize import BatchLinearizer
+from jlaw_gtsam.solvers.checks import check_constrained, check_unused
 from jlaw_gtsam.solvers.report import SolveReport
 
 Progress = Callable[[int, float, float], None]
@@ -66,11 +67,15 @@ def _damping(keys_dims: list[tuple[int, int]], lam: float) -> gtsam.GaussianFact
 
 def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, params: LMParams | None = None,
              terms: list[str] | None = None, progress: Progress | None = None,
-             linearizer: BatchLinearizer | None = None) -> tuple[gtsam.Values, SolveReport]:
+             linearizer: BatchLinearizer | None = None, allow_unused: bool = False,
+             check: bool = True) -> tuple[gtsam.Values, SolveReport]:
     """Levenberg-Marquardt on ``graph`` from ``initial``; returns (estimate, report).
 
-    Variables in ``initial`` that no factor touches are passed through
-    unchanged. ``progress(iteration, error, lambda)`` is called after each
+    Variables in ``initial`` that no factor touches are an error (they would
+    silently keep their initial values) unless ``allow_unused=True``, which
+    passes them through unchanged. With ``check`` (default) groups of
+    variables tied only by relative factors are reported before solving.
+    ``progress(iteration, error, lambda)`` is called after each
     iteration. ``terms`` optionally labels each factor for the per-term report.
     """
     params = (params or LMParams()).validate()
@@ -78,6 +83,10 @@ def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, params: L
     t0 = time.perf_counter()
     lin = linearizer or BatchLinearizer(graph, terms)
     lin.check_values(initial)
+    if check:
+        check_constrained(graph)
+        if not allow_unused:
+            check_unused(lin.keys, initial)
     values = gtsam.Values(initial)
     graph_keys = lin.keys
     dims = values.dims()
