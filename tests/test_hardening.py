@@ -29,7 +29,7 @@ def test_masked_latent_without_any_factor_is_named():
 def test_weak_prior_option_keeps_masked_latents_at_their_guess_and_solves():
     targets, observed = _masked_targets()
     built = build_graph(steps=8, targets=targets, observed=observed, weights=TermWeights(weak_prior_sigma=10.0))
-    est, rep = jl.optimize(built.graph, built.initial)
+    est, rep = jl.optimize(built.graph, built.initial, terms=built.terms)
     assert rep.terms["prior"] == pytest.approx(0.0, abs=1e-12)  # nothing pulls them away from the guess
     # the guess for a hidden latent is the last observed one (no predictor to roll forward)
     np.testing.assert_allclose(est.atVector(Z(4)), targets[2], atol=1e-9)
