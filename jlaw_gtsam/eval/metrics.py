@@ -41,3 +41,31 @@ def relative_residual(latents, pairs) -> float:
     if not len(pairs):
         return float("nan")
     return float(np.mean([np.linalg.norm(z[i] - z[j]) for i, j in pairs]))
+
+
+def umeyama_alignment(est_xyz, ref_xyz, with_scale: bool = False):
+    """(R, t, s) minimising ||ref - (s R est + t)||, Umeyama's closed form (as evo's ATE uses)."""
+    e, r = _pair(est_xyz, ref_xyz, "umeyama_alignment")
+    if e.ndim != 2 or e.shape[1] != 3 or e.shape[0] < 3:
+        raise JlawError(f"alignment needs at least 3 positions of shape (N, 3), got {e.shape}")
+    mu_e, mu_r = e.mean(0), r.mean(0)
+    de, dr = e - mu_e, r - mu_r
+    cov = dr.T @ de / len(e)
+    U, S, Vt = np.linalg.svd(cov)
+    W = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        W[2, 2] = -1
+    R = U @ W @ Vt
+    s = float(np.trace(np.diag(S) @ W) / np.mean(np.sum(de**2, axis=1))) if with_scale else 1.0
+    t = mu_r - s * R @ mu_e
+    return R, t, s
+
+
+def ate_rmse(est_poses, ref_poses, align: bool = True, with_scale: bool = False) -> float:
+    """Absolute trajectory error (translation RMSE) after Umeyama alignment, as the SLAM field reports it."""
+    e, r = _pair(est_poses, ref_poses, "ate_rmse")
+    pe, pr = e[:, :3, 3], r[:, :3, 3]
+    if align:
+        R, t, s = umeyama_alignment(pe, pr, with_scale)
+        pe = (s * (R @ pe.T)).T + t
+    return float(np.sqrt(np.mean(np.sum((pe - pr) ** 2, axis=1))))

@@ -1,0 +1,36 @@
+"""The paper's tables and figures, one module each, behind `jlaw experiment NAME`.
+
+Each module defines ``TITLE``, ``run(quick: bool = False, seed: int = 0, say=None) -> dict`` returning
+``{"rows": [{"setting": ..., "method": ..., <metric>: value, ...}], "config": {...}}``, ``markdown(result)``,
+and optionally ``plot(result, path)``.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+EXPERIMENTS = {
+    "robustness": "jlaw_gtsam.experiments.robustness",
+}
+
+
+def load(name: str):
+    from jlaw_gtsam.errors import JlawError
+
+    if name not in EXPERIMENTS:
+        raise JlawError(f"unknown experiment {name!r}; choose from {', '.join(sorted(EXPERIMENTS))}")
+    return importlib.import_module(EXPERIMENTS[name])
+
+
+def markdown_table(rows: list[dict], columns: list[str], floatfmt: str = ".4f") -> str:
+    """A GitHub markdown table of ``rows`` with the given columns (missing values as '-')."""
+    def cell(v):
+        if v is None:
+            return "-"
+        if isinstance(v, float):
+            return format(v, floatfmt)
+        return str(v)
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(r.get(c)) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
