@@ -52,3 +52,47 @@ def test_network_returning_nan_mid_solve_is_caught_before_gtsam():
     v.insert(Z(1), np.zeros(2))
     with pytest.raises(jl.JlawError, match=r"non-finite residual .*z0, z1"):
         jl.optimize(g, v)
+
+
+class _Gate(torch.nn.Module):
+    """Linear predictor that returns NaN while ``broken`` is set: a network failing at one step only."""
+
+    broken = False
+
+    def forward(self, z, a):
+        out = 0.9 * z + a[:, :1]
+        return out * float("nan") if self.broken else out
+
+
+def _step_graph(t, net, rng, with_obs=True):
+    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    v.insert(Z(t), rng.normal(size=2))
+    if with_obs:
+        g.add(jl.observation_factor(Z(t), rng.normal(size=2), sigma=0.5, cauchy_scale=None))
+    if t > 0:
+        g.add(jl.TransitionFactor(net, Z(t - 1), Z(t), np.full(1, 0.1), jl.gaussian(2, 0.2)))
+    return g, v
+
+
+@pytest.mark.parametrize("lag", [None, 3.0])
+def test_failed_isam2_update_rolls_back_and_the_smoother_stays_usable(lag):
+    net = _Gate()
+    rng = np.random.default_rng(0)
+    smoother = jl.IncrementalSmoother(relinearize_threshold=0.0, lag=lag)
+    steps = [_step_graph(t, net, rng) for t in range(8)]
+    full = gtsam.NonlinearFactorGraph()
+    init = gtsam.Values()
+    for t, (g, v) in enumerate(steps):
+        if t == 4:  # the network breaks during this step's update: rejected, state rolled back
+            net.broken = True
+            with pytest.raises(jl.JlawError, match="iSAM2 update failed at step 4 and was rolled back"):
+                smoother.step(g, v)
+            net.broken = False
+        smoother.step(g, v)  # then the same step succeeds
+        full.push_back(g)
+        init.insert(v)
+    est = smoother.finish() if lag is None else smoother.estimate()
+    batch, _ = jl.optimize(full, init)
+    tol = 1e-6 if lag is None else 5e-2  # fixed lag: older variables were marginalised at their estimates
+    for t in range(8) if lag is None else range(5, 8):
+        np.testing.assert_allclose(est.atVector(Z(t)), batch.atVector(Z(t)), atol=tol)

@@ -33,6 +33,10 @@ class IncrementalSmoother:
             raise JlawError(f"lag must be positive, got {lag}")
         self._isam = gtsam.ISAM2(params) if self.lag is None else gtsam.IncrementalFixedLagSmoother(self.lag, params)
         self._known: set[int] = set()
+        self._graph = gtsam.NonlinearFactorGraph()  # everything accepted so far, to rebuild after a failure
+        self._estimate = gtsam.Values()
+        self._stamps: dict[int, float] = {}
+        self._dirty = False
         self.steps = 0
         self.step_seconds: list[float] = []
 
@@ -71,26 +75,57 @@ class IncrementalSmoother:
         if unused:
             raise JlawError(f"new variables without any factor in this step (they would be unconstrained): "
                             f"{', '.join(key_name(k) for k in sorted(unused)[:8])}")
+        if self._dirty:
+            self._rebuild()
         t0 = time.perf_counter()
+        stamp = float(self.steps if time_stamp is None else time_stamp)
         try:
             if self.lag is None:
                 self._isam.update(new_factors, new_values)
             else:
-                stamp = float(self.steps if time_stamp is None else time_stamp)
                 self._isam.update(new_factors, new_values, {k: stamp for k in new_keys})
-        except RuntimeError as exc:
-            raise JlawError(f"iSAM2 update failed at step {self.steps}: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - GTSAM or a learned factor failed mid-update
+            self._dirty = True  # rebuilt from the accepted factors before the next use (not now: the cause,
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            # e.g. a network returning NaN, may still be there)
+            raise JlawError(f"iSAM2 update failed at step {self.steps} and was rolled back: {msg}") from None
         self.step_seconds.append(time.perf_counter() - t0)
+        self._graph.push_back(new_factors)
         self._known |= new_keys
+        self._stamps.update({k: stamp for k in new_keys})
         if self.lag is not None:  # marginalised variables are no longer available to new factors
             self._known = set(self._isam.calculateEstimate().keys())
+            self._graph = gtsam.NonlinearFactorGraph()
+            self._graph.push_back(self._isam.getFactors())
+        self._estimate = self._isam.calculateEstimate()
         self.steps += 1
-        return self.estimate()
+        return self._estimate
+
+    def _rebuild(self) -> None:
+        """Restore the state before the failed step: a fresh solver over the accepted factors."""
+        params = self._params(self._threshold)
+        if self.lag is None:
+            self._isam = gtsam.ISAM2(params)
+            if self._graph.size():
+                self._isam.update(self._graph, self._estimate)
+        else:
+            self._isam = gtsam.IncrementalFixedLagSmoother(self.lag, params)
+            if self._graph.size():
+                graph = gtsam.NonlinearFactorGraph()
+                for i in range(self._graph.size()):
+                    if self._graph.at(i) is not None:
+                        graph.add(self._graph.at(i))
+                self._isam.update(graph, self._estimate,
+                                  {k: self._stamps.get(k, 0.0) for k in self._estimate.keys()})
+        self._dirty = False
 
     def estimate(self) -> gtsam.Values:
-        return self._isam.calculateEstimate()
+        """The current estimate (after a failed step: the estimate before it)."""
+        return gtsam.Values(self._estimate) if self._dirty else self._isam.calculateEstimate()
 
     def marginal_covariance(self, key: int) -> np.ndarray:
+        if self._dirty:
+            self._rebuild()
         if key not in self._known:
             raise JlawError(f"no variable {key_name(key)} in the smoother")
         return np.asarray(self._isam.marginalCovariance(key))
@@ -108,6 +143,8 @@ class IncrementalSmoother:
         """
         if self.lag is not None:
             return self.estimate()
+        if self._dirty:
+            self._rebuild()
         factors = gtsam.NonlinearFactorGraph()
         held = self._isam.getFactorsUnsafe()
         for i in range(held.size()):
