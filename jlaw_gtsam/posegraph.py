@@ -363,6 +363,66 @@ def _gtsam_message(exc: Exception) -> str:
 # --------------------------------------------------------------------------- public API
 
 
+# City10000 (GTSAM's T1_city10000_04.txt): "EDGE2 i 1 j 0 m  x y th [x y th ...]" with m measurement
+# hypotheses per edge and no noise in the file; GTSAM's own City10000 examples use these sigmas, and
+# their iSAM2 baseline "without ambiguities" takes the first hypothesis of every edge.
+CITY10000_ODOMETRY_SIGMAS = (1.0 / 30.0, 1.0 / 30.0, 1.0 / 100.0)
+CITY10000_PRIOR_SIGMAS = (1e-4, 1e-4, 1e-4)
+
+
+def _looks_like_city10000(path: str) -> bool:
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096).decode("utf-8", "replace").splitlines()
+    except OSError:
+        return False
+    for line in head:
+        toks = line.split()
+        if not toks or toks[0].startswith("#"):
+            continue
+        if toks[0] != "EDGE2" or len(toks) < 9 or not toks[5].isdigit():
+            return False
+        return len(toks) == 6 + 3 * int(toks[5])
+    return False
+
+
+def load_city10000(path: str, max_edges: int | None = None) -> PoseGraph:
+    """GTSAM's City10000 multi-hypothesis file as a classical 2D pose graph (first hypothesis per edge)."""
+    path = os.fspath(path)
+    text = _read_text(path)
+    edges: list[tuple[int, int, gtsam.Pose2]] = []
+    for lineno, raw in enumerate(text.split("\n"), start=1):
+        toks = raw.split()
+        if not toks or toks[0].startswith("#"):
+            continue
+        if toks[0] != "EDGE2" or len(toks) < 9:
+            raise JlawError(f"{path}: line {lineno}: expected 'EDGE2 i 1 j 0 m x y theta ...'")
+        i, j = _vertex_id(toks[1], path, lineno), _vertex_id(toks[3], path, lineno)
+        modes = _vertex_id(toks[5], path, lineno)
+        if modes < 1 or len(toks) != 6 + 3 * modes:
+            raise JlawError(f"{path}: line {lineno}: {modes} hypotheses need {6 + 3 * modes} fields, got {len(toks)}")
+        if i == j:
+            raise JlawError(f"{path}: line {lineno}: edge from pose {i} to itself")
+        x, y, th = (_number(t, path, lineno, "measurement") for t in toks[6:9])
+        edges.append((i, j, gtsam.Pose2(x, y, th)))
+        if max_edges is not None and len(edges) >= max_edges:
+            break
+    if not edges:
+        raise JlawError(f"{path}: no edges")
+    keys = sorted({k for i, j, _ in edges for k in (i, j)})
+    model = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(CITY10000_ODOMETRY_SIGMAS))
+    graph = gtsam.NonlinearFactorGraph()
+    for i, j, m in edges:
+        graph.add(gtsam.BetweenFactorPose2(i, j, m, model))
+    factors = [graph.at(k) for k in range(graph.size())]
+    _check_connected(path, keys, [_Edge(i, j, 0) for i, j, _ in edges])
+    initial = _chain_initial(keys, factors, gtsam.Pose2())
+    graph.add(gtsam.PriorFactorPose2(keys[0], gtsam.Pose2(),
+                                     gtsam.noiseModel.Diagonal.Sigmas(np.asarray(CITY10000_PRIOR_SIGMAS))))
+    return PoseGraph(graph=graph, initial=initial, is3d=False, path=path, first_key=keys[0],
+                     initial_source="chained", num_edges=len(edges))
+
+
 def load_pose_graph(path: str, prior_variances: Sequence[float] | None = None) -> PoseGraph:
     """Read a g2o or TORO pose graph (2D or 3D, detected from its records) and add a prior on the
     first (lowest-key) pose at its initial value.
@@ -373,6 +433,8 @@ def load_pose_graph(path: str, prior_variances: Sequence[float] | None = None) -
     (rotation first), (1e-6, 1e-6, 1e-8) for Pose2.
     """
     path = os.fspath(path)
+    if _looks_like_city10000(path):
+        return load_city10000(path)
     is3d, vertices, edges, noise2d = _parse(path)
     keys = sorted(vertices) if vertices else sorted({k for e in edges for k in (e.i, e.j)})
     _check_connected(path, keys, edges)
