@@ -11,6 +11,7 @@ import importlib
 
 EXPERIMENTS = {
     "robustness": "jlaw_gtsam.experiments.robustness",
+    "posegraph-benchmarks": "jlaw_gtsam.experiments.posegraph_benchmarks",
 }
 
 
