@@ -1,0 +1,329 @@
+"""Visual encoders ``E(o_t)``: pixels in, one latent vector per image out.
+
+Two architectures share one interface (``encoder(pixels) -> (B, latent_dim)``):
+
+- ``CNNEncoder`` (the default, ``kind="cnn"``): four strided convolutions at
+  64 px and a projector MLP (Linear, BatchNorm, GELU, Linear) to a 64-d
+  latent. Small enough to train on two CPU cores.
+- ``ViTEncoder`` (``kind="vit"``): the LeWM encoder. A ViT-tiny (patch 14 at
+  224 px, width 192, 12 pre-norm blocks with 3 heads) whose CLS token goes
+  through the projector MLP 192 -> 2048 (BatchNorm, GELU) -> 192.
+
+Both take uint8 images (B, H, W, 3) in [0, 255] or float images (B, 3, H, W)
+in [0, 1], resize them to the model's input size (so 96 px PushT frames and
+224 px frames both work; non-square images are stretched to a square) and
+apply the ImageNet normalisation inside the model. ``encoder.config()`` is a
+JSON-able dict from which ``build_encoder`` rebuilds the same architecture.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from jlaw_gtsam.errors import JlawError
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+# ---------------------------------------------------------------------------
+# Pixels -> normalised (B, 3, S, S) float tensor
+
+
+def to_image_tensor(pixels, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Images -> float (B, 3, H, W) in [0, 1].
+
+    uint8 (B, H, W, 3) or (B, 3, H, W) in [0, 255]; float (B, 3, H, W) or (B, H, W, 3) in [0, 1].
+
+    The channel axis is the one of size 3: axis 1 if it is 3, else the last
+    axis (uint8 arrays are read channels-last first, as recorded frames are).
+    """
+    if isinstance(pixels, np.ndarray):
+        if pixels.dtype == object:
+            raise JlawError("pixels must be a numeric array, got dtype object")
+        x = torch.from_numpy(np.ascontiguousarray(pixels))
+    elif isinstance(pixels, torch.Tensor):
+        x = pixels
+    else:
+        raise JlawError(f"pixels must be a numpy array or torch tensor, got {type(pixels).__name__}")
+    if x.ndim != 4:
+        raise JlawError(f"pixels must have shape (B, H, W, 3) or (B, 3, H, W), got {tuple(x.shape)}")
+    is_int = not (x.is_floating_point() or x.is_complex())
+    if x.dtype == torch.bool or x.is_complex():
+        raise JlawError(f"pixels must be uint8 or float, got {x.dtype}")
+    if is_int:
+        channels_last = x.shape[-1] == 3
+        if not channels_last and x.shape[1] != 3:
+            raise JlawError(f"pixels must have 3 colour channels, got shape {tuple(x.shape)}")
+    else:
+        channels_last = x.shape[1] != 3 and x.shape[-1] == 3
+        if not channels_last and x.shape[1] != 3:
+            raise JlawError(f"pixels must have 3 colour channels, got shape {tuple(x.shape)}")
+    if device is not None:
+        x = x.to(device)
+    if channels_last:
+        x = x.permute(0, 3, 1, 2)
+    x = x.to(dtype)
+    if is_int:
+        x = x / 255.0
+    return x
+
+
+class PixelPreprocess(nn.Module):
+    """Resize to ``size`` x ``size`` (bilinear, antialiased when shrinking) and normalise per channel."""
+
+    def __init__(self, size: int, mean=IMAGENET_MEAN, std=IMAGENET_STD):
+        super().__init__()
+        self.size = int(size)
+        self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, pixels) -> torch.Tensor:
+        x = to_image_tensor(pixels, device=self.mean.device, dtype=self.mean.dtype)
+        if x.shape[0] == 0:
+            raise JlawError("pixels hold no images (batch of 0)")
+        if tuple(x.shape[-2:]) != (self.size, self.size):
+            shrink = x.shape[-1] > self.size or x.shape[-2] > self.size
+            x = F.interpolate(x, size=(self.size, self.size), mode="bilinear", align_corners=False,
+                              antialias=shrink)
+        return (x - self.mean) / self.std
+
+
+# ---------------------------------------------------------------------------
+# Projector (shared by both encoders and by the LeWM predictor head)
+
+
+class ProjectorMLP(nn.Module):
+    """Linear -> BatchNorm1d -> GELU -> Linear, applied to the last axis (any leading axes)."""
+
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int):
+        super().__init__()
+        self.fc1 = nn.Linear(in_dim, hidden_dim)
+        self.bn = nn.BatchNorm1d(hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, out_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-1]
+        h = self.fc1(x.reshape(-1, x.shape[-1]))
+        h = F.gelu(self.bn(h))
+        return self.fc2(h).reshape(*lead, -1)
+
+
+def _projector(in_dim, hidden, out_dim):
+    if hidden and hidden > 0:
+        return ProjectorMLP(in_dim, hidden, out_dim)
+    if in_dim != out_dim:
+        return nn.Linear(in_dim, out_dim)
+    return nn.Identity()
+
+
+# ---------------------------------------------------------------------------
+# CNN encoder (default)
+
+
+class CNNEncoder(nn.Module):
+    """Strided 4x4 convolutions (GroupNorm, GELU) halving the image each time, then the projector MLP."""
+
+    kind = "cnn"
+
+    def __init__(self, image_size: int = 64, latent_dim: int = 64, channels=(16, 32, 64, 128),
+                 projector_hidden: int = 256, mean=IMAGENET_MEAN, std=IMAGENET_STD):
+        super().__init__()
+        channels = [int(c) for c in channels]
+        if not channels:
+            raise JlawError("CNNEncoder needs at least one convolution (channels is empty)")
+        feat = int(image_size)
+        for _ in channels:
+            feat = (feat + 2 - 4) // 2 + 1
+        if feat < 1:
+            raise JlawError(f"image_size {image_size} is too small for {len(channels)} stride-2 convolutions")
+        self._cfg = dict(image_size=int(image_size), latent_dim=int(latent_dim), channels=channels,
+                         projector_hidden=int(projector_hidden), mean=list(mean), std=list(std))
+        self.latent_dim = int(latent_dim)
+        self.image_size = int(image_size)
+        self.preprocess = PixelPreprocess(image_size, mean, std)
+        layers: list[nn.Module] = []
+        c_in = 3
+        for c in channels:
+            layers += [nn.Conv2d(c_in, c, kernel_size=4, stride=2, padding=1),
+                       nn.GroupNorm(min(8, c), c), nn.GELU()]
+            c_in = c
+        self.convs = nn.Sequential(*layers)
+        self.flat_dim = c_in * feat * feat
+        self.projector = _projector(self.flat_dim, int(projector_hidden), int(latent_dim))
+
+    def config(self) -> dict[str, Any]:
+        return {"kind": self.kind, **self._cfg}
+
+    def forward(self, pixels) -> torch.Tensor:
+        x = self.preprocess(pixels)
+        return self.projector(self.convs(x).flatten(1))
+
+
+# ---------------------------------------------------------------------------
+# ViT encoder (LeWM)
+
+
+class ViTAttention(nn.Module):
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        if width % heads:
+            raise JlawError(f"ViT width {width} is not divisible by its {heads} heads")
+        self.heads = heads
+        self.q = nn.Linear(width, width)
+        self.k = nn.Linear(width, width)
+        self.v = nn.Linear(width, width)
+        self.proj = nn.Linear(width, width)
+
+    def forward(self, x):
+        B, N, C = x.shape
+
+        def split(t):
+            return t.view(B, N, self.heads, C // self.heads).transpose(1, 2)
+
+        out = F.scaled_dot_product_attention(split(self.q(x)), split(self.k(x)), split(self.v(x)))
+        return self.proj(out.transpose(1, 2).reshape(B, N, C))
+
+
+class ViTBlock(nn.Module):
+    """Pre-norm block: x + attn(LN(x)), then x + MLP(LN(x)) with an exact GELU."""
+
+    def __init__(self, width: int, heads: int, mlp_dim: int, eps: float):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width, eps=eps)
+        self.attn = ViTAttention(width, heads)
+        self.norm2 = nn.LayerNorm(width, eps=eps)
+        self.fc1 = nn.Linear(width, mlp_dim)
+        self.fc2 = nn.Linear(mlp_dim, width)
+
+    def forward(self, x):
+        x = x + self.attn(self.norm1(x))
+        return x + self.fc2(F.gelu(self.fc1(self.norm2(x))))
+
+
+class ViTEncoder(nn.Module):
+    """ViT (CLS token, learned positions, final LayerNorm); the CLS output goes through the projector."""
+
+    kind = "vit"
+
+    def __init__(self, image_size: int = 224, patch_size: int = 14, width: int = 192, depth: int = 12,
+                 heads: int = 3, mlp_dim: int = 768, latent_dim: int = 192, projector_hidden: int = 2048,
+                 ln_eps: float = 1e-12, mean=IMAGENET_MEAN, std=IMAGENET_STD):
+        super().__init__()
+        if image_size % patch_size:
+            raise JlawError(f"ViT image_size {image_size} is not a multiple of patch_size {patch_size}")
+        self._cfg = dict(image_size=int(image_size), patch_size=int(patch_size), width=int(width),
+                         depth=int(depth), heads=int(heads), mlp_dim=int(mlp_dim), latent_dim=int(latent_dim),
+                         projector_hidden=int(projector_hidden), ln_eps=float(ln_eps),
+                         mean=list(mean), std=list(std))
+        self.latent_dim = int(latent_dim)
+        self.image_size = int(image_size)
+        self.preprocess = PixelPreprocess(image_size, mean, std)
+        n_patches = (image_size // patch_size) ** 2
+        self.patch_embed = nn.Conv2d(3, width, kernel_size=patch_size, stride=patch_size)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, width))
+        self.pos_embed = nn.Parameter(torch.zeros(1, n_patches + 1, width))
+        nn.init.trunc_normal_(self.cls_token, std=0.02)
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        self.blocks = nn.ModuleList([ViTBlock(width, heads, mlp_dim, ln_eps) for _ in range(depth)])
+        self.norm = nn.LayerNorm(width, eps=ln_eps)
+        self.projector = _projector(width, int(projector_hidden), int(latent_dim))
+
+    def config(self) -> dict[str, Any]:
+        return {"kind": self.kind, **self._cfg}
+
+    def tokens(self, pixels) -> torch.Tensor:
+        """All output tokens (B, 1 + patches, width) after the final LayerNorm; token 0 is CLS."""
+        x = self.patch_embed(self.preprocess(pixels)).flatten(2).transpose(1, 2)
+        x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1) + self.pos_embed
+        for blk in self.blocks:
+            x = blk(x)
+        return self.norm(x)
+
+    def forward(self, pixels) -> torch.Tensor:
+        return self.projector(self.tokens(pixels)[:, 0])
+
+
+# ---------------------------------------------------------------------------
+# Construction from a config dict
+
+
+ENCODERS = {"cnn": CNNEncoder, "vit": ViTEncoder}
+
+
+def lewm_encoder_config() -> dict[str, Any]:
+    """The LeWM encoder: ViT-tiny, patch 14, 224 px, projector 192 -> 2048 -> 192."""
+    return dict(
+        kind="vit", image_size=224, patch_size=14, width=192, depth=12, heads=3, mlp_dim=768,
+        latent_dim=192, projector_hidden=2048, ln_eps=1e-12)
+
+
+def build_encoder(config: dict[str, Any] | None = None, **overrides) -> nn.Module:
+    """An encoder from a config dict (``{"kind": "cnn" | "vit", ...}``) and/or keyword overrides.
+
+    ``build_encoder()`` is the default CNN; ``build_encoder(kind="vit")`` the
+    LeWM-sized ViT-tiny. Unknown keys raise ``JlawError`` naming them.
+    """
+    cfg = dict(config or {})
+    cfg.update(overrides)
+    kind = cfg.pop("kind", "cnn")
+    if kind not in ENCODERS:
+        raise JlawError(f"unknown encoder kind {kind!r}; expected one of {sorted(ENCODERS)}")
+    return construct(ENCODERS[kind], cfg, f"{kind} encoder")
+
+
+def construct(cls, cfg: dict, what: str):
+    """cls(**cfg), with unknown or missing keys named in a JlawError."""
+    import inspect
+
+    params = inspect.signature(cls.__init__).parameters
+    known = [k for k in params if k != "self"]
+    unknown = sorted(k for k in cfg if k not in known)
+    if unknown:
+        raise JlawError(f"{what} config has unknown key(s) {unknown}; known: {sorted(known)}")
+    missing = sorted(k for k in known if params[k].default is inspect.Parameter.empty and k not in cfg)
+    if missing:
+        raise JlawError(f"{what} config lacks required key(s) {missing}")
+    try:
+        return cls(**cfg)
+    except JlawError:
+        raise
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise JlawError(f"cannot build {what} from its config: {exc}") from None
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def encode(encoder: nn.Module, pixels, batch_size: int = 256, device=None) -> np.ndarray:
+    """Embeddings (N, D) as float64 numpy of a stack of images, in eval mode and without gradients.
+
+    The encoder's train/eval mode is restored afterwards.
+    """
+    was_training = encoder.training
+    encoder.eval()
+    dev = device or next(iter(encoder.parameters())).device
+    n = len(pixels)
+    out = []
+    try:
+        with torch.no_grad():
+            for i in range(0, n, max(1, int(batch_size))):
+                chunk = pixels[i:i + batch_size]
+                if isinstance(chunk, np.ndarray):
+                    chunk = torch.from_numpy(np.ascontiguousarray(chunk))
+                out.append(encoder(chunk.to(dev)).to("cpu", torch.float64).numpy())
+    finally:
+        encoder.train(was_training)
+    if not out:
+        raise JlawError("no images to encode")
+    return np.concatenate(out, axis=0)
+
+
+__all__ = ["CNNEncoder", "ViTEncoder", "ProjectorMLP", "PixelPreprocess", "build_encoder", "encode",
+           "lewm_encoder_config", "to_image_tensor", "count_parameters", "IMAGENET_MEAN", "IMAGENET_STD"]
