@@ -40,14 +40,21 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.handler(args) or 0)
-    except JlawError as exc:
+    except (JlawError, OSError) as exc:  # bad input, or a file that cannot be read or written
         if args.debug:
             raise
-        print(f"jlaw {args.command}: error: {exc}", file=sys.stderr)
+        msg = str(exc) if isinstance(exc, JlawError) else f"{exc.strerror or exc}: {exc.filename or ''}".strip()
+        print(f"jlaw {args.command}: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"jlaw {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - a bug of ours: one line, the traceback with --debug
+        if args.debug:
+            raise
+        print(f"jlaw {args.command}: internal error: {type(exc).__name__}: {exc} "
+              "(run again with --debug for the traceback, and please report it)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover
