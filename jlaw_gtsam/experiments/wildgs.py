@@ -1,0 +1,66 @@
+"""Shared pieces of the WildGS-style experiments (``wildgs-table2``, ``-table4``, ``-fig2``, ``-slam``).
+
+All four run `jlaw_gtsam.se3_pipeline.sweep` (cached per window on disk, so running them one after the other
+evaluates each window once) and pick their rows. Scenes: ``$JLAW_WILDGS_SCENES`` (a directory made by
+``jlaw scenes generate``) or a set generated under ``$JLAW_WILDGS_CACHE``. ``--quick``: 2 test scenes,
+H in {48, 96}, and the cached full model when there is one (else a 300-step model).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jlaw_gtsam import se3_pipeline as sp
+
+FULL_H = (48, 96, 192, 384, 512)
+QUICK_H = (48, 96)
+
+
+def model_config(quick: bool, seed: int, root, cache=None) -> sp.ModelConfig:
+    full = sp.ModelConfig(seed=seed)
+    if not quick:
+        return full
+    cache = cache or sp.default_cache_dir()
+    if (cache / f"model-{sp.model_key(root, full)}").is_dir():
+        return full
+    return sp.ModelConfig(seed=seed, jepa_steps=300, decoder_steps=1000)
+
+
+def run_sweep(quick: bool, seed: int, say, horizons=None) -> dict:
+    cache = sp.default_cache_dir()
+    root = sp.resolve_scene_root(quick, cache, say)
+    hs = horizons or (QUICK_H if quick else FULL_H)
+    return sp.sweep(hs, quick=quick, seed=seed, say=say, model_cfg=model_config(quick, seed, root, cache),
+                    eval_cfg=sp.EvalConfig(seed=seed), root=root, cache_dir=cache)
+
+
+def per_horizon_mean(summary: list[dict], metric: str, methods) -> list[dict]:
+    """Mean over horizons of the per-horizon means, per method."""
+    out = []
+    for m in methods:
+        v = [s[metric] for s in summary if s["method"] == m and metric in s]
+        if v:
+            out.append({"H": "mean", "method": m, metric: float(np.mean(v)), "scenes": None})
+    return out
+
+
+def save_fig(fig, path):
+    import matplotlib.pyplot as plt
+
+    from jlaw_gtsam.io import atomic_path
+
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def setup_line(result) -> str:
+    c = result["config"]
+    st = c.get("model_stats", {})
+    return (f"Scenes: {c['scene_root']} (test: {', '.join(c['test_scenes'])}); horizons {c['horizons']}; "
+            f"model D={c['model']['latent_dim']}, {c['model']['jepa_steps']} JEPA steps; "
+            f"predictor RMS {st.get('pred_rms', float('nan')):.4f} (identity {st.get('identity_rms', float('nan')):.4f}), "
+            f"decoder RMS {st.get('decoder_rms', float('nan')):.4f} on train scenes; "
+            f"observed every {c['eval']['obs_stride']}nd frame, final {c['eval']['outage']:.0%} of each window hidden; "
+            f"run {c['seconds']:.0f} s.")

@@ -1,0 +1,459 @@
+"""The WildGS-style SE(3) pipeline: scenes -> models -> graphs -> solvers -> metrics.
+
+Shared by the ``wildgs-*`` experiments and their tests.
+
+Models (Phase 1 and 2 of the paper):
+
+- a JEPA world model (CNN encoder E(o) on 64 px frames, D = 32 by default, and
+  an MLP predictor P(z, a)) trained with `models.train.train_jepa` on the
+  frames of the *train* scenes only. The action a_t is the **measured
+  odometry** between frames t and t + 1 as a 6-vector twist
+  ``se3_log(odometry[t])`` = [omega, v] (deployable: no ground truth);
+- a pose-to-latent decoder h(x) (an `MLPDecoder` on the 12 pose features
+  translation + rotation entries, wrapped as `PoseFeatureDecoder` so it takes
+  (B, 4, 4) poses) trained with `train_decoder` on the train scenes'
+  ground-truth (motion-capture stand-in) poses against the frozen encoder.
+
+Both are cached as one checkpoint directory under the cache directory
+(``$JLAW_WILDGS_CACHE``, default ``~/.cache/jlaw_gtsam/wildgs``), keyed by a
+hash of the scene set and the training settings.
+
+Evaluation window on a test scene: frames [0, H). Latent targets are the
+frozen encoder's embeddings z*_t = E(o_t) of every frame. **Observed**: every
+``obs_stride``-th frame of the first ``1 - outage`` of the window (the
+embeddings themselves); **hidden**: every other frame, and the whole final
+``outage`` fraction of the window (a visual outage that runs to the end, so the
+endpoint is hidden). Latent RMSE is computed over hidden frames only;
+endpoint error is ||z_T-1 - z*_T-1||.
+
+Revisits: `find_revisits` on the ground-truth poses inside the window (every
+``loop_stride``-th pair). They give latent loops z_i = z_j and pose loops with
+measured relative pose = GT relative (x) Exp(noise), noise sigmas 0.005 rad /
+0.02 m per axis.
+
+Methods on one window:
+
+- ``open-loop``: z_{t+1} = P(z_t, a_t) from z*_0;
+- ``latent-fg`` / ``latent-fg+loops``: obs + pred (+ latent loops), LM;
+- ``odometry``: dead-reckoned poses, latents h(x);
+- ``pose-only`` (= the classical pose graph): prior + odometry + pose loops, LM,
+  latents z_t = h(x_t);
+- ``joint``: LM over X and Z of the coupled graph (obs + pred + latent loops +
+  prior + odometry + pose loops + coupling);
+- ``alternating`` / ``alternating+irls``: J-LAW block coordinate descent on the
+  same coupled graph.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.eval.metrics import ate_rmse, endpoint_error, latent_rmse, translation_rmse
+from jlaw_gtsam.eval.rpe import rpe
+from jlaw_gtsam.graph import TermWeights, build_graph
+from jlaw_gtsam.lie import relative, se3_exp, se3_log
+from jlaw_gtsam.models.networks import pose_features
+
+Say = Callable[[str], None]
+
+METHODS = ("open-loop", "latent-fg", "latent-fg+loops", "odometry", "pose-only", "joint", "alternating",
+           "alternating+irls")
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("JLAW_WILDGS_CACHE", Path.home() / ".cache" / "jlaw_gtsam" / "wildgs"))
+
+
+# ---------------------------------------------------------------- configuration
+
+@dataclass
+class ModelConfig:
+    size: int = 64
+    latent_dim: int = 32
+    channels: tuple = (16, 32, 64, 64)
+    projector_hidden: int = 128
+    predictor_hidden: int = 128
+    jepa_steps: int = 1500
+    batch_size: int = 32
+    num_projections: int = 256
+    decoder_steps: int = 3000
+    decoder_hidden: int = 128
+    seed: int = 0
+
+
+@dataclass
+class EvalConfig:
+    obs_stride: int = 2
+    outage: float = 0.25
+    loop_stride: int = 3
+    loop_noise: tuple = (0.005, 0.005, 0.005, 0.02, 0.02, 0.02)
+    rounds: int = 6
+    obs_sigma: float = 0.02
+    mot_sigmas: tuple = (0.0015, 0.0015, 0.0015, 0.002, 0.002, 0.002)
+    methods: tuple = METHODS
+    seed: int = 0
+
+
+# ---------------------------------------------------------------- models
+
+class PoseFeatureDecoder(nn.Module):
+    """h(x) on (B, 4, 4) poses: an `MLPDecoder` (saveable, with input z-scoring) of the 12 pose features."""
+
+    def __init__(self, mlp: nn.Module):
+        super().__init__()
+        self.mlp = mlp
+        self.latent_dim = mlp.latent_dim if hasattr(mlp, "latent_dim") else None
+
+    def forward(self, T: torch.Tensor) -> torch.Tensor:
+        return self.mlp(pose_features(T))
+
+
+@dataclass
+class WildModels:
+    encoder: nn.Module
+    predictor: nn.Module          # P(z, a), float64
+    decoder: nn.Module            # h(x) on (B, 4, 4), float64
+    stats: dict = field(default_factory=dict)
+    path: str | None = None
+
+
+def scene_frames(scene, size: int) -> np.ndarray:
+    """(N, size, size, 3) uint8 frames of a loaded scene (resized with PIL when needed)."""
+    first = scene.sequence.rgb(0)
+    frames = np.stack([scene.sequence.rgb(i) for i in range(len(scene))])
+    if first.shape[0] != size or first.shape[1] != size:
+        from PIL import Image
+
+        frames = np.stack([np.asarray(Image.fromarray(f).resize((size, size), Image.BILINEAR)) for f in frames])
+    return frames
+
+
+def odometry_actions(odometry: np.ndarray) -> np.ndarray:
+    """(N-1, 6) twists [omega, v] of the measured relative poses."""
+    return np.stack([se3_log(o) for o in np.asarray(odometry, float)])
+
+
+def _scene_identity(root: Path) -> dict:
+    idx = json.loads((root / "index.json").read_text())
+    return {"root": str(root.resolve()), "seed": idx.get("seed"), "frames": idx.get("frames"),
+            "size": idx.get("size"), "scenes": idx.get("scenes")}
+
+
+def model_key(root: Path, cfg: ModelConfig) -> str:
+    blob = json.dumps({"scenes": _scene_identity(root), "model": asdict(cfg)}, sort_keys=True, default=list)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def _rms_residuals(predictor, decoder, data: list["SceneData"]) -> dict:
+    """Per-dimension RMS of P(z_t, a_t) - z_t+1 and of h(x_t) - z_t, and of z_i - z_j at revisits."""
+    from jlaw_gtsam.data.scenes import find_revisits
+
+    pr, dr, lr, idr = [], [], [], []
+    with torch.no_grad():
+        for d in data:
+            z = torch.as_tensor(d.targets)
+            a = torch.as_tensor(d.actions)
+            pr.append((predictor(z[:-1], a) - z[1:]).numpy())
+            idr.append((z[:-1] - z[1:]).numpy())
+            dr.append((decoder(torch.as_tensor(d.poses)) - z).numpy())
+            pairs = find_revisits(d.poses)
+            if pairs:
+                i, j = np.array(pairs).T
+                lr.append(d.targets[i] - d.targets[j])
+    rms = lambda xs: float(np.sqrt(np.mean(np.concatenate(xs) ** 2))) if xs else None  # noqa: E731
+    return {"pred_rms": rms(pr), "identity_rms": rms(idr), "decoder_rms": rms(dr), "loop_rms": rms(lr),
+            "target_std": float(np.concatenate([d.targets for d in data]).std(axis=0).mean())}
+
+
+def train_models(train_scenes, cfg: ModelConfig, say: Say | None = None) -> tuple[WildModels, list[np.ndarray]]:
+    """Phase 1 (JEPA on train frames, odometry-twist actions) and Phase 2 (h(x) on train GT poses)."""
+    from jlaw_gtsam.models.train import build_world_model, train_decoder, train_jepa
+
+    t0 = time.perf_counter()
+    frames = [scene_frames(s, cfg.size) for s in train_scenes]
+    acts = [np.concatenate([odometry_actions(s.odometry), np.zeros((1, 6))]).astype(np.float32)
+            for s in train_scenes]
+    model = build_world_model(6, encoder={"kind": "cnn", "image_size": cfg.size, "latent_dim": cfg.latent_dim,
+                                          "channels": list(cfg.channels), "projector_hidden": cfg.projector_hidden},
+                              predictor={"kind": "mlp", "hidden": cfg.predictor_hidden}, seed=cfg.seed)
+    res = train_jepa(model, np.concatenate(frames), np.concatenate(acts), np.array([len(f) for f in frames]),
+                     steps=cfg.jepa_steps, batch_size=cfg.batch_size, num_projections=cfg.num_projections,
+                     num_threads=1, device="cpu", progress=False, val_fraction=0.0, seed=cfg.seed,
+                     eval_every=max(cfg.jepa_steps, 1), warmup_steps=min(50, cfg.jepa_steps // 4))
+    t1 = time.perf_counter()
+    if say:
+        say(f"JEPA: {cfg.jepa_steps} steps on {sum(len(f) for f in frames)} train frames in {t1 - t0:.0f} s")
+    enc = model.encoder.eval()
+    from jlaw_gtsam.models.encoder import encode
+
+    targets = [encode(enc, f) for f in frames]
+    poses = np.concatenate([s.poses for s in train_scenes])
+    dec = train_decoder(None, pose_features(torch.as_tensor(poses)).numpy(), targets=np.concatenate(targets),
+                        steps=cfg.decoder_steps, hidden=cfg.decoder_hidden, device="cpu", progress=False,
+                        seed=cfg.seed, val_fraction=0.0)
+    if say:
+        say(f"decoder h(x): train MSE {dec.final['train_mse']:.4f} (target variance {dec.final['target_var']:.4f}) "
+            f"in {time.perf_counter() - t1:.0f} s")
+    stats = {"jepa_seconds": t1 - t0, "decoder_seconds": time.perf_counter() - t1, "decoder_train_mse":
+             dec.final["train_mse"], "jepa_final": {k: float(v) for k, v in res.final.items()}}
+    return WildModels(enc, model.predictor, dec.model, stats), targets
+
+
+def _finish(models: WildModels) -> WildModels:
+    """float64 predictor and wrapped decoder for the graph (exact Jacobians)."""
+    models.predictor = models.predictor.double().eval()
+    models.decoder = PoseFeatureDecoder(models.decoder.double().eval()).eval()
+    return models
+
+
+def get_models(root, cfg: ModelConfig, cache_dir=None, say: Say | None = None, retrain: bool = False) -> WildModels:
+    """The trained models for the scene set at ``root``: loaded from the cache, or trained and cached."""
+    from jlaw_gtsam.data.scenes import load_scenes
+    from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
+
+    torch.set_num_threads(1)
+    root = Path(root)
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = cache / f"model-{model_key(root, cfg)}"
+    if path.is_dir() and not retrain:
+        ck = load_checkpoint(path)
+        if say:
+            say(f"models: cached checkpoint {path}")
+        m = WildModels(ck["encoder"], ck["predictor"], ck["decoder"], dict(ck.meta.get("stats", {})), str(path))
+        return _finish(m)
+    train = load_scenes(root, "train", depth=False)
+    if not train:
+        raise JlawError(f"{root}: no train scenes")
+    models, targets = train_models(train, cfg, say)
+    _finish(models)
+    data = [SceneData(s.meta.get("index", k), s.poses, s.odometry, odometry_actions(s.odometry), t)
+            for k, (s, t) in enumerate(zip(train, targets))]
+    models.stats.update(_rms_residuals(models.predictor, models.decoder, data))
+    cache.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(path, {"encoder": models.encoder, "predictor": models.predictor,
+                           "decoder": models.decoder.mlp},
+                    meta={"stats": models.stats, "config": json.loads(json.dumps(asdict(cfg), default=list)),
+                          "scenes": _scene_identity(root),
+                          "action": "odometry twist se3_log(odometry[t]) = [omega, v]"})
+    models.path = str(path)
+    if say:
+        say(f"models: trained and cached at {path}")
+    return models
+
+
+# ---------------------------------------------------------------- scenes
+
+@dataclass
+class SceneData:
+    name: object
+    poses: np.ndarray       # (N, 4, 4) ground truth
+    odometry: np.ndarray    # (N-1, 4, 4) measured
+    actions: np.ndarray     # (N-1, 6)
+    targets: np.ndarray     # (N, D) frozen encoder embeddings
+
+
+def prepare_scenes(root, models: WildModels, split: str = "test", limit: int | None = None,
+                   size: int = 64) -> list[SceneData]:
+    from jlaw_gtsam.data.scenes import load_scenes
+    from jlaw_gtsam.models.encoder import encode
+
+    scenes = load_scenes(root, split, depth=False)[:limit]
+    out = []
+    for k, s in enumerate(scenes):
+        z = encode(models.encoder, scene_frames(s, size))
+        out.append(SceneData(f"scene_{int(s.meta.get('index', k)):02d}", s.poses, s.odometry,
+                             odometry_actions(s.odometry), z))
+    return out
+
+
+def observation_mask(H: int, stride: int, outage: float) -> np.ndarray:
+    obs = np.zeros(H, bool)
+    cut = H - int(round(outage * H))
+    obs[:cut:max(1, int(stride))] = True
+    obs[0] = True
+    return obs
+
+
+# ---------------------------------------------------------------- one window
+
+def evaluate_window(models: WildModels, d: SceneData, H: int, ev: EvalConfig) -> dict:
+    """All methods on frames [0, H) of one scene; returns {method: {metric: value}} plus 'info'."""
+    from jlaw_gtsam.data.scenes import find_revisits
+    from jlaw_gtsam.solvers.alternating import alternating
+    from jlaw_gtsam.solvers.baselines import joint, open_loop, pose_only
+    from jlaw_gtsam.solvers.lm import optimize
+    from jlaw_gtsam.values import stack_poses, stack_vectors
+
+    torch.set_num_threads(1)
+    if H > len(d.poses):
+        raise JlawError(f"{d.name}: window of {H} frames but the scene has {len(d.poses)}")
+    P, O, A, Zs = d.poses[:H], d.odometry[:H - 1], d.actions[:H - 1], d.targets[:H]
+    obs = observation_mask(H, ev.obs_stride, ev.outage)
+    hidden = ~obs
+    rng = np.random.default_rng(np.random.SeedSequence([ev.seed, H, zlib.crc32(str(d.name).encode())]))
+    pairs = find_revisits(P)[::max(1, ev.loop_stride)]
+    pose_loops = [(i, j, relative(P[i], P[j]) @ se3_exp(rng.normal(0, ev.loop_noise))) for i, j in pairs]
+    st = models.stats
+    w = TermWeights(obs_sigma=ev.obs_sigma, obs_cauchy=None, pred_sigma=st["pred_rms"],
+                    couple_sigma=st["decoder_rms"],
+                    loop_sigma=st.get("loop_rms") or 0.5,
+                    loop_cauchy=1.0, mot_sigmas=tuple(ev.mot_sigmas), loop_x_sigmas=tuple(ev.loop_noise))
+    common = dict(steps=H, targets=Zs, observed=obs, weights=w, predictor=models.predictor, actions=A)
+    out: dict = {}
+
+    def row(name, Z=None, X=None, seconds=0.0, report=None):
+        r = {"seconds": float(seconds)}
+        if Z is not None:
+            r["latent_rmse"] = latent_rmse(Z, Zs, hidden)
+            r["latent_rmse_all"] = latent_rmse(Z, Zs)
+            r["endpoint_error"] = endpoint_error(Z, Zs)
+        if X is not None:
+            r["ate"] = ate_rmse(X, P)
+            r["pose_rmse"] = translation_rmse(X, P)
+            e = rpe(X, P, 1)
+            r["rpe_trans"], r["rpe_rot_deg"] = e["trans_rmse"], e["rot_rmse_deg"]
+        if report is not None:
+            r["initial_error"], r["final_error"] = float(report.initial_error), float(report.final_error)
+            if report.history:
+                r["history"] = [float(h) for h in report.history]
+        out[name] = r
+
+    want = set(ev.methods)
+    if "open-loop" in want:
+        t0 = time.perf_counter()
+        row("open-loop", Z=open_loop(models.predictor, Zs[0], A), seconds=time.perf_counter() - t0)
+    if "latent-fg" in want:
+        g = build_graph(**common)
+        est, rep = optimize(g.graph, g.initial, terms=g.terms)
+        row("latent-fg", Z=stack_vectors(est, g.latent_keys()), seconds=rep.seconds, report=rep)
+    if "latent-fg+loops" in want:
+        if pairs:
+            g = build_graph(latent_loops=pairs, **common)
+            est, rep = optimize(g.graph, g.initial, terms=g.terms)
+            row("latent-fg+loops", Z=stack_vectors(est, g.latent_keys()), seconds=rep.seconds, report=rep)
+        elif "latent-fg" in out:
+            out["latent-fg+loops"] = dict(out["latent-fg"])
+    coupled = build_graph(decoder=models.decoder, latent_loops=pairs, odometry=O, prior_pose=P[0],
+                          pose_loops=pose_loops, **common)
+    if "odometry" in want:
+        Xo = stack_poses(coupled.initial, coupled.pose_keys())
+        with torch.no_grad():
+            Zo = models.decoder(torch.as_tensor(Xo)).numpy()
+        row("odometry", Z=Zo, X=Xo)
+    if "pose-only" in want:
+        est, rep = pose_only(coupled.graph, coupled.initial)
+        row("pose-only", Z=stack_vectors(est, coupled.latent_keys()), X=stack_poses(est, coupled.pose_keys()),
+            seconds=rep.seconds)
+    if "joint" in want:
+        est, rep = joint(coupled.graph, coupled.initial, terms=coupled.terms)
+        row("joint", Z=stack_vectors(est, coupled.latent_keys()), X=stack_poses(est, coupled.pose_keys()),
+            seconds=rep.seconds, report=rep)
+    for name, irls in (("alternating", False), ("alternating+irls", True)):
+        if name in want:
+            est, rep = alternating(coupled.graph, coupled.initial, rounds=ev.rounds, irls=irls)
+            row(name, Z=stack_vectors(est, coupled.latent_keys()), X=stack_poses(est, coupled.pose_keys()),
+                seconds=rep.seconds, report=rep)
+    out["info"] = {"H": H, "observed": int(obs.sum()), "hidden": int(hidden.sum()), "loops": len(pairs)}
+    return out
+
+
+# ---------------------------------------------------------------- sweep with a results cache
+
+def resolve_scene_root(quick: bool, cache_dir=None, say: Say | None = None) -> Path:
+    """``$JLAW_WILDGS_SCENES`` if set, else a scene set generated (once) under the cache directory."""
+    env = os.environ.get("JLAW_WILDGS_SCENES")
+    if env:
+        root = Path(env)
+        if not (root / "index.json").is_file():
+            raise JlawError(f"JLAW_WILDGS_SCENES={env}: no index.json (generate with 'jlaw scenes generate')")
+        return root
+    from jlaw_gtsam.data.scenes import generate_scenes
+
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    root = cache / "scenes-8x600-64px"
+    if quick and not (root / "index.json").is_file():
+        root, frames = cache / "scenes-8x160-64px", 160   # enough for the quick horizons (H <= 96)
+    else:
+        frames = 600
+    if not (root / "index.json").is_file():
+        cache.mkdir(parents=True, exist_ok=True)
+        if say:
+            say(f"generating 8 scenes x {frames} frames at 64 px into {root} (set JLAW_WILDGS_SCENES to reuse a set)")
+        generate_scenes(root, frames=frames, size=64, scenes=8, depth=False, progress=False, say=say)
+    return root
+
+
+def sweep(horizons, *, quick: bool = False, seed: int = 0, say: Say | None = None, scenes: int | None = None,
+          model_cfg: ModelConfig | None = None, eval_cfg: EvalConfig | None = None, root=None,
+          cache_dir=None) -> dict:
+    """Evaluate every method at every horizon on the test scenes; per-window results are cached on disk."""
+    mc = model_cfg or ModelConfig(seed=seed)
+    ev = eval_cfg or EvalConfig(seed=seed)
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    root = Path(root) if root is not None else resolve_scene_root(quick, cache, say)
+    t0 = time.perf_counter()
+    models = get_models(root, mc, cache, say)
+    n = scenes if scenes is not None else (2 if quick else None)
+    data = prepare_scenes(root, models, "test", n, mc.size)
+    key = model_key(root, mc)
+    ev_key = hashlib.sha256(json.dumps(asdict(ev), sort_keys=True, default=list).encode()).hexdigest()[:10]
+    rows = []
+    for d in data:
+        for H in horizons:
+            if H > len(d.poses):
+                continue
+            f = cache / "windows" / f"{key}-{ev_key}-{d.name}-H{H}.json"
+            if f.is_file():
+                res = json.loads(f.read_text())
+            else:
+                t1 = time.perf_counter()
+                res = evaluate_window(models, d, H, ev)
+                from jlaw_gtsam.io import write_json_atomic
+
+                f.parent.mkdir(parents=True, exist_ok=True)
+                write_json_atomic(f, res)
+                if say:
+                    say(f"{d.name} H={H}: " + ", ".join(
+                        f"{m} {res[m]['latent_rmse']:.3f}" for m in res if m != "info" and "latent_rmse" in res[m])
+                        + f" ({time.perf_counter() - t1:.1f} s)")
+            info = res.pop("info")
+            for m, r in res.items():
+                rows.append({"scene": d.name, "H": H, "method": m, **info, **r})
+    config = {"quick": quick, "seed": seed, "scene_root": str(root), "test_scenes": [d.name for d in data],
+              "horizons": list(horizons), "model": asdict(mc), "eval": asdict(ev), "model_path": models.path,
+              "model_stats": models.stats, "seconds": time.perf_counter() - t0,
+              "action": "measured odometry twist se3_log(odometry[t]) = [omega, v]"}
+    return {"rows": rows, "config": json.loads(json.dumps(config, default=list))}
+
+
+def summarize(rows: list[dict], metrics, methods=None, by=("H", "method")) -> list[dict]:
+    """Mean and std over scenes for each (H, method)."""
+    out = []
+    keys = []
+    for r in rows:
+        k = tuple(r[b] for b in by)
+        if k not in keys and (methods is None or r["method"] in methods):
+            keys.append(k)
+    for k in keys:
+        sel = [r for r in rows if tuple(r[b] for b in by) == k]
+        s = dict(zip(by, k))
+        for m in metrics:
+            v = np.array([r[m] for r in sel if m in r], float)
+            if len(v):
+                s[m] = float(v.mean())
+                s[m + "_std"] = float(v.std())
+        s["scenes"] = len(sel)
+        out.append(s)
+    return out
