@@ -12,6 +12,10 @@ import importlib
 EXPERIMENTS = {
     "robustness": "jlaw_gtsam.experiments.robustness",
     "posegraph-benchmarks": "jlaw_gtsam.experiments.posegraph_benchmarks",
+    "wildgs-table2": "jlaw_gtsam.experiments.wildgs_table2",
+    "wildgs-table4": "jlaw_gtsam.experiments.wildgs_table4",
+    "wildgs-fig2": "jlaw_gtsam.experiments.wildgs_fig2",
+    "wildgs-slam": "jlaw_gtsam.experiments.wildgs_slam",
 }
 
 
