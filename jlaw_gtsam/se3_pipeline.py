@@ -41,7 +41,13 @@ Methods on one window:
 - ``joint``: LM over X and Z of the coupled graph (obs + pred + latent loops +
   prior + odometry + pose loops + coupling);
 - ``alternating`` / ``alternating+irls``: J-LAW block coordinate descent on the
-  same coupled graph.
+  same coupled graph;
+- ``pose-only/scene-h`` and ``alternating/scene-h``: the same with h(x)
+  fine-tuned (from the train-scene decoder) on the window's *observed* frames
+  (their GT poses against their embeddings; hidden frames are not used), its
+  coupling sigma the fit's RMS residual. The test scenes are other rooms than
+  the train scenes, so the train-scene h(x) does not transfer; this variant
+  shows what coupling does with a decoder grounded in the scene itself.
 """
 
 from __future__ import annotations
@@ -69,7 +75,7 @@ from jlaw_gtsam.models.networks import pose_features
 Say = Callable[[str], None]
 
 METHODS = ("open-loop", "latent-fg", "latent-fg+loops", "odometry", "pose-only", "joint", "alternating",
-           "alternating+irls")
+           "alternating+irls", "pose-only/scene-h", "alternating/scene-h")
 
 
 def default_cache_dir() -> Path:
@@ -100,6 +106,7 @@ class EvalConfig:
     loop_stride: int = 3
     loop_noise: tuple = (0.005, 0.005, 0.005, 0.02, 0.02, 0.02)
     rounds: int = 6
+    scene_h_steps: int = 300
     obs_sigma: float = 0.02
     mot_sigmas: tuple = (0.0015, 0.0015, 0.0015, 0.002, 0.002, 0.002)
     methods: tuple = METHODS
@@ -365,8 +372,43 @@ def evaluate_window(models: WildModels, d: SceneData, H: int, ev: EvalConfig) ->
             est, rep = alternating(coupled.graph, coupled.initial, rounds=ev.rounds, irls=irls)
             row(name, Z=stack_vectors(est, coupled.latent_keys()), X=stack_poses(est, coupled.pose_keys()),
                 seconds=rep.seconds, report=rep)
+    if want & {"pose-only/scene-h", "alternating/scene-h"}:
+        t0 = time.perf_counter()
+        dec, rms = fit_scene_decoder(models.decoder, P[obs], Zs[obs], ev.scene_h_steps, ev.seed)
+        fit_s = time.perf_counter() - t0
+        w_h = TermWeights(**{**w.__dict__, "couple_sigma": max(rms, 0.02)})
+        g = build_graph(decoder=dec, latent_loops=pairs, odometry=O, prior_pose=P[0], pose_loops=pose_loops,
+                        **{**common, "weights": w_h})
+        if "pose-only/scene-h" in want:
+            est, rep = pose_only(g.graph, g.initial)
+            row("pose-only/scene-h", Z=stack_vectors(est, g.latent_keys()), X=stack_poses(est, g.pose_keys()),
+                seconds=rep.seconds + fit_s)
+        if "alternating/scene-h" in want:
+            est, rep = alternating(g.graph, g.initial, rounds=ev.rounds)
+            row("alternating/scene-h", Z=stack_vectors(est, g.latent_keys()), X=stack_poses(est, g.pose_keys()),
+                seconds=rep.seconds + fit_s, report=rep)
+            out["alternating/scene-h"]["scene_h_rms"] = rms
     out["info"] = {"H": H, "observed": int(obs.sum()), "hidden": int(hidden.sum()), "loops": len(pairs)}
     return out
+
+
+def fit_scene_decoder(decoder: nn.Module, poses: np.ndarray, targets: np.ndarray, steps: int, seed: int = 0):
+    """A copy of h(x) fine-tuned (Adam, full batch) on (pose, embedding) pairs; returns (decoder, RMS residual)."""
+    import copy
+
+    torch.manual_seed(seed)
+    dec = copy.deepcopy(decoder).train()
+    T, Z = torch.as_tensor(poses, dtype=torch.float64), torch.as_tensor(targets, dtype=torch.float64)
+    opt = torch.optim.Adam(dec.parameters(), lr=1e-3)
+    for _ in range(int(steps)):
+        loss = torch.mean((dec(T) - Z) ** 2)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    dec.eval()
+    with torch.no_grad():
+        rms = float(torch.sqrt(torch.mean((dec(T) - Z) ** 2)))
+    return dec, rms
 
 
 # ---------------------------------------------------------------- sweep with a results cache

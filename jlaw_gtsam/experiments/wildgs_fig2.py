@@ -12,7 +12,7 @@ from jlaw_gtsam.experiments.wildgs import run_sweep, save_fig, setup_line
 from jlaw_gtsam.se3_pipeline import summarize
 
 TITLE = "WildGS-style latent and pose RMSE against H (Figure 2)"
-METHODS = ("joint", "alternating", "alternating+irls")
+METHODS = ("joint", "alternating", "alternating+irls", "alternating/scene-h")
 REFERENCES = ("latent-fg+loops", "pose-only")
 
 
@@ -34,7 +34,7 @@ def plot(result: dict, path: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    styles = {"joint": "s-", "alternating": "o-", "alternating+irls": "^-", "latent-fg+loops": "k:",
+    styles = {"joint": "s-", "alternating": "o-", "alternating+irls": "^-", "alternating/scene-h": "d-", "latent-fg+loops": "k:",
               "pose-only": "k--"}
     for ax, key, label, refs in ((axes[0], "latent_rmse", "latent RMSE (hidden frames)", ("latent-fg+loops",)),
                                  (axes[1], "pose_rmse", "pose RMSE [m]", ("pose-only",))):
