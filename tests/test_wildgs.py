@@ -43,11 +43,17 @@ def test_rpe_matches_hand_computation():
 
 
 def test_ate_against_evo_if_installed():
+    """Cross-check with evo (not a dependency: ``pip install --no-deps --target DIR evo``, then PYTHONPATH=DIR)."""
     evo_traj = pytest.importorskip("evo.core.trajectory")
     from evo.core import metrics, sync  # noqa: F401
 
     rng = np.random.default_rng(0)
-    gt = np.stack([_pose(0.1 * k, 2.0 * k) for k in range(30)])
+    gt = []
+    for k in range(30):
+        T = _pose(0.0, 12.0 * k)
+        T[:3, 3] = [np.cos(0.2 * k), np.sin(0.2 * k), 0.05 * k]  # a rising arc: alignment is well posed
+        gt.append(T)
+    gt = np.stack(gt)
     est = np.stack([g @ se3_exp(rng.normal(0, 0.01, 6)) for g in gt])
     ref = evo_traj.PoseTrajectory3D(poses_se3=list(gt), timestamps=np.arange(30.0))
     tr = evo_traj.PoseTrajectory3D(poses_se3=list(est), timestamps=np.arange(30.0))
@@ -55,6 +61,11 @@ def test_ate_against_evo_if_installed():
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref, tr))
     assert ate_rmse(est, gt) == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse), rel=1e-6)
+    for relation, key in ((metrics.PoseRelation.translation_part, "trans_rmse"),
+                          (metrics.PoseRelation.rotation_angle_deg, "rot_rmse_deg")):
+        r = metrics.RPE(relation, delta=1, delta_unit=metrics.Unit.frames, all_pairs=False)
+        r.process_data((ref, tr))
+        assert rpe(est, gt, 1)[key] == pytest.approx(r.get_statistic(metrics.StatisticsType.rmse), rel=1e-6)
 
 
 # ---------------------------------------------------------------- the pipeline on a tiny scene set
