@@ -11,7 +11,7 @@ from jlaw_gtsam.cli import build_parser, main
 def demo_json(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "demo.json"
     png = out.with_suffix(".png")
-    assert main(["demo", "--steps", "80", "--quiet", "--json", str(out), "--plot", str(png)]) == 0
+    assert main(["demo", "--synthetic", "--steps", "80", "--quiet", "--json", str(out), "--plot", str(png)]) == 0
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
     return json.loads(out.read_text())
 
@@ -39,11 +39,11 @@ def test_demo_help_explains_every_option(capsys):
 
 
 def test_demo_bad_option_is_one_line_exit_2(capsys):
-    assert main(["demo", "--steps", "5"]) == 2
+    assert main(["demo", "--synthetic", "--steps", "5"]) == 2
     err = capsys.readouterr().err
     assert "--steps must be at least 40" in err and "Traceback" not in err
 
 
 def test_demo_output_directory_missing(tmp_path, capsys):
-    assert main(["demo", "--steps", "40", "--quiet", "--json", str(tmp_path / "nope" / "x.json")]) == 2
+    assert main(["demo", "--synthetic", "--steps", "40", "--quiet", "--json", str(tmp_path / "nope" / "x.json")]) == 2
     assert "does not exist" in capsys.readouterr().err

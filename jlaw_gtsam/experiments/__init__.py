@@ -12,6 +12,7 @@ import importlib
 EXPERIMENTS = {
     "robustness": "jlaw_gtsam.experiments.robustness",
     "posegraph-benchmarks": "jlaw_gtsam.experiments.posegraph_benchmarks",
+    "pusht-table1": "jlaw_gtsam.experiments.pusht_table1", "pusht-table3": "jlaw_gtsam.experiments.pusht_table3",
     "wildgs-table2": "jlaw_gtsam.experiments.wildgs_table2",
     "wildgs-table4": "jlaw_gtsam.experiments.wildgs_table4",
     "wildgs-fig2": "jlaw_gtsam.experiments.wildgs_fig2",

@@ -1,0 +1,8 @@
+"""PushT Table 3 (issue 4): `python experiments/pusht_table3.py [--quick] [-o DIR]`."""
+
+import sys
+
+from jlaw_gtsam.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["experiment", "pusht-table3", *sys.argv[1:]]))

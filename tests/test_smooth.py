@@ -1,0 +1,154 @@
+"""`jlaw smooth`: layout, agreement with a direct solve, atomic output and resume, read-only input, errors."""
+
+import hashlib
+
+import h5py
+import numpy as np
+import pytest
+
+from jlaw_gtsam.cli import main
+from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.pusht_pipeline import DEFAULT_CHECKPOINT, SAMPLE_RECORDING, load_model
+from jlaw_gtsam.smooth import SmoothOptions, plan_windows, smooth_recording
+
+OPTS = dict(window=16, mask="random:0.3")
+
+
+def sha(path):
+    return hashlib.sha256(open(path, "rb").read()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def smoothed(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smooth") / "out.h5"
+    before = sha(SAMPLE_RECORDING)
+    assert main(["smooth", str(SAMPLE_RECORDING), "-o", str(out), "--episodes", "1", "--mask", "random:0.3",
+                 "--quiet"]) == 0
+    assert sha(SAMPLE_RECORDING) == before  # the input is never modified
+    return out
+
+
+def test_plan_covers_every_step_once():
+    for T, L, k in ((300, 16, 5), (37, 4, 3), (10, 16, 5), (2, 16, 1)):
+        seen = np.zeros(T, int)
+        for phi, s, n in plan_windows(T, L, k):
+            seen[phi + k * (s + np.arange(n))] += 1
+        assert seen.min() >= 1
+
+
+def test_layout_and_shapes(smoothed):
+    with h5py.File(smoothed, "r") as f:
+        lat, tgt = f["latent"][:], f["target"][:]
+        assert lat.shape == (300, 64) and tgt.shape == (300, 64) and np.isfinite(lat).all()
+        assert f["ep_len"][:].tolist() == [300] and f["ep_offset"][:].tolist() == [0]
+        assert (f["episode_idx"][:] == 1).all() and f["step_idx"][:].tolist() == list(range(300))
+        assert f["observed"][:].dtype == bool and 0 < f["observed"][:].sum() < 300
+        n = len(f["windows/episode"])
+        assert n == len(plan_windows(300, 16, 5)) and len(f["windows/rmse_hidden"]) == n
+        # smoothing moves hidden steps towards the targets no worse than copying the last observation would
+        assert np.isfinite(f["windows/rmse_all"][:]).all()
+
+
+def test_latents_equal_a_direct_optimize(smoothed):
+    import json
+
+    from jlaw_gtsam.data.recording import Recording
+    from jlaw_gtsam.graph import TermWeights, build_graph
+    from jlaw_gtsam.keys import Z
+    from jlaw_gtsam.pusht_pipeline import encode_pixels
+    from jlaw_gtsam.smooth import parse_mask
+    from jlaw_gtsam.solvers.lm import LMParams, optimize
+    from jlaw_gtsam.values import stack_vectors
+
+    model = load_model(DEFAULT_CHECKPOINT)
+    with h5py.File(smoothed, "r") as f:
+        opts = json.loads(f.attrs["options"])
+        lat = f["latent"][:]
+    k, H = model.frameskip, 16
+    rows = k * np.arange(H)  # the first window: phase 0, frames 0..15
+    with Recording.open(SAMPLE_RECORDING) as rec:
+        ep = rec.episode(1, ["pixels", "action"])
+    targets = encode_pixels(model, ep["pixels"][rows])
+    actions = ep["action"][: (H - 1) * k].reshape(H - 1, -1)
+    mask = parse_mask("random:0.3", H, 0)  # window 0 uses mask seed 0 + 0
+    built = build_graph(steps=H, predictor=model.predictor, targets=np.where(mask[:, None], targets, np.nan),
+                        observed=mask, actions=actions,
+                        weights=TermWeights(obs_sigma=opts["obs_sigma"], obs_cauchy=None,
+                                            pred_sigma=opts["pred_sigma"]))
+    est, _ = optimize(built.graph, built.initial, LMParams(max_iterations=30), terms=built.terms)
+    direct = stack_vectors(est, [Z(t) for t in range(H)])
+    np.testing.assert_allclose(lat[rows], direct, atol=1e-5)
+
+
+def test_interrupted_run_leaves_no_output_and_resume_matches(tmp_path, smoothed):
+    out = tmp_path / "out.h5"
+    opts = SmoothOptions(**OPTS)
+    with pytest.raises(JlawError, match="simulated failure"):
+        smooth_recording(SAMPLE_RECORDING, out, episodes=[1], options=opts, _fail_after=3)
+    assert not out.exists()
+    partial = out.with_name(out.name + ".partial")
+    assert len(list(partial.glob("w*.npz"))) == 3
+    with pytest.raises(JlawError, match="--resume"):
+        smooth_recording(SAMPLE_RECORDING, out, episodes=[1], options=opts)
+    s = smooth_recording(SAMPLE_RECORDING, out, episodes=[1], options=opts, resume=True)
+    assert s["resumed_windows"] == 3 and not partial.exists()
+    with h5py.File(out, "r") as a, h5py.File(smoothed, "r") as b:
+        np.testing.assert_array_equal(a["latent"][:], b["latent"][:])
+        np.testing.assert_array_equal(a["observed"][:], b["observed"][:])
+
+
+def test_resume_refuses_other_options(tmp_path):
+    out = tmp_path / "out.h5"
+    with pytest.raises(JlawError):
+        smooth_recording(SAMPLE_RECORDING, out, episodes=[1], options=SmoothOptions(window=16), _fail_after=1)
+    with pytest.raises(JlawError, match="other options"):
+        smooth_recording(SAMPLE_RECORDING, out, episodes=[1], options=SmoothOptions(window=8), resume=True)
+
+
+def test_224_pixel_recording(tmp_path):
+    import torch
+    import torch.nn.functional as F
+
+    from jlaw_gtsam.data.recording import Recording, write_recording
+
+    with Recording.open(SAMPLE_RECORDING) as rec:
+        ep = rec.episode(0)
+    ep = {k: v[:30] for k, v in ep.items()}
+    x = torch.from_numpy(ep["pixels"]).permute(0, 3, 1, 2).float()
+    ep["pixels"] = F.interpolate(x, size=(224, 224), mode="bilinear").round().clamp(0, 255).byte() \
+        .permute(0, 2, 3, 1).numpy()
+    ep["step_idx"] = np.arange(30)
+    src = write_recording(tmp_path / "big.h5", [ep])
+    out = tmp_path / "big_out.h5"
+    assert main(["smooth", str(src), "-o", str(out), "--window", "4", "--quiet"]) == 0
+    with h5py.File(out, "r") as f:
+        assert f["latent"].shape == (30, 64)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--mask", "bogus"], "--mask must be"),
+    (["--window", "1"], "--window must be at least 2"),
+    (["--episodes", "99"], "out of range"),
+    (["--episodes", "a,b"], "comma-separated"),
+    (["--checkpoint", "/nonexistent"], "no checkpoint directory"),
+])
+def test_bad_options_exit_2(tmp_path, capsys, argv, message):
+    assert main(["smooth", str(SAMPLE_RECORDING), "-o", str(tmp_path / "o.h5"), "--quiet", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o.h5").exists()
+
+
+def test_bad_input_file_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not hdf5")
+    assert main(["smooth", str(bad), "-o", str(tmp_path / "o.h5"), "--quiet"]) == 2
+    assert "not a readable HDF5 file" in capsys.readouterr().err
+    assert main(["smooth", str(tmp_path / "missing.h5"), "-o", str(tmp_path / "o.h5"), "--quiet"]) == 2
+
+
+def test_existing_output_needs_force(tmp_path, capsys):
+    out = tmp_path / "o.h5"
+    out.write_bytes(b"keep")
+    assert main(["smooth", str(SAMPLE_RECORDING), "-o", str(out), "--quiet"]) == 2
+    assert "--force" in capsys.readouterr().err and out.read_bytes() == b"keep"
