@@ -6,7 +6,11 @@ divided / multiplied by 10 on success / failure, model-fidelity acceptance,
 relative and absolute error tolerances of 1e-5), but each linearization is
 one `BatchLinearizer.linearize` call instead of one Python callback per
 factor. The linear solves are GTSAM's (multifrontal Cholesky, COLAMD order
-computed once).
+computed once) by default; ``LMParams(linear_solver="chain")`` (or ``"auto"``)
+solves chain-structured graphs (every factor within one time step or between
+two consecutive ones) with a block-tridiagonal Cholesky instead, which gives
+the same steps to rounding and is several times faster for dense latent
+blocks (see docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import gtsam
 import numpy as np
 
 from jlaw_gtsam.errors import JlawError
-from jlaw_gtsam.linearize import BatchLinearizer
+from jlaw_gtsam.linearize import BatchLinearizer, ChainSystem
 from jlaw_gtsam.solvers.checks import check_constrained, check_unused
 from jlaw_gtsam.solvers.report import SolveReport
 
@@ -37,6 +41,9 @@ class LMParams:
     lambda_upper_bound: float = 1e5
     lambda_lower_bound: float = 0.0
     min_model_fidelity: float = 1e-3
+    #: "gtsam" (GTSAM's multifrontal solve), "chain" (block-tridiagonal Cholesky; the graph must be a chain)
+    #: or "auto" (chain when the graph is one, else GTSAM)
+    linear_solver: str = "gtsam"
 
     def validate(self) -> "LMParams":
         if int(self.max_iterations) < 0:
@@ -47,7 +54,12 @@ class LMParams:
                 raise JlawError(f"{name} must be a non-negative number, got {v}")
         if self.lambda_factor <= 1:
             raise JlawError(f"lambda_factor must be > 1, got {self.lambda_factor}")
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise JlawError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {self.linear_solver!r}")
         return self
+
+
+LINEAR_SOLVERS = ("gtsam", "chain", "auto")
 
 
 def _check_initial(initial):
@@ -58,10 +70,69 @@ def _check_initial(initial):
 def _damping(keys_dims: list[tuple[int, int]], lam: float) -> gtsam.GaussianFactorGraph:
     damp = gtsam.GaussianFactorGraph()
     s = np.sqrt(lam)
+    units: dict[int, gtsam.noiseModel.Base] = {}
     for key, d in keys_dims:
-        damp.add(gtsam.JacobianFactor(key, s * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d)))
+        unit = units.get(d) or units.setdefault(d, gtsam.noiseModel.Unit.Create(d))
+        damp.add(gtsam.JacobianFactor(key, s * np.eye(d), np.zeros(d), unit))
     return damp
 
+
+class _GtsamSteps:
+    """Damped steps by GTSAM's multifrontal solver (COLAMD order computed once per solve)."""
+
+    name = "gtsam"
+
+    def __init__(self, lin: BatchLinearizer, keys_dims):
+        self.lin, self.keys_dims = lin, keys_dims
+        self.ordering = None
+        self._damping: dict[float, gtsam.GaussianFactorGraph] = {}  # lambda takes few values: build each once
+
+    def linearize(self, values):
+        self.linear = self.lin.linearize(values)
+        self.old_linear_error = self.linear.error(values.zeroVectors())
+
+    def step(self, lam):
+        """(delta, predicted decrease) for damping lam."""
+        damp = self._damping.get(lam)
+        if damp is None:
+            damp = self._damping[lam] = _damping(self.keys_dims, lam)
+        damped = gtsam.GaussianFactorGraph()
+        damped.push_back(self.linear)
+        damped.push_back(damp)
+        if self.ordering is None:
+            self.ordering = gtsam.Ordering.ColamdGaussianFactorGraph(damped)
+        delta = damped.optimize(self.ordering)
+        return delta, self.old_linear_error - self.linear.error(delta)
+
+
+class _ChainSteps:
+    """Damped steps by the block-tridiagonal Cholesky of `ChainSystem`."""
+
+    name = "chain"
+
+    def __init__(self, system: ChainSystem):
+        self.system = system
+
+    def linearize(self, values):
+        self.eq = self.system.assemble(values)
+        self.old_linear_error = self.eq.half_bb
+
+    def step(self, lam):
+        try:
+            x = self.system.solve(self.eq, lam)
+        except np.linalg.LinAlgError:
+            return None, -np.inf  # not positive definite at this damping: rejected, lambda grows (as in GTSAM)
+        return self.system.vector_values(x), self.eq.model_decrease(x)
+
+
+def _stepper(lin, values, keys_dims, solver):
+    if solver != "gtsam":
+        system, reason = ChainSystem.build(lin, values)
+        if system is not None:
+            return _ChainSteps(system)
+        if solver == "chain":
+            raise JlawError(f"linear_solver='chain' needs a chain-structured graph: {reason}")
+    return _GtsamSteps(lin, keys_dims)
 
 
 
@@ -99,22 +170,16 @@ def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, params: L
         raise JlawError(f"the objective at the initial values is not finite ({error})")
     history = [error]
     lam = params.lambda_initial
-    ordering = None
+    steps = _stepper(lin, values, keys_dims, params.linear_solver)
     converged = error <= params.error_tolerance
     iterations = 0
     eps = np.finfo(float).eps
     while not converged and iterations < params.max_iterations:
-        linear = lin.linearize(values)
-        old_linear_error = linear.error(values.zeroVectors())
+        steps.linearize(values)
+        old_linear_error = steps.old_linear_error
         accepted = stop = False
         while not accepted and not stop:
-            damped = gtsam.GaussianFactorGraph()
-            damped.push_back(linear)
-            damped.push_back(_damping(keys_dims, lam))
-            if ordering is None:
-                ordering = gtsam.Ordering.ColamdGaussianFactorGraph(damped)
-            delta = damped.optimize(ordering)
-            linear_change = old_linear_error - linear.error(delta)
+            delta, linear_change = steps.step(lam)
             if linear_change >= 0:
                 for k in extra:
                     delta.insert(k, np.zeros(dims[k]))
@@ -147,5 +212,5 @@ def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, params: L
             progress(iterations, error, lam)
     report = SolveReport(method="lm", iterations=iterations, initial_error=initial_error, final_error=error,
                          seconds=time.perf_counter() - t0, converged=converged, terms=lin.term_errors(values),
-                         history=history, details={"lambda": lam})
+                         history=history, details={"lambda": lam, "linear_solver": steps.name})
     return values, report
