@@ -448,7 +448,7 @@ def map_items(fn, items, workers=None, say=None, label="windows"):
         from jlaw_gtsam.parallel import map_windows
     except ImportError:  # pragma: no cover - parallel.py is optional
         return [fn(i) for i in items]
-    n = 1 if workers is None else workers
+    n = int(os.environ.get("JLAW_WORKERS", "1")) if workers is None else workers
     return map_windows(fn, items, workers=n)
 
 
@@ -465,7 +465,7 @@ def bootstrap_ci(diff, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -
 
 
 def select_obs_sigma(model: PushTModel, val: list[Window], pred_sigma: float, hide_prob: float = 0.5,
-                     factors=(0.25, 0.5, 1.0, 2.0), seed: int = 0, say=None) -> tuple[float, list[dict]]:
+                     factors=(0.1, 0.25, 0.5, 1.0, 2.0), seed: int = 0, say=None) -> tuple[float, list[dict]]:
     """obs sigma (a multiple of pred sigma) of least masked RMSE on validation windows."""
     from jlaw_gtsam.data.windows import random_mask
     from jlaw_gtsam.eval.metrics import latent_rmse

@@ -6,7 +6,7 @@ with the chain; a step covered twice keeps the first window's estimate), so that
 every raw step gets exactly one smoothed latent. Each window is solved by
 Levenberg-Marquardt on observations (at the steps the mask keeps) + transitions
 [+ state-derived revisit loops, landmarks of a place map built from the
-recording's own states, proprio coupling].
+recording's own states, proprio coupling at the hidden steps].
 
 Output (HDF5, written to a temporary file and renamed): ``latent`` (N, D) float32,
 ``target`` (N, D) (the encoder's E(o_t)), ``observed`` (N,) bool, ``episode_idx``,
@@ -123,6 +123,7 @@ def smooth_job(item) -> dict:
     z, rep = solve_window(model, w, obs, Weights(**item["weights"]), loops=item["loops"],
                           landmarks=item["landmarks"], prototypes=item["prototypes"],
                           coupling_proprio=w.proprio if item["coupling"] else None,
+                          coupling_steps=np.flatnonzero(~obs) if item["coupling"] else None,
                           max_iterations=item["max_iterations"])
     hid = ~obs
     res = {"latent": z.astype(np.float32), "rmse_all": latent_rmse(z, w.targets),

@@ -29,7 +29,7 @@ def register(sub) -> None:
                    help="latent loop factors: none (default) or state-derived revisits (needs a state column)")
     p.add_argument("--landmarks", action="store_true",
                    help="landmark variables of a place map built from the recording's states")
-    p.add_argument("--coupling", action="store_true", help="proprio coupling factors z_t - h(s_t)")
+    p.add_argument("--coupling", action="store_true", help="proprio coupling factors z_t - h(s_t) at the hidden steps")
     p.add_argument("--couple-weight", type=float, default=3.0, help="coupling weight (default 3)")
     p.add_argument("--loop-weight", type=float, default=20.0, help="loop weight (default 20)")
     p.add_argument("--loop-cauchy", type=float, default=0.5, help="loop Cauchy scale (default 0.5)")

@@ -20,7 +20,7 @@ latent RMSE over the hidden frames.
 Outage: the last 6 frames of each window are hidden; only actions and
 proprioception (agent xy and velocity) remain. Methods: no coupling; direct
 proprio predictor z_t = h(s_t) on the outage frames; paired coupling
-(`ProprioCouplingFactor` at every frame, h of the window's own proprio);
+(`ProprioCouplingFactor` at every outage frame, h of the window's own proprio);
 permuted coupling control (h of the proprio of a window from another test
 episode). w_couple is chosen on validation windows by the paired advantage
 over the permuted control (as the paper). Metric: latent RMSE over the outage
@@ -39,7 +39,7 @@ HIDE_PROB = 0.5
 OUTAGE = 6
 LOOP_GAP = 4            # frames (20 raw steps at frameskip 5), as find_revisits' min_gap
 PLACE_RADIUS = 1.0      # in units of the revisit tolerances
-COUPLE_WEIGHTS = (0.3, 1.0, 3.0, 10.0)
+COUPLE_WEIGHTS = (0.03, 0.1, 0.3, 1.0, 3.0)
 MASKED = ["No loop", "Learned loops", "Learned loops + landmarks", "GT-state loops + landmarks"]
 OUTAGE_METHODS = ["No coupling", "Direct proprio predictor", "Paired coupling", "Permuted coupling control"]
 
@@ -167,9 +167,11 @@ def outage_window(item) -> dict:
     out["Direct proprio predictor"] = latent_rmse(direct, w.targets, hid)
     for cw in couple_weights:
         wts = Weights(**{**wd, "couple_weight": cw})
-        out[f"paired@{cw}"] = latent_rmse(solve_window(model, w, mask, wts, coupling_proprio=w.proprio)[0],
+        out[f"paired@{cw}"] = latent_rmse(solve_window(model, w, mask, wts, coupling_proprio=w.proprio,
+                                                       coupling_steps=np.flatnonzero(hid))[0],
                                           w.targets, hid)
-        out[f"permuted@{cw}"] = latent_rmse(solve_window(model, w, mask, wts, coupling_proprio=perm_proprio)[0],
+        out[f"permuted@{cw}"] = latent_rmse(solve_window(model, w, mask, wts, coupling_proprio=perm_proprio,
+                                                       coupling_steps=np.flatnonzero(hid))[0],
                                             w.targets, hid)
     return out
 
