@@ -111,6 +111,15 @@ class EvalConfig:
     mot_sigmas: tuple = (0.0015, 0.0015, 0.0015, 0.002, 0.002, 0.002)
     methods: tuple = METHODS
     seed: int = 0
+    #: coupling sigma of the train-scene h: "train" (its RMS on the train scenes) or "heldout" (its RMS on a
+    #: train scene left out of its fit, leave-one-scene-out over the train scenes: what h does in a new room)
+    couple_sigma_source: str = "train"
+
+    def key(self) -> str:
+        d = asdict(self)
+        if d["couple_sigma_source"] == "train":  # added later; at its default the earlier cache keys stay valid
+            del d["couple_sigma_source"]
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:10]
 
 
 # ---------------------------------------------------------------- models
@@ -314,7 +323,8 @@ def evaluate_window(models: WildModels, d: SceneData, H: int, ev: EvalConfig) ->
     pose_loops = [(i, j, relative(P[i], P[j]) @ se3_exp(rng.normal(0, ev.loop_noise))) for i, j in pairs]
     st = models.stats
     w = TermWeights(obs_sigma=ev.obs_sigma, obs_cauchy=None, pred_sigma=st["pred_rms"],
-                    couple_sigma=st["decoder_rms"],
+                    couple_sigma=st["heldout_decoder_rms"] if ev.couple_sigma_source == "heldout"
+                    else st["decoder_rms"],
                     loop_sigma=st.get("loop_rms") or 0.5,
                     loop_cauchy=1.0, mot_sigmas=tuple(ev.mot_sigmas), loop_x_sigmas=tuple(ev.loop_noise))
     common = dict(steps=H, targets=Zs, observed=obs, weights=w, predictor=models.predictor, actions=A)
@@ -392,6 +402,37 @@ def evaluate_window(models: WildModels, d: SceneData, H: int, ev: EvalConfig) ->
     return out
 
 
+def heldout_decoder_rms(root, models: WildModels, cfg: ModelConfig, cache_dir=None, say: Say | None = None) -> float:
+    """RMS of h on a train scene when h is fitted on the other train scenes (leave one scene out), cached."""
+    from jlaw_gtsam.data.scenes import load_scenes
+    from jlaw_gtsam.models.train import train_decoder
+
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    f = cache / f"heldout-decoder-rms-{model_key(Path(root), cfg)}.json"
+    if f.is_file():
+        return float(json.loads(f.read_text())["rms"])
+    data = prepare_scenes(root, models, "train", None, cfg.size)
+    if len(data) < 2:
+        raise JlawError("a held-out decoder sigma needs at least 2 train scenes")
+    res = []
+    for k in range(len(data)):
+        rest = [d for i, d in enumerate(data) if i != k]
+        feats = pose_features(torch.as_tensor(np.concatenate([d.poses for d in rest]))).numpy()
+        dec = train_decoder(None, feats, targets=np.concatenate([d.targets for d in rest]), steps=cfg.decoder_steps,
+                            hidden=cfg.decoder_hidden, device="cpu", progress=False, seed=cfg.seed, val_fraction=0.0)
+        with torch.no_grad():
+            pred = dec.model(pose_features(torch.as_tensor(data[k].poses)).float()).double().numpy()
+        res.append(pred - data[k].targets)
+    rms = float(np.sqrt(np.mean(np.concatenate(res) ** 2)))
+    from jlaw_gtsam.io import write_json_atomic
+
+    cache.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(f, {"rms": rms, "train_rms": models.stats.get("decoder_rms")})
+    if say:
+        say(f"h(x) held out (leave one train scene out): RMS {rms:.4f} per dimension")
+    return rms
+
+
 def fit_scene_decoder(decoder: nn.Module, poses: np.ndarray, targets: np.ndarray, steps: int, seed: int = 0):
     """A copy of h(x) fine-tuned (Adam, full batch) on (pose, embedding) pairs; returns (decoder, RMS residual)."""
     import copy
@@ -450,7 +491,11 @@ def sweep(horizons, *, quick: bool = False, seed: int = 0, say: Say | None = Non
     n = scenes if scenes is not None else (2 if quick else None)
     data = prepare_scenes(root, models, "test", n, mc.size)
     key = model_key(root, mc)
-    ev_key = hashlib.sha256(json.dumps(asdict(ev), sort_keys=True, default=list).encode()).hexdigest()[:10]
+    if ev.couple_sigma_source not in ("train", "heldout"):
+        raise JlawError(f"couple_sigma_source must be 'train' or 'heldout', got {ev.couple_sigma_source!r}")
+    if ev.couple_sigma_source == "heldout":
+        models.stats["heldout_decoder_rms"] = heldout_decoder_rms(root, models, mc, cache, say)
+    ev_key = ev.key()
     rows = []
     for d in data:
         for H in horizons:

@@ -26,12 +26,25 @@ def model_config(quick: bool, seed: int, root, cache=None) -> sp.ModelConfig:
     return sp.ModelConfig(seed=seed, jepa_steps=300, decoder_steps=1000)
 
 
-def run_sweep(quick: bool, seed: int, say, horizons=None) -> dict:
+HELDOUT_METHODS = ("alternating", "alternating+irls", "joint")
+
+
+def run_sweep(quick: bool, seed: int, say, horizons=None, heldout: bool = False) -> dict:
+    """The shared sweep; with ``heldout`` also the coupled methods with the held-out coupling sigma, their
+    method names suffixed ``/heldout-sigma`` (needs at least 2 train scenes)."""
     cache = sp.default_cache_dir()
     root = sp.resolve_scene_root(quick, cache, say)
     hs = horizons or (QUICK_H if quick else FULL_H)
-    return sp.sweep(hs, quick=quick, seed=seed, say=say, model_cfg=model_config(quick, seed, root, cache),
-                    eval_cfg=sp.EvalConfig(seed=seed), root=root, cache_dir=cache)
+    mc = model_config(quick, seed, root, cache)
+    res = sp.sweep(hs, quick=quick, seed=seed, say=say, model_cfg=mc, eval_cfg=sp.EvalConfig(seed=seed), root=root,
+                   cache_dir=cache)
+    if heldout:
+        ev = sp.EvalConfig(seed=seed, methods=HELDOUT_METHODS, couple_sigma_source="heldout")
+        ho = sp.sweep(hs, quick=quick, seed=seed, say=say, model_cfg=mc, eval_cfg=ev, root=root, cache_dir=cache)
+        res["rows"] += [{**r, "method": r["method"] + "/heldout-sigma"} for r in ho["rows"]]
+        res["config"]["heldout_decoder_rms"] = ho["config"]["model_stats"].get("heldout_decoder_rms")
+        res["config"]["seconds"] += ho["config"]["seconds"]
+    return res
 
 
 def per_horizon_mean(summary: list[dict], metric: str, methods) -> list[dict]:
