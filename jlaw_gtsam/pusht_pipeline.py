@@ -290,7 +290,8 @@ def solve_window(model: PushTModel, w: Window, observed, weights: Weights, *, lo
                  prototypes=None, coupling_proprio=None, coupling_steps=None, max_iterations: int = 30):
     """MAP latents (H, D) of one window: observations at ``observed`` + transitions [+ loops, landmarks, coupling].
 
-    ``landmarks``: (t, k) associations; ``prototypes``: {k: m_k prior mean} (the persistent map).
+    ``landmarks``: (t, k) associations; ``prototypes``: optional {k: m_k prior mean} (a map); a landmark
+    without a prototype has no prior.
     ``coupling_proprio``: (H, S) measurements for ``ProprioCouplingFactor`` at ``coupling_steps``
     (default all steps).
     """
@@ -313,7 +314,7 @@ def solve_window(model: PushTModel, w: Window, observed, weights: Weights, *, lo
     g, v, terms = built.graph, built.initial, list(built.terms)
     for k in sorted({int(k) for _, k in landmarks}):
         if prototypes is None or k not in prototypes:
-            raise JlawError(f"landmark {k} has no prototype in the map")
+            continue  # a landmark of this window only: initialised at its members' mean, no prior
         g.add(latent_prior(M(k), prototypes[k], sigma=weights.lmk_prior_sigma))
         terms.append("prior")
         v.update(M(k), np.asarray(prototypes[k], float))
@@ -481,3 +482,22 @@ def select_obs_sigma(model: PushTModel, val: list[Window], pred_sigma: float, hi
             say(f"  val: obs sigma {f:g} x pred sigma -> masked RMSE {grid[-1]['val_masked_rmse']:.4f}")
     best = min(grid, key=lambda r: r["val_masked_rmse"])
     return best["obs_sigma"], grid
+
+
+def loop_components(pairs) -> list[tuple[int, int]]:
+    """Landmark associations (t, k) from loop pairs: each connected component of the pairs is one landmark."""
+    parent: dict[int, int] = {}
+
+    def find(a):
+        while parent.setdefault(a, a) != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for i, j in pairs:
+        ri, rj = find(int(i)), find(int(j))
+        if ri != rj:
+            parent[max(ri, rj)] = min(ri, rj)
+    roots = sorted({find(t) for t in parent})
+    ids = {r: k for k, r in enumerate(roots)}
+    return sorted((t, ids[find(t)]) for t in parent)

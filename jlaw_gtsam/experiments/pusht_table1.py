@@ -6,7 +6,8 @@ Methods: one-step prediction from observed inputs, open-loop rollout from
 E(o_0), the latent factor graph (observations + transitions) without loops,
 and with the state-derived revisit pairs of the window as Cauchy-robust loop
 factors at the paper's two settings (w = 20, c = 0.5 and w = 0.1, c = 0.1;
-sigma = weight_to_sigma(w, obs_sigma)). The transition sigma is the RMS
+sigma = weight_to_sigma(w, obs_sigma)), plus a diagnostic row with a plain
+Gaussian loop of weight 20 (shows what the loops do when not down-weighted). The transition sigma is the RMS
 one-step residual on train windows; the observation sigma is chosen on
 validation windows (least masked RMSE over a small grid). Metrics against the
 targets: latent RMSE, endpoint error, and the relative-revisit residual
@@ -21,9 +22,10 @@ import numpy as np
 from jlaw_gtsam.experiments import markdown_table
 
 TITLE = "PushT Table I: latent-rollout correction with state-derived revisit loops"
-LOOP_SETTINGS = ((20.0, 0.5), (0.1, 0.1))
+LOOP_SETTINGS = ((20.0, 0.5), (0.1, 0.1), (20.0, None))
 METHODS = ["one-step prediction", "open-loop rollout", "FG, no loop factor",
-           "FG, GT-state revisits (w=20, c=0.5)", "FG, GT-state revisits (w=0.1, c=0.1)"]
+           "FG, GT-state revisits (w=20, c=0.5)", "FG, GT-state revisits (w=0.1, c=0.1)",
+           "FG, GT-state revisits (w=20, Gaussian; diagnostic)"]
 
 
 def window_metrics(item) -> dict:

@@ -6,15 +6,16 @@ learned loops (a loop-proposal model, `jlaw_gtsam.models.loops`, trained on
 train-split pairs labelled from state by `find_revisits`, threshold by F1 on
 validation pairs; it proposes pairs among the window's frames, scoring a hidden
 frame by its no-loop estimate, i.e. a second pass after the no-loop solve); learned loops +
-landmarks; state-derived loops + landmarks (oracle diagnostic). Landmarks are
-persistent latent variables m_k of a place map built on the train split:
-places are k-means clusters of the state (agent xy, block xy, block angle,
-scaled by the revisit tolerances), and m_k gets a prior at the mean train
-latent of its place, so every window that visits place k is pulled towards
-the same m_k (windows are solved one by one; the map is what they share).
-At test, a frame's place comes from its state (oracle row) or from the loop
-model (learned row: the place whose prototype the loop model scores highest
-against the frame's no-loop estimate, if above its threshold). Metric:
+landmarks; state-derived loops + landmarks (oracle diagnostic). Landmarks
+(the simpler scheme, documented in docs/pusht.md): each connected component
+of a window's loop pairs (learned, or state-derived for the oracle row) is
+one landmark variable m_k, tied to every member z_t by a Gaussian
+``z_t - m_k`` factor and initialised at the members' mean; windows are solved
+one by one, so a landmark is shared by the revisits of one window, not
+across windows. (A cross-episode place map built from train states was tried
+first and dropped: held-out episodes start from new random block poses, so
+their states almost never come within the revisit tolerances of a train
+place; `build_place_map` is kept for `jlaw smooth --landmarks`.) Metric:
 latent RMSE over the hidden frames.
 
 Outage: the last 6 frames of each window are hidden; only actions and
@@ -53,10 +54,13 @@ def place_features(state) -> np.ndarray:
     return np.c_[s[:, 0:4] / 20.0, r * np.cos(a), r * np.sin(a)]
 
 
-def build_place_map(windows, K: int = 48, seed: int = 0) -> dict:
-    """k-means places on train-window states; prototype = mean latent of the frames within PLACE_RADIUS."""
-    from scipy.cluster.vq import kmeans2
+def build_place_map(windows, min_members: int = 3, seed: int = 0) -> dict:
+    """Leader clustering of train-window states with radius PLACE_RADIUS (in revisit tolerances).
 
+    Frames are visited in a seeded random order; a frame joins the nearest place within the radius of
+    its centre (the first member) or founds a new one. Places with fewer than ``min_members`` frames are
+    dropped; a place's prototype is the mean train latent of its members.
+    """
     seen = {}
     for w in windows:
         for t, r in enumerate(w.rows):
@@ -64,18 +68,20 @@ def build_place_map(windows, K: int = 48, seed: int = 0) -> dict:
     states = np.array([v[0] for v in seen.values()])
     lat = np.array([v[1] for v in seen.values()])
     f = place_features(states)
-    K = int(min(K, max(1, len(f) // 10)))
-    centers, _ = kmeans2(f, K, seed=seed, minit="++")
-    dist = np.linalg.norm(f[:, None] - centers[None], axis=-1)
-    near = dist.argmin(1)
-    ok = dist[np.arange(len(f)), near] < PLACE_RADIUS
-    keep_c, protos = [], []
-    for k in range(K):
-        sel = ok & (near == k)
-        if sel.sum() >= 3:
-            keep_c.append(centers[k])
-            protos.append(lat[sel].mean(0))
-    return {"centers": np.array(keep_c), "prototypes": np.array(protos)}
+    centers, members = [], []
+    for i in np.random.default_rng(seed).permutation(len(f)):
+        if centers:
+            d = np.linalg.norm(np.asarray(centers) - f[i], axis=1)
+            k = int(d.argmin())
+            if d[k] < PLACE_RADIUS:
+                members[k].append(i)
+                continue
+        centers.append(f[i])
+        members.append([i])
+    keep = [k for k in range(len(centers)) if len(members[k]) >= min_members]
+    D = lat.shape[1] if len(lat) else 0
+    return {"centers": np.array([centers[k] for k in keep]).reshape(-1, f.shape[1]),
+            "prototypes": np.array([lat[members[k]].mean(0) for k in keep]).reshape(-1, D)}
 
 
 def state_places(place_map, state) -> list[tuple[int, int]]:
@@ -124,7 +130,7 @@ def masked_window(item) -> dict:
     """Masked-setting methods on one window. ``specs``: list of (name, loops, landmarks, overrides)."""
     from jlaw_gtsam.eval.metrics import latent_rmse
     from jlaw_gtsam.models.loops import LoopModel, precision_recall, propose_loops
-    from jlaw_gtsam.pusht_pipeline import Weights, load_model, solve_window
+    from jlaw_gtsam.pusht_pipeline import Weights, load_model, loop_components, solve_window
 
     ckpt, w, wd, mask, lm_dict, pmap, specs = item
     model = load_model(ckpt)
@@ -134,20 +140,17 @@ def masked_window(item) -> dict:
     guess = np.where(mask[:, None], w.targets, base)   # hidden frames: their no-loop estimate (two passes)
     learned = propose_loops(lm, guess, min_gap=LOOP_GAP)
     truth_usable = list(w.revisits)
-    protos = {k: p for k, p in enumerate(pmap["prototypes"])}
     out = {"_loops": precision_recall(learned, truth_usable)}
     for name, loops, lmks, over in specs:
         if loops == "none" and lmks is None:
             z = base
         else:
             L = {"none": [], "learned": learned, "state": w.revisits}[loops]
-            A = [] if lmks is None else (state_places(pmap, w.state) if lmks == "state"
-                                         else learned_places(lm, pmap, guess))
+            A = [] if lmks is None else loop_components(w.revisits if lmks == "state" else learned)
             if not L and not A:
                 z = base
             else:
-                z = solve_window(model, w, mask, Weights(**{**wd, **over}), loops=L, landmarks=A,
-                                 prototypes=protos)[0]
+                z = solve_window(model, w, mask, Weights(**{**wd, **over}), loops=L, landmarks=A)[0]
         out[name] = latent_rmse(z, w.targets, hidden)
     return out
 
@@ -220,16 +223,16 @@ def run(quick: bool = False, seed: int = 0, say=None, *, recording=None, checkpo
     lm = fit_loop_model(*loop_pairs(d.train, seed=seed))
     vzi, vzj, vy = loop_pairs(d.val, seed=seed + 1)
     lm.threshold = choose_threshold(lm, vzi, vzj, vy)
-    pmap = build_place_map(d.train, seed=seed)
-    say(f"loop model: threshold {lm.threshold:.2f} (val F1); place map: {len(pmap['centers'])} places")
+    pmap = None
+    say(f"loop model: threshold {lm.threshold:.2f} (val F1)")
 
     # masked: choose loop setting and landmark sigma on validation
     vmask = random_mask((len(val), d.config["window_length"]), HIDE_PROB, seed=seed + 11)
     loop_opts = [(20.0, 0.5), (0.1, 0.1), (1.0, 0.5)]
-    lmk_opts = [1.0, 3.0]
+    lmk_opts = [1.0, 3.0, 10.0]
     specs = [(f"loops@{lw},{c}", "learned", None, {"loop_weight": lw, "loop_cauchy": c}) for lw, c in loop_opts]
-    specs += [(f"lmk@{s}", "none", "learned", {"lmk_sigma": s * obs_sigma, "lmk_prior_sigma": obs_sigma})
-              for s in lmk_opts]
+    specs += [(f"lmk@{s}", "learned", "learned", {"loop_weight": 20.0, "loop_cauchy": 0.5,
+                                                   "lmk_sigma": s * obs_sigma}) for s in lmk_opts]
     vper = map_items(masked_window, [(ckpt, w, wd, m, lm.to_dict(), pmap, specs) for w, m in zip(val, vmask)],
                      workers=workers)
     vmean = {s[0]: float(np.mean([p[s[0]] for p in vper])) for s in specs}
@@ -237,7 +240,7 @@ def run(quick: bool = False, seed: int = 0, say=None, *, recording=None, checkpo
     lw, lc = min(loop_opts, key=lambda o: vmean[f"loops@{o[0]},{o[1]}"])
     ls = min(lmk_opts, key=lambda s: vmean[f"lmk@{s}"])
     loop_over = {"loop_weight": lw, "loop_cauchy": lc}
-    lmk_over = {"lmk_sigma": ls * obs_sigma, "lmk_prior_sigma": obs_sigma}
+    lmk_over = {"lmk_sigma": ls * obs_sigma}
     test_specs = [("No loop", "none", None, {}), ("Learned loops", "learned", None, loop_over),
                   ("Learned loops + landmarks", "learned", "learned", {**loop_over, **lmk_over}),
                   ("GT-state loops + landmarks", "state", "state", {**loop_over, **lmk_over})]
@@ -283,7 +286,7 @@ def run(quick: bool = False, seed: int = 0, say=None, *, recording=None, checkpo
     cfg = dict(d.config)
     cfg.update({"pred_sigma": pred_sigma, "obs_sigma": obs_sigma, "obs_sigma_grid": grid, "hide_prob": HIDE_PROB,
                 "outage": OUTAGE, "loop_model": {"threshold": lm.threshold, "test": loop_stats},
-                "places": int(len(pmap["centers"])), "val_masked": vmean,
+                "val_masked": vmean,
                 "selected": {"loop_weight": lw, "loop_cauchy": lc, "lmk_sigma": ls * obs_sigma,
                              "couple_weight": cw},
                 "val_paired_advantage": {str(k): v for k, v in adv.items()},
@@ -305,7 +308,7 @@ def markdown(result: dict) -> str:
     lines.append(f"\nLearned loops on test (all frame pairs, hidden frames by their no-loop estimate, vs state-derived revisits): precision "
                  f"{t['precision']:.3f}, recall {t['recall']:.3f} (tp {t['tp']}, fp {t['fp']}, fn {t['fn']}; "
                  f"threshold {c['loop_model']['threshold']:.2f}). Selected on validation: loop w={s['loop_weight']:g}, "
-                 f"c={s['loop_cauchy']:g}, landmark sigma {s['lmk_sigma']:.4f}, w_couple={s['couple_weight']:g}; "
-                 f"{c['places']} places. {c['windows']['test']} test windows from {c['recording']}; "
+                 f"c={s['loop_cauchy']:g}, landmark sigma {s['lmk_sigma']:.4f}, w_couple={s['couple_weight']:g}. "
+                 f"{c['windows']['test']} test windows from {c['recording']}; "
                  f"hide prob {c['hide_prob']}, outage {c['outage']} of {c['window_length']} frames.\n")
     return "\n".join(lines)
