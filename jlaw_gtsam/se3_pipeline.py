@@ -115,6 +115,13 @@ class EvalConfig:
     #: train scene left out of its fit, leave-one-scene-out over the train scenes: what h does in a new room)
     couple_sigma_source: str = "train"
 
+    def __post_init__(self):
+        if self.couple_sigma_source not in ("train", "heldout"):
+            raise JlawError(f"couple_sigma_source must be 'train' or 'heldout', got {self.couple_sigma_source!r}")
+        unknown = sorted(set(self.methods) - set(METHODS))
+        if unknown:
+            raise JlawError(f"unknown method(s) {unknown}; known: {', '.join(METHODS)}")
+
     def key(self) -> str:
         d = asdict(self)
         if d["couple_sigma_source"] == "train":  # added later; at its default the earlier cache keys stay valid
@@ -491,8 +498,6 @@ def sweep(horizons, *, quick: bool = False, seed: int = 0, say: Say | None = Non
     n = scenes if scenes is not None else (2 if quick else None)
     data = prepare_scenes(root, models, "test", n, mc.size)
     key = model_key(root, mc)
-    if ev.couple_sigma_source not in ("train", "heldout"):
-        raise JlawError(f"couple_sigma_source must be 'train' or 'heldout', got {ev.couple_sigma_source!r}")
     if ev.couple_sigma_source == "heldout":
         models.stats["heldout_decoder_rms"] = heldout_decoder_rms(root, models, mc, cache, say)
     ev_key = ev.key()

@@ -140,3 +140,14 @@ def test_loop_closures_beat_odometry_on_a_drifting_scene():
     assert ate_pg < 0.85 * ate_odo  # the loop closures lower the aligned error
     assert res["pose-only"]["pose_rmse"] < 0.5 * res["odometry"]["pose_rmse"]  # and halve the anchored one
     assert res["pose-only"]["rpe_trans"] <= res["odometry"]["rpe_trans"] * 1.05
+
+
+def test_eval_config_is_validated_and_keys_separate_settings():
+    with pytest.raises(JlawError, match="couple_sigma_source"):
+        sp.EvalConfig(couple_sigma_source="test")
+    with pytest.raises(JlawError, match="unknown method"):
+        sp.EvalConfig(methods=("alternating", "bundle-adjustment"))
+    base = sp.EvalConfig()
+    assert base.key() == sp.EvalConfig().key()
+    assert base.key() != sp.EvalConfig(couple_sigma_source="heldout").key()
+    assert base.key() != sp.EvalConfig(rounds=3).key()
