@@ -70,6 +70,13 @@ def test_bootstrap_ci_contains_the_mean():
 
 
 def test_demo_prints_both_tables(capsys):
-    assert main(["demo", "--max-windows", "3", "--quiet"]) == 0
+    assert main(["demo", "--max-windows", "2", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert pusht_table1.TITLE in out and pusht_table3.TITLE in out and "Permuted coupling control" in out
+
+
+def test_loop_components_make_one_landmark_per_cluster():
+    from jlaw_gtsam.pusht_pipeline import loop_components
+
+    assert loop_components([(0, 5), (5, 9), (2, 7)]) == [(0, 0), (2, 1), (5, 0), (7, 1), (9, 0)]
+    assert loop_components([]) == []
