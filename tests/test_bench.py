@@ -229,3 +229,14 @@ def test_cli_bench_rejects_bad_arguments(capsys, tmp_path):
     assert "--repeats" in capsys.readouterr().err
     assert main(["bench", "--json", str(tmp_path / "missing" / "x.json")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_auto_uses_the_chain_solve_only_for_large_blocks():
+    small = make_problem(ChainSpec(T=6, D=4, **TINY))
+    _, rep = jl.optimize(small.learned_graph(), small.initial, jl.LMParams(linear_solver="auto"))
+    assert rep.details["linear_solver"] == "gtsam"
+    large = make_problem(ChainSpec(T=4, D=130, **TINY))
+    est, rep = jl.optimize(large.learned_graph(), large.initial, jl.LMParams(linear_solver="auto", max_iterations=2))
+    assert rep.details["linear_solver"] == "chain"
+    ref, rep_g = jl.optimize(large.learned_graph(), large.initial, jl.LMParams(max_iterations=2))
+    assert rep.final_error == pytest.approx(rep_g.final_error, rel=1e-9)

@@ -92,7 +92,12 @@ def study(T: int, D: int, repeats: int = 3, budget_s: float = 30.0) -> list[Solv
         "block-tridiagonal Cholesky (torch, this package)": lambda: chain.solve(eq, LAMBDA)[:, :D],
     }
     timings = interleaved({k: with_cpu(k, f) for k, f in ways.items()}, repeats, budget_s=budget_s)
+    def to_hessians():  # what EliminatePreferCholesky does to every factor first (here one call per factor)
+        return [gtsam.HessianFactor(damped.at(i)) for i in range(damped.size())]
+
     extra = interleaved({
+        "GTSAM default, elimination only (no back-substitution)": lambda: damped.eliminateMultifrontal(colamd),
+        "GTSAM: each JacobianFactor to a HessianFactor (A^T A in Eigen)": to_hessians,
         "batched linearization to GTSAM JacobianFactors": lambda: lin.linearize(values),
         "batched linearization to block normal equations": lambda: chain.assemble(values),
         "building per-step HessianFactors from them": lambda: per_step_hessians(eq, T),
@@ -109,5 +114,6 @@ def study(T: int, D: int, repeats: int = 3, budget_s: float = 30.0) -> list[Solv
             note = f"{flops / 1e9:.2f} GFLOP, {flops / t.median / 1e9:.1f} GFLOP/s"
         out.append(SolveWay(case, name, t.median, t.n, diff, float(np.median(cpu[name])), note))
     for name, t in extra.items():
-        out.append(SolveWay(case, name, t.median, t.n, None, note="setup, not a solve"))
+        out.append(SolveWay(case, name, t.median, t.n, None, note="part of a solve" if name.startswith("GTSAM")
+                            else "setup, not a solve"))
     return out

@@ -3,7 +3,9 @@
 Methods (the issue's letters):
 
 - ``a``: `jlaw_gtsam.optimize` with ``linear_solver="auto"`` (batched torch
-  linearization, block-tridiagonal solve on chains);
+  linearization; block-tridiagonal solve on chains with blocks of >= 128
+  dims, GTSAM's solve otherwise);
+- ``a_chain``: the same with ``linear_solver="chain"`` forced;
 - ``a_gtsam``: `jlaw_gtsam.optimize` with its default GTSAM linear solver;
 - ``b``: ``gtsam.LevenbergMarquardtOptimizer`` over the same CustomFactors
   (one Python callback per factor, each receiving a copy of the Values);
@@ -27,8 +29,9 @@ from jlaw_gtsam.solvers.baselines import lbfgs
 from jlaw_gtsam.solvers.lm import LMParams, optimize
 
 METHOD_LABELS = {
-    "a": "jlaw optimize (auto: chain solve)",
+    "a": "jlaw optimize (linear_solver=auto)",
     "a_gtsam": "jlaw optimize (GTSAM solve)",
+    "a_chain": "jlaw optimize (chain solve)",
     "b": "GTSAM LM over CustomFactors",
     "c": "GTSAM LM, native factors (floor)",
     "d": "torch L-BFGS to (a)'s objective",
@@ -119,6 +122,8 @@ def bench_solve(spec: ChainSpec, methods=("a", "a_gtsam", "b", "c", "d", "e"), r
         fns["a"] = lambda: optimize(graph, initial, auto)
     if "a_gtsam" in methods:
         fns["a_gtsam"] = lambda: optimize(graph, initial)
+    if "a_chain" in methods:
+        fns["a_chain"] = lambda: optimize(graph, initial, LMParams(linear_solver="chain"))
     if "c" in methods:
         fns["c"] = lambda: _gtsam_lm(native, initial, None)
     if "b" in methods:
@@ -128,7 +133,7 @@ def bench_solve(spec: ChainSpec, methods=("a", "a_gtsam", "b", "c", "d", "e"), r
     timings = interleaved(fns, repeats, budget_s=budget_s)
     rows: dict[str, SolveRow] = {}
     init_err = float(graph.error(initial))
-    for m in ("a", "a_gtsam"):
+    for m in ("a", "a_gtsam", "a_chain"):
         if m in timings:
             t = timings[m]
             _, rep = t.result

@@ -68,16 +68,17 @@ class SuitePlan:
     theseus_spec: ChainSpec = field(default_factory=lambda: ChainSpec(T=256, D=64))  # the size NOTES.md timed
     smoother_D: int = 64
     linsolve_budget_s: float = 30.0  # a way of solving slower than this on its first run is not repeated
+    solve_budget_s: float = 30.0  # an LM method slower than this on its first run is not repeated
 
     @classmethod
     def quick(cls, repeats: int = 3) -> "SuitePlan":
         from jlaw_gtsam.bench.smoother import SmootherConfig
         return cls(
             solve_cases=[
-                (ChainSpec(T=128, D=64), dict(methods=("a", "a_gtsam", "b", "c", "d"))),
-                (ChainSpec(T=512, D=64), dict(methods=("a", "a_gtsam", "b", "c"), b_max_iterations=1)),
+                (ChainSpec(T=128, D=64), dict(methods=("a", "a_chain", "b", "c", "d"))),
+                (ChainSpec(T=512, D=64), dict(methods=("a", "a_chain", "b", "c"), b_max_iterations=1)),
                 (ChainSpec(T=64, D=192), dict(methods=("a", "a_gtsam", "c"))),
-                (ChainSpec(T=128, D=64, poses=True), dict(methods=("a", "a_gtsam", "c"))),
+                (ChainSpec(T=128, D=64, poses=True), dict(methods=("a", "a_chain", "c"))),
             ],
             smoother_runs=[(100, SmootherConfig()), (2000, SmootherConfig(lag=50, relinearize_threshold=0.5))],
             linsolve=[(128, 192)], windows=None, repeats=repeats, linsolve_budget_s=1.0)
@@ -85,17 +86,17 @@ class SuitePlan:
     @classmethod
     def full(cls, repeats: int = 3) -> "SuitePlan":
         from jlaw_gtsam.bench.smoother import SmootherConfig
-        all_m = ("a", "a_gtsam", "b", "c", "d")
         cases = []
         for D in (64, 192):
             for T in (128, 512, 2048):
-                methods = list(all_m) if D == 64 else ["a", "a_gtsam", "b", "c"]
+                # at D=64 "auto" is GTSAM's solve, so the forced chain solve is the other column; at D=192 vice versa
+                methods = ["a", "a_chain", "b", "c", "d"] if D == 64 else ["a", "a_gtsam", "b", "c"]
                 kw = dict(methods=tuple(methods))
                 if T > 512 or (D == 192 and T > 128):
                     kw["b_max_iterations"] = 1
                 cases.append((ChainSpec(T=T, D=D), kw))
         for T in (128, 512, 2048):
-            kw = dict(methods=("a", "a_gtsam", "b", "c"))
+            kw = dict(methods=("a", "a_chain", "b", "c"))
             if T > 512:
                 kw["b_max_iterations"] = 1
             cases.append((ChainSpec(T=T, D=64, poses=True), kw))
@@ -103,7 +104,7 @@ class SuitePlan:
                 (2000, SmootherConfig(relinearize_threshold=0.5)),
                 (2000, SmootherConfig(lag=50, relinearize_threshold=0.5))]
         return cls(solve_cases=cases, smoother_runs=runs, linsolve=[(512, 64), (512, 192)],
-                   windows=(8, 256, 64), repeats=repeats)
+                   windows=(8, 512, 64), repeats=repeats)
 
 
 def machine_info(command: str = "") -> dict:
@@ -202,7 +203,7 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
     cases: dict[str, SolveCase] = {}
     for spec, kw in plan.solve_cases:
         say(f"LM solve: {spec.name} ({', '.join(kw['methods'])})")
-        case = bench_solve(spec, repeats=plan.repeats, **kw)
+        case = bench_solve(spec, repeats=plan.repeats, budget_s=plan.solve_budget_s, **kw)
         cases[spec.name] = case
         res.rows.extend(_solve_rows(case))
         res.data["solve"].append({"spec": asdict(spec), "rows": {m: asdict(r) for m, r in case.rows.items()}})
@@ -287,7 +288,7 @@ def _warm_up() -> None:
 
 
 def _windows_rows(windows, res: SuiteResult) -> list[Row]:
-    from jlaw_gtsam.bench.windows import solve_window, window_specs
+    from jlaw_gtsam.bench.windows import solve_window, window_specs, worker_pid
     from jlaw_gtsam.parallel import available_cores, map_windows
 
     n, T, D = windows
@@ -298,14 +299,19 @@ def _windows_rows(windows, res: SuiteResult) -> list[Row]:
     t_serial = time.perf_counter() - t0
     workers = min(available_cores(), n)
     t0 = time.perf_counter()
+    map_windows(worker_pid, range(workers), workers=workers)  # start-up alone: spawn + import torch and GTSAM
+    t_start = time.perf_counter() - t0
+    t0 = time.perf_counter()
     par = map_windows(solve_window, specs, workers=workers)
     t_par = time.perf_counter() - t0
     same = all(np.array_equal(a["z"], b["z"]) and a["final_error"] == b["final_error"] for a, b in zip(serial, par))
     rows = [Row("scale-out", case, "map_windows, workers=1 (serial, in process)", _s(t_serial), "1"),
             Row("scale-out", case, f"map_windows, {workers} spawned processes", _s(t_par), "1",
                 "results identical to serial" if same else "RESULTS DIFFER from serial",
-                f"serial/parallel {_x(t_serial / t_par)}", "includes starting the processes (torch + GTSAM imports)")]
+                f"serial/parallel {_x(t_serial / t_par)}; without start-up {_x(t_serial / max(t_par - t_start, 1e-9))}",
+                f"includes {_s(t_start)} to start {workers} processes (spawn, import torch + GTSAM)")]
     res.data["windows"] = {"n": n, "T": T, "D": D, "serial_s": t_serial, "parallel_s": t_par, "workers": workers,
+                           "startup_s": t_start,
                            "identical": same}
     return rows
 
@@ -321,10 +327,11 @@ def _targets(cases: dict[str, SolveCase], spec256: ChainSpec, a256: float, runs)
                           "" if r is not None and r <= 1.5 else
                           "the batched torch Jacobian of the MLP (D forward-mode directions per factor) has no "
                           "counterpart in the native graph"))
-        if "a_gtsam" in c512.rows:
-            rg = c512.ratio("a_gtsam", "c")
-            out.append(Target("(a, GTSAM solve)/(c) at T=512, D=64", "≤ 1.5 (same, default solver)", _x(rg),
-                              rg is not None and rg <= 1.5, "GTSAM's own sparse solve dominates both"))
+        for other in ("a_chain", "a_gtsam"):
+            if other in c512.rows:
+                ro = c512.ratio(other, "c")
+                out.append(Target(f"({other})/(c) at T=512, D=64", "≤ 1.5 (the other linear solver)", _x(ro),
+                                  ro is not None and ro <= 1.5))
     c2048 = cases.get(ChainSpec(T=2048, D=64).name)
     if c2048 is not None and "b" in c2048.rows:
         r = c2048.ratio("b", "a")

@@ -6,6 +6,7 @@ a worker process or a Ray task; `solve_window` rebuilds the graph there.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import asdict
 
@@ -29,3 +30,8 @@ def solve_window(spec: dict) -> dict:
     est, rep = optimize(problem.learned_graph(), problem.initial, LMParams(linear_solver="auto"))
     return {"seed": s.seed, "final_error": rep.final_error, "iterations": rep.iterations,
             "seconds": time.perf_counter() - t0, "z": np.stack([est.atVector(Z(t)) for t in range(s.T)])}
+
+
+def worker_pid(_item) -> int:
+    """A no-op that needs this module (so torch and GTSAM) imported: times a worker's start-up."""
+    return os.getpid()

@@ -6,11 +6,11 @@ divided / multiplied by 10 on success / failure, model-fidelity acceptance,
 relative and absolute error tolerances of 1e-5), but each linearization is
 one `BatchLinearizer.linearize` call instead of one Python callback per
 factor. The linear solves are GTSAM's (multifrontal Cholesky, COLAMD order
-computed once) by default; ``LMParams(linear_solver="chain")`` (or ``"auto"``)
-solves chain-structured graphs (every factor within one time step or between
-two consecutive ones) with a block-tridiagonal Cholesky instead, which gives
-the same steps to rounding and is several times faster for dense latent
-blocks (see docs/benchmarks.md).
+computed once) by default; ``LMParams(linear_solver="chain")`` solves
+chain-structured graphs (every factor within one time step or between two
+consecutive ones) with a block-tridiagonal Cholesky instead, which gives the
+same steps to rounding and solves dense latent blocks 2-3x faster;
+``"auto"`` picks it for chains with large blocks (see docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ class LMParams:
     lambda_lower_bound: float = 0.0
     min_model_fidelity: float = 1e-3
     #: "gtsam" (GTSAM's multifrontal solve), "chain" (block-tridiagonal Cholesky; the graph must be a chain)
-    #: or "auto" (chain when the graph is one, else GTSAM)
+    #: or "auto" (chain when the graph is one and its steps hold >= AUTO_CHAIN_MIN_BLOCK dims, else GTSAM)
     linear_solver: str = "gtsam"
 
     def validate(self) -> "LMParams":
@@ -125,10 +125,16 @@ class _ChainSteps:
         return self.system.vector_values(x), self.eq.model_decrease(x)
 
 
+#: "auto" uses the block-tridiagonal solve from this block size (variables per time step) up. Measured here
+#: (docs/benchmarks.md): at D=192 it makes a whole LM solve 1.2-1.5x faster; at D=64 its faster linear
+#: solve is eaten by the cost of summing the normal equations in numpy, and GTSAM's path is as fast or faster.
+AUTO_CHAIN_MIN_BLOCK = 128
+
+
 def _stepper(lin, values, keys_dims, solver):
     if solver != "gtsam":
         system, reason = ChainSystem.build(lin, values)
-        if system is not None:
+        if system is not None and (solver == "chain" or system.n >= AUTO_CHAIN_MIN_BLOCK):
             return _ChainSteps(system)
         if solver == "chain":
             raise JlawError(f"linear_solver='chain' needs a chain-structured graph: {reason}")
