@@ -81,7 +81,7 @@ class SuitePlan:
                 (ChainSpec(T=128, D=64, poses=True), dict(methods=("a", "a_chain", "c"))),
             ],
             smoother_runs=[(100, SmootherConfig()), (2000, SmootherConfig(lag=50, relinearize_threshold=0.5))],
-            linsolve=[(128, 192)], windows=None, repeats=repeats, linsolve_budget_s=1.0)
+            linsolve=[(64, 192)], windows=None, repeats=repeats, linsolve_budget_s=1.0)
 
     @classmethod
     def full(cls, repeats: int = 3) -> "SuitePlan":
@@ -107,6 +107,14 @@ class SuitePlan:
                    windows=(8, 512, 64), repeats=repeats)
 
 
+def _version(dist: str, module) -> str:
+    try:
+        from importlib.metadata import version
+        return version(dist)
+    except Exception:  # noqa: BLE001 - not installed as a distribution
+        return getattr(module, "__version__", "?")
+
+
 def machine_info(command: str = "") -> dict:
     import gtsam
     import torch
@@ -125,7 +133,7 @@ def machine_info(command: str = "") -> dict:
     except OSError:  # pragma: no cover
         load = None
     return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0],
-            "torch": torch.__version__, "gtsam": getattr(gtsam, "__version__", "?"), "numpy": np.__version__,
+            "torch": torch.__version__, "gtsam": _version("gtsam", gtsam), "numpy": np.__version__,
             "torch_threads": torch.get_num_threads(), "load_average_start": load, "command": command,
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
 
@@ -229,14 +237,15 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
     smoother_runs = []
     for T, cfg in plan.smoother_runs:
         say(f"iSAM2: {cfg.name}, T={T}")
-        run = run_smoother(ChainSpec(T=T, D=SD), cfg, batch_reference=cfg.lag is None)
+        run = _fresh_process(run_smoother, ChainSpec(T=T, D=SD), cfg, batch_reference=cfg.lag is None)
         smoother_runs.append(run)
         for c, (med, p95) in run.checkpoints.items():
             rows_in = len(run.step_seconds[slice(max(0, c - max(50, c // 10)), c)])
             res.rows.append(Row("iSAM2", f"D={SD}, step at T={c}", cfg.name, _ms(med), f"{rows_in} steps",
                                 f"p95 {_ms(p95)}", "", ""))
         detail = (f"total {_s(run.total_seconds)} for {T} steps, latency slope "
-                  f"{run.growth_ms_per_1000_steps():+.2f} ms per 1000 steps, peak RSS +{run.peak_mb:.0f} MB")
+                  f"{run.growth_ms_per_1000_steps():+.2f} ms per 1000 steps, peak RSS +{run.peak_mb:.0f} MB "
+                  "(own process)")
         note = ""
         if run.final_error is not None and run.batch_error is not None:
             note = (f"objective {run.final_error:.8g} vs batch LM {run.batch_error:.8g} "
@@ -271,6 +280,26 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
     except OSError:  # pragma: no cover
         pass
     return res
+
+
+def _fresh_process(fn, *args, **kwargs):
+    """fn(*args, **kwargs) in a new (spawned) process: its peak-memory figures then start from a clean heap.
+
+    (In this process earlier sections have already grown the heap, so a smoother's allocations would reuse
+    freed memory and its RSS increase would read as zero.)
+    """
+    import functools
+    import multiprocessing
+    import sys as _sys
+    from concurrent.futures import ProcessPoolExecutor
+
+    import torch
+
+    from jlaw_gtsam.parallel import _init_worker
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+                             initargs=(torch.get_num_threads(), list(_sys.path))) as pool:
+        return pool.submit(functools.partial(fn, *args, **kwargs)).result()
 
 
 def _warm_up() -> None:
