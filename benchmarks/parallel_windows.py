@@ -32,6 +32,7 @@ if __name__ == "__main__":
         if ref is None:
             ref, ref_s = out, sec
         same = all(np.array_equal(a["z"], b["z"]) for a, b in zip(ref, out))
+        note = "" if kw.get("workers") == 1 else "includes worker start-up"
         rows.append(Row("scale-out", case, name, f"{sec:.2f} s", "1", "identical to serial" if same else "DIFFERS",
-                        f"serial/this {ref_s / sec:.2f}×", "" if kw.get("workers") == 1 else "includes worker start-up"))
+                        f"serial/this {ref_s / sec:.2f}×", note))
     _common.print_rows(rows)

@@ -565,7 +565,10 @@ class ChainSystem:
             k = rows.keys.shape[1]
             A, dg = rows.blocks, rows.diag
             for i in range(k):
-                gi = A[i] * rows.b if dg[i] else torch.bmm(_tensor(A[i]).mT, _tensor(rows.b)[:, :, None])[:, :, 0].numpy()
+                if dg[i]:
+                    gi = A[i] * rows.b
+                else:
+                    gi = torch.bmm(_tensor(A[i]).mT, _tensor(rows.b)[:, :, None])[:, :, 0].numpy()
                 _scatter(g[:, :, None], st[:, i], off[:, i], np.zeros_like(off[:, i]), gi[:, :, None], False)
                 for j in range(i, k):
                     si, sj = st[:, i], st[:, j]

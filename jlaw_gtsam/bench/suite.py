@@ -374,7 +374,8 @@ def _targets(cases: dict[str, SolveCase], spec256: ChainSpec, a256: float, runs)
             out.append(Target(f"(a) vs (d) L-BFGS, {name}", "lower or equal objective in less time",
                               f"a {a.final_error:.8g} in {_s(a.seconds)}; d {d.final_error:.8g} in {_s(d.seconds)}"
                               + ("" if d.reached else " (d did not reach a)"), met))
-    out.append(Target(f"(e)/(a) at T={spec256.T}, D={spec256.D}", "≥ 10", f"(a) {_s(a256)}; Theseus not measured", None,
+    out.append(Target(f"(e)/(a) at T={spec256.T}, D={spec256.D}", "≥ 10", f"(a) {_s(a256)}; Theseus not measured",
+                      None,
                       "Theseus needs libsuitesparse, not installed here; NOTES.md measured Theseus LM at 5.7 s "
                       f"for this problem size in another session (context only: 5.7 s / {_s(a256)} = "
                       f"{_x(5.7 / a256)}, not a same-process ratio)"))
@@ -385,7 +386,8 @@ def _targets(cases: dict[str, SolveCase], spec256: ChainSpec, a256: float, runs)
         worst = max(meds.values())
         lim = "" if worst <= 0.010 else ("each step relinearizes several learned factors, each a per-factor torch "
                                          "Jacobian (see the per-factor row)")
-        out.append(Target(f"iSAM2 median step, D={run.spec.D}, {run.config.name}, T≤{run.spec.T}", "≤ 10 ms at every T",
+        out.append(Target(f"iSAM2 median step, D={run.spec.D}, {run.config.name}, T≤{run.spec.T}",
+                          "≤ 10 ms at every T",
                           ", ".join(f"T={c}: {_ms(m)}" for c, m in meds.items()), worst <= 0.010, lim))
     lat = {T: cases[ChainSpec(T=T, D=64).name].rows["a"] for T in (128, 512, 2048)
            if ChainSpec(T=T, D=64).name in cases}
