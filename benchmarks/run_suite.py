@@ -2,8 +2,6 @@
 
 import sys
 
-import _common  # noqa: F401  (puts the repository on sys.path)
-
 from jlaw_gtsam.cli import main
 
 if __name__ == "__main__":

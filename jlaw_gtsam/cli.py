@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 
 def _command_modules():
@@ -52,8 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - a bug of ours: one line, the traceback with --debug
         if args.debug:
             raise
-        print(f"jlaw {args.command}: internal error: {type(exc).__name__}: {exc} "
-              "(run again with --debug for the traceback, and please report it)", file=sys.stderr)
+        print(
+            f"jlaw {args.command}: internal error: {type(exc).__name__}: {exc} "
+            "(run again with --debug for the traceback, and please report it)",
+            file=sys.stderr,
+        )
         return 1
 
 

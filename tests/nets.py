@@ -201,7 +201,7 @@ def unwhitened_jacobians(factor, values: gtsam.Values) -> tuple[list[np.ndarray]
     out, col = [], 0
     for k in factor.keys():
         d = values.dims()[k]
-        out.append(A[:, col:col + d])
+        out.append(A[:, col : col + d])
         col += d
     assert col == A.shape[1]
     return out, -b
@@ -255,8 +255,7 @@ def mixed_graph(seed=0, T=6, D=3, A_DIM=2, S=2, robust_learned=True):
         g.add(jl.CouplingFactor(dec, X(t), Z(t), model))
     g.add(jl.CouplingFactor(dec, X(1), None, jl.gaussian(D, 0.4), target=rng.normal(size=D)))
     g.add(jl.CouplingFactor(dec, X(3), None, jl.cauchy(D, 0.4, 0.5), target=rng.normal(size=D)))
-    for f in jl.proprio_coupling_factors(prop, [Z(t) for t in range(T)], rng.normal(size=(T, S)),
-                                         jl.gaussian(D, 0.7)):
+    for f in jl.proprio_coupling_factors(prop, [Z(t) for t in range(T)], rng.normal(size=(T, S)), jl.gaussian(D, 0.7)):
         g.add(f)
     g.add(jl.latent_loop_factor(Z(0), Z(T - 1), D, sigma=0.3, cauchy_scale=1.0))
     g.add(jl.latent_loop_factor(Z(1), Z(T - 2), D, sigma=0.3, cauchy_scale=1.0))

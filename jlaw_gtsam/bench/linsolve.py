@@ -17,9 +17,10 @@ import numpy as np
 
 from jlaw_gtsam.bench.problems import ChainSpec, make_problem
 from jlaw_gtsam.bench.timing import interleaved
-from jlaw_gtsam.keys import Z
-from jlaw_gtsam.linearize import BatchLinearizer, ChainSystem
-from jlaw_gtsam.solvers.lm import _damping
+from jlaw_gtsam.core.keys import Z
+from jlaw_gtsam.linear.chain import ChainSystem
+from jlaw_gtsam.linear.linearizer import BatchLinearizer
+from jlaw_gtsam.solvers.lm import damping_graph
 
 LAMBDA = 1e-3
 
@@ -52,8 +53,11 @@ def per_step_hessians(eq, T: int) -> gtsam.GaussianFactorGraph:
     zero, zv = np.zeros((D, D)), np.zeros(D)
     for t in range(T - 1):
         last = t == T - 2
-        hg.add(gtsam.HessianFactor(Z(t), Z(t + 1), Hd[t], eq.Ho[t], eq.g[t], Hd[t + 1] if last else zero,
-                                   eq.g[t + 1] if last else zv, 0.0))
+        hg.add(
+            gtsam.HessianFactor(
+                Z(t), Z(t + 1), Hd[t], eq.Ho[t], eq.g[t], Hd[t + 1] if last else zero, eq.g[t + 1] if last else zv, 0.0
+            )
+        )
     return hg
 
 
@@ -68,7 +72,7 @@ def study(T: int, D: int, repeats: int = 3, budget_s: float = 30.0) -> list[Solv
     linear = lin.linearize(values)
     damped = gtsam.GaussianFactorGraph()
     damped.push_back(linear)
-    damped.push_back(_damping(keys_dims, LAMBDA))
+    damped.push_back(damping_graph(keys_dims, LAMBDA))
     colamd = gtsam.Ordering.ColamdGaussianFactorGraph(damped)
     natural = gtsam.Ordering.NaturalGaussianFactorGraph(damped)
     eq = chain.assemble(values)
@@ -82,6 +86,7 @@ def study(T: int, D: int, repeats: int = 3, budget_s: float = 30.0) -> list[Solv
             out = fn()
             cpu.setdefault(name, []).append((_cpu() - c0) / max(time.perf_counter() - w0, 1e-9))
             return out
+
         return run
 
     ways = {
@@ -92,16 +97,21 @@ def study(T: int, D: int, repeats: int = 3, budget_s: float = 30.0) -> list[Solv
         "block-tridiagonal Cholesky (torch, this package)": lambda: chain.solve(eq, LAMBDA)[:, :D],
     }
     timings = interleaved({k: with_cpu(k, f) for k, f in ways.items()}, repeats, budget_s=budget_s)
+
     def to_hessians():  # what EliminatePreferCholesky does to every factor first (here one call per factor)
         return [gtsam.HessianFactor(damped.at(i)) for i in range(damped.size())]
 
-    extra = interleaved({
-        "GTSAM default, elimination only (no back-substitution)": lambda: damped.eliminateMultifrontal(colamd),
-        "GTSAM: each JacobianFactor to a HessianFactor (A^T A in Eigen)": to_hessians,
-        "batched linearization to GTSAM JacobianFactors": lambda: lin.linearize(values),
-        "batched linearization to block normal equations": lambda: chain.assemble(values),
-        "building per-step HessianFactors from them": lambda: per_step_hessians(eq, T),
-    }, repeats, budget_s=budget_s)
+    extra = interleaved(
+        {
+            "GTSAM default, elimination only (no back-substitution)": lambda: damped.eliminateMultifrontal(colamd),
+            "GTSAM: each JacobianFactor to a HessianFactor (A^T A in Eigen)": to_hessians,
+            "batched linearization to GTSAM JacobianFactors": lambda: lin.linearize(values),
+            "batched linearization to block normal equations": lambda: chain.assemble(values),
+            "building per-step HessianFactors from them": lambda: per_step_hessians(eq, T),
+        },
+        repeats,
+        budget_s=budget_s,
+    )
     case = f"latent T={T} D={D}"
     ref = timings["GTSAM multifrontal, COLAMD, Cholesky (default)"].result
     scale = float(np.abs(ref).max())
@@ -114,6 +124,14 @@ def study(T: int, D: int, repeats: int = 3, budget_s: float = 30.0) -> list[Solv
             note = f"{flops / 1e9:.2f} GFLOP, {flops / t.median / 1e9:.1f} GFLOP/s"
         out.append(SolveWay(case, name, t.median, t.n, diff, float(np.median(cpu[name])), note))
     for name, t in extra.items():
-        out.append(SolveWay(case, name, t.median, t.n, None, note="part of a solve" if name.startswith("GTSAM")
-                            else "setup, not a solve"))
+        out.append(
+            SolveWay(
+                case,
+                name,
+                t.median,
+                t.n,
+                None,
+                note="part of a solve" if name.startswith("GTSAM") else "setup, not a solve",
+            )
+        )
     return out

@@ -1,7 +1,7 @@
 """Benchmark problems: latent chains and coupled pose-latent graphs, built from arrays.
 
 Every problem is built from a seed and a few sizes only, so a worker process
-(see `jlaw_gtsam.parallel`) can rebuild the same graph from plain data.
+(see `jlaw_gtsam.core.parallel`) can rebuild the same graph from plain data.
 Each builder returns a `Problem` that can produce three graphs over the same
 variables:
 
@@ -20,11 +20,11 @@ import gtsam
 import numpy as np
 import torch
 
+from jlaw_gtsam.core.keys import X, Z
+from jlaw_gtsam.factors import CouplingFactor, TransitionFactor
 from jlaw_gtsam.factors.latent import observation_factor
-from jlaw_gtsam.factors.learned import CouplingFactor, TransitionFactor
-from jlaw_gtsam.factors.noise import cauchy, gaussian
+from jlaw_gtsam.factors.noise import gaussian
 from jlaw_gtsam.factors.pose import motion_factor, pose_prior
-from jlaw_gtsam.keys import X, Z
 from jlaw_gtsam.models.networks import mlp, pose_features
 
 
@@ -43,12 +43,13 @@ class BenchPredictor(torch.nn.Module):
         with torch.no_grad():
             for i, lin in enumerate(m for m in self.net if isinstance(m, torch.nn.Linear)):
                 scale = 1.0 if i == 0 else 0.5
-                lin.weight.copy_(torch.randn(lin.weight.shape, generator=gen, dtype=torch.float64)
-                                 * scale / np.sqrt(lin.in_features))
+                lin.weight.copy_(
+                    torch.randn(lin.weight.shape, generator=gen, dtype=torch.float64) * scale / np.sqrt(lin.in_features)
+                )
                 lin.bias.copy_(0.1 * torch.randn(lin.bias.shape, generator=gen, dtype=torch.float64))
         self.eval()
 
-    def forward(self, z, a):
+    def forward(self, z, a) -> torch.Tensor:
         return self.decay * z + self.net(torch.cat([z, a], dim=-1))
 
 
@@ -61,12 +62,13 @@ class BenchDecoder(torch.nn.Module):
         self.net = mlp([12, hidden, dim]).to(torch.float64)
         with torch.no_grad():
             for lin in (m for m in self.net if isinstance(m, torch.nn.Linear)):
-                lin.weight.copy_(torch.randn(lin.weight.shape, generator=gen, dtype=torch.float64)
-                                 / np.sqrt(lin.in_features))
+                lin.weight.copy_(
+                    torch.randn(lin.weight.shape, generator=gen, dtype=torch.float64) / np.sqrt(lin.in_features)
+                )
                 lin.bias.copy_(0.1 * torch.randn(lin.bias.shape, generator=gen, dtype=torch.float64))
         self.eval()
 
-    def forward(self, T):
+    def forward(self, T) -> torch.Tensor:
         return self.net(pose_features(T))
 
 
@@ -162,9 +164,12 @@ def make_problem(spec: ChainSpec) -> Problem:
         for _ in range(spec.T - 1):
             xi = np.concatenate([rng.normal(scale=0.05, size=3), [0.3, 0, 0] + rng.normal(scale=0.05, size=3)])
             truth_poses.append(truth_poses[-1].compose(gtsam.Pose3.Expmap(xi)))
-        odometry = [truth_poses[t].between(truth_poses[t + 1]).retract(
-            np.concatenate([rng.normal(scale=0.02, size=3), rng.normal(scale=0.05, size=3)]))
-            for t in range(spec.T - 1)]
+        odometry = [
+            truth_poses[t]
+            .between(truth_poses[t + 1])
+            .retract(np.concatenate([rng.normal(scale=0.02, size=3), rng.normal(scale=0.05, size=3)]))
+            for t in range(spec.T - 1)
+        ]
         with torch.no_grad():  # latents seen by the camera: the decoder of the true poses
             truth_z = dec(torch.as_tensor(np.stack([p.matrix() for p in truth_poses]))).numpy().copy()
     else:
@@ -172,7 +177,7 @@ def make_problem(spec: ChainSpec) -> Problem:
         z[0] = rng.normal(size=spec.D)
         with torch.no_grad():
             for t in range(spec.T - 1):
-                z[t + 1] = pred(torch.as_tensor(z[t:t + 1]), torch.as_tensor(actions[t:t + 1]))[0].numpy()
+                z[t + 1] = pred(torch.as_tensor(z[t : t + 1]), torch.as_tensor(actions[t : t + 1]))[0].numpy()
                 z[t + 1] += rng.normal(scale=spec.trans_sigma, size=spec.D)
         truth_z = z
     targets = truth_z + rng.normal(scale=spec.obs_sigma, size=truth_z.shape)

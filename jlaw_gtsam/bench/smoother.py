@@ -17,8 +17,8 @@ import numpy as np
 
 from jlaw_gtsam.bench.problems import ChainSpec, make_problem
 from jlaw_gtsam.bench.timing import RssSampler, percentile
-from jlaw_gtsam.factors.learned import predict_latents
-from jlaw_gtsam.keys import Z
+from jlaw_gtsam.core.keys import Z
+from jlaw_gtsam.factors.evaluation import predict_latents
 from jlaw_gtsam.solvers.incremental import IncrementalSmoother
 from jlaw_gtsam.solvers.lm import LMParams, optimize
 
@@ -66,13 +66,15 @@ def window(n: int, c: int) -> slice:
     return slice(max(0, c - w), min(c, n))
 
 
-def run_smoother(spec: ChainSpec, config: SmootherConfig, checkpoints=(250, 500, 1000, 2000),
-                 batch_reference: bool = False) -> SmootherRun:
+def run_smoother(
+    spec: ChainSpec, config: SmootherConfig, checkpoints=(250, 500, 1000, 2000), batch_reference: bool = False
+) -> SmootherRun:
     problem = make_problem(spec)
     graph = problem.learned_graph()  # factors 0..T-1: observation priors; T..2T-2: transitions
     T = spec.T
-    smoother = IncrementalSmoother(relinearize_threshold=config.relinearize_threshold,
-                                   relinearize_skip=config.relinearize_skip, lag=config.lag)
+    smoother = IncrementalSmoother(
+        relinearize_threshold=config.relinearize_threshold, relinearize_skip=config.relinearize_skip, lag=config.lag
+    )
     sampler = RssSampler()
     lat = np.zeros(T)
     est = None
@@ -83,8 +85,9 @@ def run_smoother(spec: ChainSpec, config: SmootherConfig, checkpoints=(250, 500,
             guess = problem.targets[0]
         else:
             factors.add(graph.at(T + t - 1))
-            guess = predict_latents(problem.predictor, est.atVector(Z(t - 1))[None], problem.actions[t - 1][None],
-                                    False)[0][0]
+            guess = predict_latents(
+                problem.predictor, est.atVector(Z(t - 1))[None], problem.actions[t - 1][None], False
+            )[0][0]
         values.insert(Z(t), guess)
         t0 = time.perf_counter()
         est = smoother.step(factors, values)

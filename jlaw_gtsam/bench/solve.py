@@ -41,8 +41,10 @@ METHOD_LABELS = {
 #: relative slack on (a)'s objective that counts as "reached" for L-BFGS (LM itself stops at 1e-5 relative)
 LBFGS_TARGET_SLACK = 1e-6
 
-THESEUS_NOTE = ("not installed (needs libsuitesparse; not installed here by design): not measured. Context only, "
-                "from NOTES.md on another run: Theseus 0.2.3 LM took 5.7 s for 10 iterations at T=256, D=64")
+THESEUS_NOTE = (
+    "not installed (needs libsuitesparse; not installed here by design): not measured. Context only, "
+    "from NOTES.md on another run: Theseus 0.2.3 LM took 5.7 s for 10 iterations at T=256, D=64"
+)
 
 
 @dataclass
@@ -99,9 +101,14 @@ def _gtsam_lm(graph, initial, max_iterations: int | None):
     return result, int(opt.iterations())
 
 
-def bench_solve(spec: ChainSpec, methods=("a", "a_gtsam", "b", "c", "d", "e"), repeats: int = 3,
-                budget_s: float = 60.0, b_max_iterations: int | None = None, lbfgs_max_iterations: int = 500,
-                ) -> SolveCase:
+def bench_solve(
+    spec: ChainSpec,
+    methods=("a", "a_gtsam", "b", "c", "d", "e"),
+    repeats: int = 3,
+    budget_s: float = 60.0,
+    b_max_iterations: int | None = None,
+    lbfgs_max_iterations: int = 500,
+) -> SolveCase:
     """Time every method on the problem ``spec``; each figure a median over ``repeats`` interleaved rounds.
 
     ``b_max_iterations`` caps GTSAM's LM over CustomFactors; its time is then
@@ -137,14 +144,31 @@ def bench_solve(spec: ChainSpec, methods=("a", "a_gtsam", "b", "c", "d", "e"), r
         if m in timings:
             t = timings[m]
             _, rep = t.result
-            rows[m] = SolveRow(case, m, t.median, t.runs, rep.iterations, rep.initial_error, rep.final_error,
-                               note=f"linear solver: {rep.details.get('linear_solver', 'gtsam')}")
+            rows[m] = SolveRow(
+                case,
+                m,
+                t.median,
+                t.runs,
+                rep.iterations,
+                rep.initial_error,
+                rep.final_error,
+                note=f"linear solver: {rep.details.get('linear_solver', 'gtsam')}",
+            )
     if "c" in timings:
         t = timings["c"]
         est, its = t.result
-        rows["c"] = SolveRow(case, "c", t.median, t.runs, its, float(native.error(initial)), float(native.error(est)),
-                             objective="native", note="BetweenFactorVector in place of the MLP transition"
-                             + ("; pose-latent coupling as priors" if spec.poses else ""))
+        rows["c"] = SolveRow(
+            case,
+            "c",
+            t.median,
+            t.runs,
+            its,
+            float(native.error(initial)),
+            float(native.error(est)),
+            objective="native",
+            note="BetweenFactorVector in place of the MLP transition"
+            + ("; pose-latent coupling as priors" if spec.poses else ""),
+        )
     if "b" in timings:
         t = timings["b"]
         est, its = t.result
@@ -153,20 +177,35 @@ def bench_solve(spec: ChainSpec, methods=("a", "a_gtsam", "b", "c", "d", "e"), r
         if b_max_iterations is not None and its < a_its:
             row.seconds = t.median / its * a_its
             row.extrapolated = True
-            row.note = (f"EXTRAPOLATED: {its} of {a_its} iterations timed ({t.median:.3g} s), "
-                        f"scaled by {a_its}/{its}")
+            row.note = f"EXTRAPOLATED: {its} of {a_its} iterations timed ({t.median:.3g} s), scaled by {a_its}/{its}"
             row.final_error = None
         rows["b"] = row
     if "d" in timings:
         t = timings["d"]
         _, rep = t.result
         reached = rep.final_error <= target
-        rows["d"] = SolveRow(case, "d", t.median, t.runs, rep.iterations, rep.initial_error, rep.final_error,
-                             reached=reached,
-                             note=(f"{rep.details.get('evaluations')} evaluations; "
-                                   + ("reached" if reached else f"stopped at {lbfgs_max_iterations} iterations "
-                                      "without reaching") + f" (a)'s objective (+{LBFGS_TARGET_SLACK:g} rel.)"))
+        rows["d"] = SolveRow(
+            case,
+            "d",
+            t.median,
+            t.runs,
+            rep.iterations,
+            rep.initial_error,
+            rep.final_error,
+            reached=reached,
+            note=(
+                f"{rep.details.get('evaluations')} evaluations; "
+                + ("reached" if reached else f"stopped at {lbfgs_max_iterations} iterations without reaching")
+                + f" (a)'s objective (+{LBFGS_TARGET_SLACK:g} rel.)"
+            ),
+        )
     if "e" in methods:
-        rows["e"] = SolveRow(case, "e", float("nan"), note=THESEUS_NOTE if not theseus_available() else
-                             "theseus is importable, but this version of the benchmark has no Theseus runner")
+        rows["e"] = SolveRow(
+            case,
+            "e",
+            float("nan"),
+            note=THESEUS_NOTE
+            if not theseus_available()
+            else "theseus is importable, but this version of the benchmark has no Theseus runner",
+        )
     return SolveCase(spec, rows)

@@ -6,18 +6,29 @@ numbers, machine description); `format_table` renders it. Nothing here prints.
 
 from __future__ import annotations
 
+import functools
+import multiprocessing
 import os
 import platform
 import sys
 import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
-from typing import Callable
+from importlib.metadata import version
 
+import gtsam
 import numpy as np
+import torch
 
-from jlaw_gtsam.bench.problems import ChainSpec
-from jlaw_gtsam.bench.solve import METHOD_LABELS, SolveCase, bench_solve
+from jlaw_gtsam.bench.linsolve import study
+from jlaw_gtsam.bench.problems import ChainSpec, make_problem
+from jlaw_gtsam.bench.smoother import SmootherConfig, callback_seconds, run_smoother
+from jlaw_gtsam.bench.solve import METHOD_LABELS, THESEUS_NOTE, SolveCase, bench_solve, theseus_available
 from jlaw_gtsam.bench.timing import interleaved
+from jlaw_gtsam.bench.windows import solve_window, window_specs, worker_pid
+from jlaw_gtsam.core.parallel import available_cores, init_worker, map_windows
+from jlaw_gtsam.solvers.lm import LMParams, optimize
 
 Say = Callable[[str], None]
 
@@ -52,8 +63,13 @@ class SuiteResult:
     seconds: float = 0.0
 
     def to_json(self) -> dict:
-        return {"machine": self.machine, "seconds": self.seconds, "rows": [asdict(r) for r in self.rows],
-                "targets": [asdict(t) for t in self.targets], "data": self.data}
+        return {
+            "machine": self.machine,
+            "seconds": self.seconds,
+            "rows": [asdict(r) for r in self.rows],
+            "targets": [asdict(t) for t in self.targets],
+            "data": self.data,
+        }
 
 
 @dataclass
@@ -61,7 +77,7 @@ class SuitePlan:
     """What to run. `quick` and `full` are the two presets."""
 
     solve_cases: list[tuple[ChainSpec, dict]]  # (problem, keyword arguments of bench_solve)
-    smoother_runs: list[tuple[int, "object"]]  # (T, SmootherConfig)
+    smoother_runs: list[tuple[int, object]]  # (T, SmootherConfig)
     linsolve: list[tuple[int, int]]  # (T, D)
     windows: tuple[int, int, int] | None  # (n windows, T, D) or None
     repeats: int = 3
@@ -71,8 +87,8 @@ class SuitePlan:
     solve_budget_s: float = 30.0  # an LM method slower than this on its first run is not repeated
 
     @classmethod
-    def quick(cls, repeats: int = 3) -> "SuitePlan":
-        from jlaw_gtsam.bench.smoother import SmootherConfig
+    def quick(cls, repeats: int = 3) -> SuitePlan:
+
         return cls(
             solve_cases=[
                 (ChainSpec(T=128, D=64), dict(methods=("a", "a_chain", "b", "c", "d"))),
@@ -81,11 +97,15 @@ class SuitePlan:
                 (ChainSpec(T=128, D=64, poses=True), dict(methods=("a", "a_chain", "c"))),
             ],
             smoother_runs=[(100, SmootherConfig()), (2000, SmootherConfig(lag=50, relinearize_threshold=0.5))],
-            linsolve=[(64, 192)], windows=None, repeats=repeats, linsolve_budget_s=1.0)
+            linsolve=[(64, 192)],
+            windows=None,
+            repeats=repeats,
+            linsolve_budget_s=1.0,
+        )
 
     @classmethod
-    def full(cls, repeats: int = 3) -> "SuitePlan":
-        from jlaw_gtsam.bench.smoother import SmootherConfig
+    def full(cls, repeats: int = 3) -> SuitePlan:
+
         cases = []
         for D in (64, 192):
             for T in (128, 512, 2048):
@@ -100,24 +120,29 @@ class SuitePlan:
             if T > 512:
                 kw["b_max_iterations"] = 1
             cases.append((ChainSpec(T=T, D=64, poses=True), kw))
-        runs = [(500, SmootherConfig()), (500, SmootherConfig(lag=50)),
-                (2000, SmootherConfig(relinearize_threshold=0.5)),
-                (2000, SmootherConfig(lag=50, relinearize_threshold=0.5))]
-        return cls(solve_cases=cases, smoother_runs=runs, linsolve=[(512, 64), (512, 192)],
-                   windows=(8, 512, 64), repeats=repeats)
+        runs = [
+            (500, SmootherConfig()),
+            (500, SmootherConfig(lag=50)),
+            (2000, SmootherConfig(relinearize_threshold=0.5)),
+            (2000, SmootherConfig(lag=50, relinearize_threshold=0.5)),
+        ]
+        return cls(
+            solve_cases=cases,
+            smoother_runs=runs,
+            linsolve=[(512, 64), (512, 192)],
+            windows=(8, 512, 64),
+            repeats=repeats,
+        )
 
 
 def _version(dist: str, module) -> str:
     try:
-        from importlib.metadata import version
         return version(dist)
     except Exception:  # noqa: BLE001 - not installed as a distribution
         return getattr(module, "__version__", "?")
 
 
 def machine_info(command: str = "") -> dict:
-    import gtsam
-    import torch
 
     cpu = platform.processor() or ""
     try:
@@ -132,10 +157,19 @@ def machine_info(command: str = "") -> dict:
         load = os.getloadavg()
     except OSError:  # pragma: no cover
         load = None
-    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0],
-            "torch": torch.__version__, "gtsam": _version("gtsam", gtsam), "numpy": np.__version__,
-            "torch_threads": torch.get_num_threads(), "load_average_start": load, "command": command,
-            "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "gtsam": _version("gtsam", gtsam),
+        "numpy": np.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "load_average_start": load,
+        "command": command,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+    }
 
 
 # ---------------------------------------------------------------------------
@@ -178,7 +212,7 @@ def format_table(result: SuiteResult) -> str:
 # Sections
 
 
-def _solve_rows(case: SolveCase) -> list[Row]:
+def solve_rows(case: SolveCase) -> list[Row]:
     rows = []
     a = case.rows.get("a")
     for m, r in case.rows.items():
@@ -192,16 +226,11 @@ def _solve_rows(case: SolveCase) -> list[Row]:
             ratio = f"{m}/a {_x(case.ratio(m, 'a'))}"
             if m == "c":
                 ratio += f"; a/c {_x(case.ratio('a', 'c'))}, per it. {_x(case.ratio_per_iteration('a', 'c'))}"
-        rows.append(Row("LM solve", r.case, METHOD_LABELS[m], _s(r.seconds), str(len(r.runs)), detail, ratio,
-                        r.note))
+        rows.append(Row("LM solve", r.case, METHOD_LABELS[m], _s(r.seconds), str(len(r.runs)), detail, ratio, r.note))
     return rows
 
 
 def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> SuiteResult:
-    from jlaw_gtsam.bench.linsolve import study
-    from jlaw_gtsam.bench.smoother import callback_seconds, run_smoother
-    from jlaw_gtsam.bench.solve import THESEUS_NOTE, theseus_available
-    from jlaw_gtsam.solvers.lm import LMParams, optimize
 
     say = say or (lambda _msg: None)
     t_start = time.perf_counter()
@@ -213,27 +242,58 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
         say(f"LM solve: {spec.name} ({', '.join(kw['methods'])})")
         case = bench_solve(spec, repeats=plan.repeats, budget_s=plan.solve_budget_s, **kw)
         cases[spec.name] = case
-        res.rows.extend(_solve_rows(case))
+        res.rows.extend(solve_rows(case))
         res.data["solve"].append({"spec": asdict(spec), "rows": {m: asdict(r) for m, r in case.rows.items()}})
     # (a) at the size of the Theseus measurement in NOTES.md, for context
     spec256 = plan.theseus_spec
     say(f"LM solve: {spec256.name} (a, for the Theseus comparison)")
-    from jlaw_gtsam.bench.problems import make_problem
+
     p256 = make_problem(spec256)
     g256 = p256.learned_graph()
-    t256 = interleaved({"a": lambda: optimize(g256, p256.initial, LMParams(linear_solver="auto"))},
-                       plan.repeats, warmup=True)["a"]
+    t256 = interleaved(
+        {"a": lambda: optimize(g256, p256.initial, LMParams(linear_solver="auto"))}, plan.repeats, warmup=True
+    )["a"]
     rep256 = t256.result[1]
-    res.rows.append(Row("LM solve", spec256.name, METHOD_LABELS["a"], _s(t256.median), str(t256.n),
-                        f"{rep256.iterations} it, objective {rep256.final_error:.8g}", "", "for target (e)"))
-    res.rows.append(Row("LM solve", spec256.name, METHOD_LABELS["e"], "—", "", "", "", THESEUS_NOTE
-                        if not theseus_available() else "importable; no Theseus runner in this version"))
+    res.rows.append(
+        Row(
+            "LM solve",
+            spec256.name,
+            METHOD_LABELS["a"],
+            _s(t256.median),
+            str(t256.n),
+            f"{rep256.iterations} it, objective {rep256.final_error:.8g}",
+            "",
+            "for target (e)",
+        )
+    )
+    res.rows.append(
+        Row(
+            "LM solve",
+            spec256.name,
+            METHOD_LABELS["e"],
+            "—",
+            "",
+            "",
+            "",
+            THESEUS_NOTE if not theseus_available() else "importable; no Theseus runner in this version",
+        )
+    )
 
     # iSAM2
     SD = plan.smoother_D
     cb = callback_seconds(ChainSpec(T=8, D=SD))
-    res.rows.append(Row("iSAM2", f"D={SD}", "one TransitionFactor linearize (per-factor torch jvp)", _ms(cb), "20",
-                        "", "", "what each (re)linearized learned factor costs inside iSAM2"))
+    res.rows.append(
+        Row(
+            "iSAM2",
+            f"D={SD}",
+            "one TransitionFactor linearize (per-factor torch jvp)",
+            _ms(cb),
+            "20",
+            "",
+            "",
+            "what each (re)linearized learned factor costs inside iSAM2",
+        )
+    )
     smoother_runs = []
     for T, cfg in plan.smoother_runs:
         say(f"iSAM2: {cfg.name}, T={T}")
@@ -241,19 +301,34 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
         smoother_runs.append(run)
         for c, (med, p95) in run.checkpoints.items():
             rows_in = len(run.step_seconds[slice(max(0, c - max(50, c // 10)), c)])
-            res.rows.append(Row("iSAM2", f"D={SD}, step at T={c}", cfg.name, _ms(med), f"{rows_in} steps",
-                                f"p95 {_ms(p95)}", "", ""))
-        detail = (f"total {_s(run.total_seconds)} for {T} steps, latency slope "
-                  f"{run.growth_ms_per_1000_steps():+.2f} ms per 1000 steps, peak RSS +{run.peak_mb:.0f} MB "
-                  "(own process)")
+            res.rows.append(
+                Row(
+                    "iSAM2", f"D={SD}, step at T={c}", cfg.name, _ms(med), f"{rows_in} steps", f"p95 {_ms(p95)}", "", ""
+                )
+            )
+        detail = (
+            f"total {_s(run.total_seconds)} for {T} steps, latency slope "
+            f"{run.growth_ms_per_1000_steps():+.2f} ms per 1000 steps, peak RSS +{run.peak_mb:.0f} MB "
+            "(own process)"
+        )
         note = ""
         if run.final_error is not None and run.batch_error is not None:
-            note = (f"objective {run.final_error:.8g} vs batch LM {run.batch_error:.8g} "
-                    f"({(run.final_error - run.batch_error) / run.batch_error:+.2e} rel.)")
+            note = (
+                f"objective {run.final_error:.8g} vs batch LM {run.batch_error:.8g} "
+                f"({(run.final_error - run.batch_error) / run.batch_error:+.2e} rel.)"
+            )
         res.rows.append(Row("iSAM2", f"D={SD}, T={T}", cfg.name, _s(run.total_seconds), "1 run", detail, "", note))
-        res.data["smoother"].append({"T": T, "config": asdict(cfg), "checkpoints": run.checkpoints,
-                                     "step_seconds": run.step_seconds.tolist(), "peak_mb": run.peak_mb,
-                                     "final_error": run.final_error, "batch_error": run.batch_error})
+        res.data["smoother"].append(
+            {
+                "T": T,
+                "config": asdict(cfg),
+                "checkpoints": run.checkpoints,
+                "step_seconds": run.step_seconds.tolist(),
+                "peak_mb": run.peak_mb,
+                "final_error": run.final_error,
+                "batch_error": run.batch_error,
+            }
+        )
 
     # dense latent blocks
     for T, D in plan.linsolve:
@@ -288,26 +363,18 @@ def _fresh_process(fn, *args, **kwargs):
     (In this process earlier sections have already grown the heap, so a smoother's allocations would reuse
     freed memory and its RSS increase would read as zero.)
     """
-    import functools
-    import multiprocessing
-    import sys as _sys
-    from concurrent.futures import ProcessPoolExecutor
 
-    import torch
-
-    from jlaw_gtsam.parallel import _init_worker
-
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
-                             initargs=(torch.get_num_threads(), list(_sys.path))) as pool:
+    with ProcessPoolExecutor(
+        1,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=init_worker,
+        initargs=(torch.get_num_threads(), list(sys.path)),
+    ) as pool:
         return pool.submit(functools.partial(fn, *args, **kwargs)).result()
 
 
 def _warm_up() -> None:
     """First calls pay for lazy imports inside torch.func and GTSAM; keep them out of every timing."""
-    import gtsam
-
-    from jlaw_gtsam.bench.problems import make_problem
-    from jlaw_gtsam.solvers.lm import LMParams, optimize
 
     p = make_problem(ChainSpec(T=16, D=8))
     g = p.learned_graph()
@@ -317,8 +384,6 @@ def _warm_up() -> None:
 
 
 def _windows_rows(windows, res: SuiteResult) -> list[Row]:
-    from jlaw_gtsam.bench.windows import solve_window, window_specs, worker_pid
-    from jlaw_gtsam.parallel import available_cores, map_windows
 
     n, T, D = windows
     specs = window_specs(n, T, D)
@@ -334,14 +399,29 @@ def _windows_rows(windows, res: SuiteResult) -> list[Row]:
     par = map_windows(solve_window, specs, workers=workers)
     t_par = time.perf_counter() - t0
     same = all(np.array_equal(a["z"], b["z"]) and a["final_error"] == b["final_error"] for a, b in zip(serial, par))
-    rows = [Row("scale-out", case, "map_windows, workers=1 (serial, in process)", _s(t_serial), "1"),
-            Row("scale-out", case, f"map_windows, {workers} spawned processes", _s(t_par), "1",
-                "results identical to serial" if same else "RESULTS DIFFER from serial",
-                f"serial/parallel {_x(t_serial / t_par)}; without start-up {_x(t_serial / max(t_par - t_start, 1e-9))}",
-                f"includes {_s(t_start)} to start {workers} processes (spawn, import torch + GTSAM)")]
-    res.data["windows"] = {"n": n, "T": T, "D": D, "serial_s": t_serial, "parallel_s": t_par, "workers": workers,
-                           "startup_s": t_start,
-                           "identical": same}
+    rows = [
+        Row("scale-out", case, "map_windows, workers=1 (serial, in process)", _s(t_serial), "1"),
+        Row(
+            "scale-out",
+            case,
+            f"map_windows, {workers} spawned processes",
+            _s(t_par),
+            "1",
+            "results identical to serial" if same else "RESULTS DIFFER from serial",
+            f"serial/parallel {_x(t_serial / t_par)}; without start-up {_x(t_serial / max(t_par - t_start, 1e-9))}",
+            f"includes {_s(t_start)} to start {workers} processes (spawn, import torch + GTSAM)",
+        ),
+    ]
+    res.data["windows"] = {
+        "n": n,
+        "T": T,
+        "D": D,
+        "serial_s": t_serial,
+        "parallel_s": t_par,
+        "workers": workers,
+        "startup_s": t_start,
+        "identical": same,
+    }
     return rows
 
 
@@ -350,52 +430,101 @@ def _targets(cases: dict[str, SolveCase], spec256: ChainSpec, a256: float, runs)
     c512 = cases.get(ChainSpec(T=512, D=64).name)
     if c512 is not None and "c" in c512.rows:
         r, ri = c512.ratio("a", "c"), c512.ratio_per_iteration("a", "c")
-        out.append(Target("(a)/(c) at T=512, D=64", "≤ 1.5", f"{_x(r)} per solve, {_x(ri)} per iteration "
-                          f"({c512.rows['a'].iterations} vs {c512.rows['c'].iterations} iterations)",
-                          r is not None and r <= 1.5,
-                          "" if r is not None and r <= 1.5 else
-                          "the batched torch Jacobian of the MLP (D forward-mode directions per factor) has no "
-                          "counterpart in the native graph"))
+        out.append(
+            Target(
+                "(a)/(c) at T=512, D=64",
+                "≤ 1.5",
+                f"{_x(r)} per solve, {_x(ri)} per iteration "
+                f"({c512.rows['a'].iterations} vs {c512.rows['c'].iterations} iterations)",
+                r is not None and r <= 1.5,
+                ""
+                if r is not None and r <= 1.5
+                else "the batched torch Jacobian of the MLP (D forward-mode directions per factor) has no "
+                "counterpart in the native graph",
+            )
+        )
         for other in ("a_chain", "a_gtsam"):
             if other in c512.rows:
                 ro = c512.ratio(other, "c")
-                out.append(Target(f"({other})/(c) at T=512, D=64", "≤ 1.5 (the other linear solver)", _x(ro),
-                                  ro is not None and ro <= 1.5))
+                out.append(
+                    Target(
+                        f"({other})/(c) at T=512, D=64",
+                        "≤ 1.5 (the other linear solver)",
+                        _x(ro),
+                        ro is not None and ro <= 1.5,
+                    )
+                )
     c2048 = cases.get(ChainSpec(T=2048, D=64).name)
     if c2048 is not None and "b" in c2048.rows:
         r = c2048.ratio("b", "a")
         b = c2048.rows["b"]
-        out.append(Target("(b)/(a) at T=2048, D=64", "≥ 10", _x(r) + (" (b extrapolated)" if b.extrapolated else ""),
-                          r is not None and r >= 10))
+        out.append(
+            Target(
+                "(b)/(a) at T=2048, D=64",
+                "≥ 10",
+                _x(r) + (" (b extrapolated)" if b.extrapolated else ""),
+                r is not None and r >= 10,
+            )
+        )
     for name, case in cases.items():
         if "d" in case.rows and "a" in case.rows:
             a, d = case.rows["a"], case.rows["d"]
             met = a.final_error <= d.final_error * (1 + 1e-12) and a.seconds < d.seconds
-            out.append(Target(f"(a) vs (d) L-BFGS, {name}", "lower or equal objective in less time",
-                              f"a {a.final_error:.8g} in {_s(a.seconds)}; d {d.final_error:.8g} in {_s(d.seconds)}"
-                              + ("" if d.reached else " (d did not reach a)"), met))
-    out.append(Target(f"(e)/(a) at T={spec256.T}, D={spec256.D}", "≥ 10", f"(a) {_s(a256)}; Theseus not measured",
-                      None,
-                      "Theseus needs libsuitesparse, not installed here; NOTES.md measured Theseus LM at 5.7 s "
-                      f"for this problem size in another session (context only: 5.7 s / {_s(a256)} = "
-                      f"{_x(5.7 / a256)}, not a same-process ratio)"))
+            out.append(
+                Target(
+                    f"(a) vs (d) L-BFGS, {name}",
+                    "lower or equal objective in less time",
+                    f"a {a.final_error:.8g} in {_s(a.seconds)}; d {d.final_error:.8g} in {_s(d.seconds)}"
+                    + ("" if d.reached else " (d did not reach a)"),
+                    met,
+                )
+            )
+    out.append(
+        Target(
+            f"(e)/(a) at T={spec256.T}, D={spec256.D}",
+            "≥ 10",
+            f"(a) {_s(a256)}; Theseus not measured",
+            None,
+            "Theseus needs libsuitesparse, not installed here; NOTES.md measured Theseus LM at 5.7 s "
+            f"for this problem size in another session (context only: 5.7 s / {_s(a256)} = "
+            f"{_x(5.7 / a256)}, not a same-process ratio)",
+        )
+    )
     for run in runs:
         meds = {c: m for c, (m, _) in run.checkpoints.items()}
         if not meds:
             continue
         worst = max(meds.values())
-        lim = "" if worst <= 0.010 else ("each step relinearizes several learned factors, each a per-factor torch "
-                                         "Jacobian (see the per-factor row)")
-        out.append(Target(f"iSAM2 median step, D={run.spec.D}, {run.config.name}, T≤{run.spec.T}",
-                          "≤ 10 ms at every T",
-                          ", ".join(f"T={c}: {_ms(m)}" for c, m in meds.items()), worst <= 0.010, lim))
-    lat = {T: cases[ChainSpec(T=T, D=64).name].rows["a"] for T in (128, 512, 2048)
-           if ChainSpec(T=T, D=64).name in cases}
+        lim = (
+            ""
+            if worst <= 0.010
+            else (
+                "each step relinearizes several learned factors, each a per-factor torch "
+                "Jacobian (see the per-factor row)"
+            )
+        )
+        out.append(
+            Target(
+                f"iSAM2 median step, D={run.spec.D}, {run.config.name}, T≤{run.spec.T}",
+                "≤ 10 ms at every T",
+                ", ".join(f"T={c}: {_ms(m)}" for c, m in meds.items()),
+                worst <= 0.010,
+                lim,
+            )
+        )
+    lat = {
+        T: cases[ChainSpec(T=T, D=64).name].rows["a"] for T in (128, 512, 2048) if ChainSpec(T=T, D=64).name in cases
+    }
     if len(lat) >= 2:
         Ts = sorted(lat)
         per = [lat[T].seconds_per_iteration / T for T in Ts]
         growth = per[-1] / per[0]
-        out.append(Target("(a) cost linear in T (D=64)", "time per iteration per step ~constant",
-                          ", ".join(f"T={T}: {p * 1e6:.0f} µs" for T, p in zip(Ts, per))
-                          + f" (ratio {growth:.2f})", growth <= 1.5))
+        out.append(
+            Target(
+                "(a) cost linear in T (D=64)",
+                "time per iteration per step ~constant",
+                ", ".join(f"T={T}: {p * 1e6:.0f} µs" for T, p in zip(Ts, per)) + f" (ratio {growth:.2f})",
+                growth <= 1.5,
+            )
+        )
     return out

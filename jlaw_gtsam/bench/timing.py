@@ -11,8 +11,9 @@ from __future__ import annotations
 import os
 import resource
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -39,8 +40,9 @@ def time_call(fn: Callable[[], Any]) -> tuple[float, Any]:
     return time.perf_counter() - t0, out
 
 
-def interleaved(fns: dict[str, Callable[[], Any]], repeats: int, budget_s: float = float("inf"),
-                warmup: bool = False) -> dict[str, Timing]:
+def interleaved(
+    fns: dict[str, Callable[[], Any]], repeats: int, budget_s: float = float("inf"), warmup: bool = False
+) -> dict[str, Timing]:
     """Run every function once per round for ``repeats`` rounds; returns a `Timing` per name.
 
     A function whose first run took longer than ``budget_s`` is not run again

@@ -1,4 +1,4 @@
-"""Windows of a long recording, solved independently: the workload for `jlaw_gtsam.parallel`.
+"""Windows of a long recording, solved independently: the workload for `jlaw_gtsam.core.parallel`.
 
 A window is plain data (a `ChainSpec`, a dict of numbers) so it can travel to
 a worker process or a Ray task; `solve_window` rebuilds the graph there.
@@ -13,7 +13,7 @@ from dataclasses import asdict
 import numpy as np
 
 from jlaw_gtsam.bench.problems import ChainSpec, make_problem
-from jlaw_gtsam.keys import Z
+from jlaw_gtsam.core.keys import Z
 from jlaw_gtsam.solvers.lm import LMParams, optimize
 
 
@@ -28,8 +28,13 @@ def solve_window(spec: dict) -> dict:
     problem = make_problem(s)
     t0 = time.perf_counter()
     est, rep = optimize(problem.learned_graph(), problem.initial, LMParams(linear_solver="auto"))
-    return {"seed": s.seed, "final_error": rep.final_error, "iterations": rep.iterations,
-            "seconds": time.perf_counter() - t0, "z": np.stack([est.atVector(Z(t)) for t in range(s.T)])}
+    return {
+        "seed": s.seed,
+        "final_error": rep.final_error,
+        "iterations": rep.iterations,
+        "seconds": time.perf_counter() - t0,
+        "z": np.stack([est.atVector(Z(t)) for t in range(s.T)]),
+    }
 
 
 def worker_pid(_item) -> int:

@@ -7,7 +7,7 @@ import os
 import sys
 import time
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 DESCRIPTION = """\
 Optimise a 2D or 3D pose graph stored as a g2o or TORO text file with GTSAM, as a
@@ -136,7 +136,8 @@ def _ms(seconds: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from jlaw_gtsam import posegraph as pgm
+    from jlaw_gtsam.slam import g2o
+    from jlaw_gtsam.slam import posegraph as pgm
 
     isam_only = {
         "--relinearize-threshold": args.relinearize_threshold,
@@ -156,15 +157,18 @@ def run(args: argparse.Namespace) -> int:
         if os.path.isdir(args.output):
             raise JlawError(f"{args.output}: is a directory")
 
-    path = args.input if args.input is not None else pgm.default_dataset()
+    path = args.input if args.input is not None else g2o.default_dataset()
     t_load = time.perf_counter()
-    pg = pgm.load_pose_graph(path)
+    pg = g2o.load_pose_graph(path)
     t_load = time.perf_counter() - t_load
 
     out = sys.stdout
     print(f"input:          {pg.path}", file=out)
     source = "from the file's vertices" if pg.initial_source == "vertices" else "composed along the edges"
-    print(f"poses:          {pg.num_poses} ({'3D, Pose3' if pg.is3d else '2D, Pose2'}; initial estimate {source})", file=out)
+    print(
+        f"poses:          {pg.num_poses} ({'3D, Pose3' if pg.is3d else '2D, Pose2'}; initial estimate {source})",
+        file=out,
+    )
     print(f"factors:        {pg.num_factors} ({pg.num_edges} edges + prior on pose {pg.first_key})", file=out)
     print(f"load time:      {t_load:.2f} s", file=out)
     out.flush()
@@ -186,8 +190,12 @@ def run(args: argparse.Namespace) -> int:
                 bar.update(done - bar.n)
 
         try:
-            result = pgm.solve_isam2(
-                pg, progress=progress, relinearize_threshold=threshold, relinearize_skip=skip, final_updates=final_updates
+            values, result = pgm.solve_isam2(
+                pg,
+                progress=progress,
+                relinearize_threshold=threshold,
+                relinearize_skip=skip,
+                final_updates=final_updates,
             )
         finally:
             if bar is not None:
@@ -201,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
             if not args.quiet:
                 print(f"  LM iteration {iteration:3d}: error {error:.6g}", file=sys.stderr, flush=True)
 
-        result = pgm.solve_batch(pg, max_iterations=max_iterations, progress=progress)
+        values, result = pgm.solve_batch(pg, max_iterations=max_iterations, progress=progress)
 
     print(f"initial error:  {result.initial_error:.9g}", file=out)
     print(f"final error:    {result.final_error:.9g}", file=out)
@@ -210,14 +218,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"iterations:     {result.iterations} ({state})", file=out)
     else:
         extra = result.iterations - len(result.step_seconds)
-        print(f"steps:          {len(result.step_seconds)} updates" + (f" + {extra} final updates" if extra else ""), file=out)
+        print(
+            f"steps:          {len(result.step_seconds)} updates" + (f" + {extra} final updates" if extra else ""),
+            file=out,
+        )
     print(f"solve time:     {result.seconds:.2f} s", file=out)
     if result.step_seconds:
         s = result.latency_summary()
         print(f"step latency:   median {_ms(s['median'])}, p95 {_ms(s['p95'])}, max {_ms(s['max'])}", file=out)
 
     if args.output is not None:
-        written = pgm.write_pose_graph(pg, result.values, args.output)
+        written = g2o.write_pose_graph(pg, values, args.output)
         print(f"output:         {written}", file=out)
     else:
         print("output:         not written (use -o OUT)", file=out)

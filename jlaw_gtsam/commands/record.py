@@ -5,36 +5,43 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "record", help="record episodes of an environment into an HDF5 recording",
+        "record",
+        help="record episodes of an environment into an HDF5 recording",
         description="Record episodes into the stable-worldmodel HDF5 layout (flat columns pixels, action, "
-                    "proprio, state, episode_idx, step_idx plus ep_len / ep_offset), readable by "
-                    "jlaw_gtsam.data.recording.Recording and by stable-worldmodel.")
+        "proprio, state, episode_idx, step_idx plus ep_len / ep_offset), readable by "
+        "jlaw_gtsam.data.recording.Recording and by stable-worldmodel.",
+    )
     envs = p.add_subparsers(dest="env", metavar="ENV")
     envs.required = True
     q = envs.add_parser(
-        "pusht", help="PushT (gym-pusht, real pymunk physics) driven by a scripted pushing policy",
+        "pusht",
+        help="PushT (gym-pusht, real pymunk physics) driven by a scripted pushing policy",
         description="Runs gym_pusht/PushT-v0 (10 Hz, PD-controlled agent, absolute target actions in "
-                    "[0, 512]^2) under a scripted policy that pushes the T block, orbits it, pushes it back and "
-                    "orbits again, so that the agent and the block return near earlier states (revisits). "
-                    "Each row holds the observation before an action and that action. Deterministic for a "
-                    "given --seed. State: agent xy, block xy, block angle, agent velocity; proprio: agent xy "
-                    "and velocity.")
+        "[0, 512]^2) under a scripted policy that pushes the T block, orbits it, pushes it back and "
+        "orbits again, so that the agent and the block return near earlier states (revisits). "
+        "Each row holds the observation before an action and that action. Deterministic for a "
+        "given --seed. State: agent xy, block xy, block angle, agent velocity; proprio: agent xy "
+        "and velocity.",
+    )
     q.add_argument("-o", "--output", required=True, metavar="OUT.h5", help="the HDF5 file to write (atomically)")
     q.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
     q.add_argument("--steps", type=int, default=300, help="steps per episode, at least 2 (default 300)")
     q.add_argument("--seed", type=int, default=0, help="seed of initial states and policy noise (default 0)")
-    q.add_argument("--image-size", type=int, default=96, help="side of the square RGB frames in pixels "
-                                                              "(default 96)")
+    q.add_argument("--image-size", type=int, default=96, help="side of the square RGB frames in pixels (default 96)")
     q.add_argument("--state-only", action="store_true", help="record no pixels (several times faster)")
-    q.add_argument("--compression", choices=("gzip", "lzf", "blosc", "none"), default="gzip",
-                   help="HDF5 compression of the columns (default gzip: about 0.6 MB per 1000 steps of 96x96 "
-                        "frames, lzf about 2.3 MB, blosc (LZ4, as stable-worldmodel writes; needs hdf5plugin to "
-                        "read) about 0.7 MB, none about 28 MB)")
+    q.add_argument(
+        "--compression",
+        choices=("gzip", "lzf", "blosc", "none"),
+        default="gzip",
+        help="HDF5 compression of the columns (default gzip: about 0.6 MB per 1000 steps of 96x96 "
+        "frames, lzf about 2.3 MB, blosc (LZ4, as stable-worldmodel writes; needs hdf5plugin to "
+        "read) about 0.7 MB, none about 28 MB)",
+    )
     q.add_argument("--force", action="store_true", help="replace OUT.h5 if it exists")
     q.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     q.set_defaults(handler=run_pusht)
@@ -57,21 +64,35 @@ def run_pusht(args) -> int:
     if out.exists() and not out.is_file():
         raise JlawError(f"{out} exists and is not a file")
 
-    from jlaw_gtsam.data.pusht import find_revisits, record_pusht
+    from jlaw_gtsam.data.pusht import record_pusht
     from jlaw_gtsam.data.recording import Recording
+    from jlaw_gtsam.data.revisits import find_state_revisits
 
     obs_type = "state" if args.state_only else "pixels_agent_pos"
-    info = record_pusht(out, episodes=args.episodes, steps=args.steps, seed=args.seed, image_size=args.image_size,
-                        obs_type=obs_type, compression=None if args.compression == "none" else args.compression,
-                        progress=not args.quiet)
+    info = record_pusht(
+        out,
+        episodes=args.episodes,
+        steps=args.steps,
+        seed=args.seed,
+        image_size=args.image_size,
+        obs_type=obs_type,
+        compression=None if args.compression == "none" else args.compression,
+        progress=not args.quiet,
+    )
     if not args.quiet:
         with Recording.open(out, require=("action", "proprio", "state")) as rec:
-            revisits = find_revisits(rec)
+            revisits = find_state_revisits(rec)
         per = revisits.within_episode().per_episode(args.episodes)
-        print(f"wrote {out}: {info.episodes} episodes x {info.steps} steps ({info.total_steps} steps) in "
-              f"{info.seconds:.1f} s, {info.steps_per_second:.0f} steps/s, {info.file_bytes / 1e6:.2f} MB "
-              f"({info.bytes_per_1000_steps / 1e6:.2f} MB per 1000 steps)", file=sys.stderr)
-        print(f"revisits (block within 20, angle within pi/9, agent within 20, gap >= 20 steps): "
-              f"{len(revisits.within_episode())} within episodes (min {per.min()}, mean {per.mean():.1f}, "
-              f"max {per.max()} per episode), {len(revisits.across_episodes())} across episodes", file=sys.stderr)
+        print(
+            f"wrote {out}: {info.episodes} episodes x {info.steps} steps ({info.total_steps} steps) in "
+            f"{info.seconds:.1f} s, {info.steps_per_second:.0f} steps/s, {info.file_bytes / 1e6:.2f} MB "
+            f"({info.bytes_per_1000_steps / 1e6:.2f} MB per 1000 steps)",
+            file=sys.stderr,
+        )
+        print(
+            f"revisits (block within 20, angle within pi/9, agent within 20, gap >= 20 steps): "
+            f"{len(revisits.within_episode())} within episodes (min {per.min()}, mean {per.mean():.1f}, "
+            f"max {per.max()} per episode), {len(revisits.across_episodes())} across episodes",
+            file=sys.stderr,
+        )
     return 0

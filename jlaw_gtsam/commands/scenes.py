@@ -5,37 +5,50 @@ from __future__ import annotations
 import sys
 import time
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "scenes", help="render stand-in dynamic-room scenes in the TUM RGB-D layout",
+        "scenes",
+        help="render stand-in dynamic-room scenes in the TUM RGB-D layout",
         description="Stand-in scenes for WildGS-style data: a textured room (photographs from scikit-image) with "
-                    "moving boxes, seen by a hand-held camera flying several laps, rendered headless on the CPU "
-                    "(moderngl on EGL). Each scene is a TUM-layout directory (rgb/, depth/, rgb.txt, depth.txt, "
-                    "groundtruth.txt) plus odometry.txt (drifting simulated odometry) and scene.json.")
+        "moving boxes, seen by a hand-held camera flying several laps, rendered headless on the CPU "
+        "(moderngl on EGL). Each scene is a TUM-layout directory (rgb/, depth/, rgb.txt, depth.txt, "
+        "groundtruth.txt) plus odometry.txt (drifting simulated odometry) and scene.json.",
+    )
     ssub = p.add_subparsers(dest="scenes_command", metavar="ACTION")
     ssub.required = True
-    g = ssub.add_parser("generate", help="render a set of scenes into a directory",
-                        description="Renders scenes scene_00, scene_01, ... under DIR (the first half split "
-                                    "'train', the rest 'test') and DIR/index.json. Deterministic: the same seed gives "
-                                    "identical pixels; scenes already there with the same parameters are kept.")
-    g.add_argument("-o", "--output", required=True, metavar="DIR",
-                   help="output directory (created if its parent exists)")
+    g = ssub.add_parser(
+        "generate",
+        help="render a set of scenes into a directory",
+        description="Renders scenes scene_00, scene_01, ... under DIR (the first half split "
+        "'train', the rest 'test') and DIR/index.json. Deterministic: the same seed gives "
+        "identical pixels; scenes already there with the same parameters are kept.",
+    )
+    g.add_argument(
+        "-o", "--output", required=True, metavar="DIR", help="output directory (created if its parent exists)"
+    )
     g.add_argument("--frames", type=int, default=600, help="frames per scene, at 30 fps (default 600)")
     g.add_argument("--size", type=int, default=128, help="image width = height in pixels (default 128)")
     g.add_argument("--scenes", type=int, default=8, help="number of scenes (default 8: 4 train, 4 test)")
     g.add_argument("--seed", type=int, default=0, help="base seed; scene i is drawn from (seed, i) (default 0)")
-    g.add_argument("--supersample", type=int, default=2,
-                   help="render at this many times the resolution and filter down (anti-aliasing; default 2)")
+    g.add_argument(
+        "--supersample",
+        type=int,
+        default=2,
+        help="render at this many times the resolution and filter down (anti-aliasing; default 2)",
+    )
     g.add_argument("--no-depth", action="store_true", help="skip depth images (no depth/ and depth.txt)")
     g.add_argument("--overwrite", action="store_true", help="replace scenes generated with other parameters")
     g.add_argument("--quiet", action="store_true", help="no progress bar or messages")
     g.set_defaults(handler=run_generate)
-    i = ssub.add_parser("info", help="check and summarise a generated scene set",
-                        description="Loads every scene listed in DIR/index.json (validating the files) and prints "
-                                    "frames, split, distractors, odometry drift and revisit counts.")
+    i = ssub.add_parser(
+        "info",
+        help="check and summarise a generated scene set",
+        description="Loads every scene listed in DIR/index.json (validating the files) and prints "
+        "frames, split, distractors, odometry drift and revisit counts.",
+    )
     i.add_argument("directory", metavar="DIR")
     i.set_defaults(handler=run_info)
 
@@ -48,9 +61,18 @@ def run_generate(args) -> int:
 
     say = None if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
-    paths = generate_scenes(args.output, frames=args.frames, size=args.size, scenes=args.scenes, seed=args.seed,
-                            depth=not args.no_depth, supersample=args.supersample, overwrite=args.overwrite,
-                            progress=not args.quiet, say=say)
+    paths = generate_scenes(
+        args.output,
+        frames=args.frames,
+        size=args.size,
+        scenes=args.scenes,
+        seed=args.seed,
+        depth=not args.no_depth,
+        supersample=args.supersample,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+        say=say,
+    )
     if say:
         say(f"{len(paths)} scenes in {args.output} ({time.perf_counter() - t0:.1f} s)")
     return 0
@@ -59,13 +81,18 @@ def run_generate(args) -> int:
 def run_info(args) -> int:
     import numpy as np
 
-    from jlaw_gtsam.data.scenes import compose, find_revisits, load_scenes
+    from jlaw_gtsam.core.lie import dead_reckon
+    from jlaw_gtsam.data.revisits import find_pose_revisits
+    from jlaw_gtsam.data.scenes import load_scenes
 
-    print(f"{'scene':<10} {'split':<6} {'frames':>6} {'dropped':>7} {'distr.':>6} {'odo end err m':>13} "
-          f"{'revisits':>8}")
+    print(
+        f"{'scene':<10} {'split':<6} {'frames':>6} {'dropped':>7} {'distr.':>6} {'odo end err m':>13} {'revisits':>8}"
+    )
     for s in load_scenes(args.directory):
-        dead = compose(s.poses[0], s.odometry)
+        dead = dead_reckon(s.poses[0], s.odometry)
         err = float(np.linalg.norm(dead[-1, :3, 3] - s.poses[-1, :3, 3]))
-        print(f"{s.sequence.root.name:<10} {s.split:<6} {len(s):>6} {s.sequence.dropped:>7} "
-              f"{s.meta['distractors']:>6} {err:>13.3f} {len(find_revisits(s.poses)):>8}")
+        print(
+            f"{s.sequence.root.name:<10} {s.split:<6} {len(s):>6} {s.sequence.dropped:>7} "
+            f"{s.meta['distractors']:>6} {err:>13.3f} {len(find_pose_revisits(s.poses)):>8}"
+        )
     return 0

@@ -4,38 +4,52 @@ from __future__ import annotations
 
 import sys
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "smooth", help="smooth every step's latent of a recording with windowed latent factor graphs",
+        "smooth",
+        help="smooth every step's latent of a recording with windowed latent factor graphs",
         description="Encodes every frame with the checkpoint's frozen encoder (pixels are resized to its input "
-                    "size), cuts each episode into windows of --window frames at the checkpoint's frameskip "
-                    "(one chain per phase, so every raw step is covered once), solves each window's latent graph "
-                    "(observations where the mask keeps them + transitions [+ state revisit loops, landmarks, "
-                    "proprio coupling]) and writes OUT.h5 with a 'latent' column (one row per step, ep_len / "
-                    "ep_offset layout) and per-window metrics. The input is opened read-only; OUT.h5 appears "
-                    "only when complete (finished windows are kept in OUT.h5.partial/ for --resume).")
+        "size), cuts each episode into windows of --window frames at the checkpoint's frameskip "
+        "(one chain per phase, so every raw step is covered once), solves each window's latent graph "
+        "(observations where the mask keeps them + transitions [+ state revisit loops, landmarks, "
+        "proprio coupling]) and writes OUT.h5 with a 'latent' column (one row per step, ep_len / "
+        "ep_offset layout) and per-window metrics. The input is opened read-only; OUT.h5 appears "
+        "only when complete (finished windows are kept in OUT.h5.partial/ for --resume).",
+    )
     p.add_argument("recording", metavar="RECORDING.h5", help="input recording (never modified)")
     p.add_argument("-o", "--output", required=True, metavar="OUT.h5", help="output HDF5 file")
     p.add_argument("--checkpoint", metavar="DIR", help="checkpoint directory (default: the shipped PushT one)")
     p.add_argument("--episodes", metavar="LIST", help="comma-separated episode indices (default: all)")
     p.add_argument("--window", type=int, default=16, help="frames per window (default 16)")
-    p.add_argument("--mask", default="none", help="hide visual observations: none (default), random:P (each step "
-                                                  "hidden with probability P) or outage:N (last N frames)")
+    p.add_argument(
+        "--mask",
+        default="none",
+        help="hide visual observations: none (default), random:P (each step "
+        "hidden with probability P) or outage:N (last N frames)",
+    )
     p.add_argument("--mask-seed", type=int, default=0, help="seed of random masks (default 0)")
-    p.add_argument("--loops", choices=("none", "state"), default="none",
-                   help="latent loop factors: none (default) or state-derived revisits (needs a state column)")
-    p.add_argument("--landmarks", action="store_true",
-                   help="landmark variables of a place map built from the recording's states")
+    p.add_argument(
+        "--loops",
+        choices=("none", "state"),
+        default="none",
+        help="latent loop factors: none (default) or state-derived revisits (needs a state column)",
+    )
+    p.add_argument(
+        "--landmarks", action="store_true", help="landmark variables of a place map built from the recording's states"
+    )
     p.add_argument("--coupling", action="store_true", help="proprio coupling factors z_t - h(s_t) at the hidden steps")
     p.add_argument("--couple-weight", type=float, default=3.0, help="coupling weight (default 3)")
     p.add_argument("--loop-weight", type=float, default=20.0, help="loop weight (default 20)")
     p.add_argument("--loop-cauchy", type=float, default=0.5, help="loop Cauchy scale (default 0.5)")
     p.add_argument("--obs-sigma", type=float, help="observation sigma (default 0.5 x the transition sigma)")
-    p.add_argument("--pred-sigma", type=float,
-                   help="transition sigma (default: RMS one-step residual on the recording's observed steps)")
+    p.add_argument(
+        "--pred-sigma",
+        type=float,
+        help="transition sigma (default: RMS one-step residual on the recording's observed steps)",
+    )
     p.add_argument("--max-iterations", type=int, default=30, help="LM iterations per window (default 30)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1; 0 = one per core)")
     p.add_argument("--resume", action="store_true", help="continue from the finished windows of OUT.h5.partial/")
@@ -57,26 +71,50 @@ def _episodes(spec):
 
 
 def run(args) -> int:
-    from jlaw_gtsam.smooth import SmoothOptions, smooth_recording
+    from jlaw_gtsam.pipelines.smooth import SmoothOptions, smooth_recording
 
     if args.workers < 0:
         raise JlawError(f"--workers must be >= 0, got {args.workers}")
-    opts = SmoothOptions(window=args.window, mask=args.mask, mask_seed=args.mask_seed, loops=args.loops,
-                         landmarks=args.landmarks, coupling=args.coupling, couple_weight=args.couple_weight,
-                         obs_sigma=args.obs_sigma, pred_sigma=args.pred_sigma, loop_weight=args.loop_weight,
-                         loop_cauchy=args.loop_cauchy, max_iterations=args.max_iterations).validate()
+    opts = SmoothOptions(
+        window=args.window,
+        mask=args.mask,
+        mask_seed=args.mask_seed,
+        loops=args.loops,
+        landmarks=args.landmarks,
+        coupling=args.coupling,
+        couple_weight=args.couple_weight,
+        obs_sigma=args.obs_sigma,
+        pred_sigma=args.pred_sigma,
+        loop_weight=args.loop_weight,
+        loop_cauchy=args.loop_cauchy,
+        max_iterations=args.max_iterations,
+    ).validate()
 
     def say(msg):
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
 
-    s = smooth_recording(args.recording, args.output, checkpoint=args.checkpoint, episodes=_episodes(args.episodes),
-                         options=opts, workers=None if args.workers == 0 else args.workers, resume=args.resume,
-                         force=args.force, progress=not args.quiet, say=say)
+    s = smooth_recording(
+        args.recording,
+        args.output,
+        checkpoint=args.checkpoint,
+        episodes=_episodes(args.episodes),
+        options=opts,
+        workers=None if args.workers == 0 else args.workers,
+        resume=args.resume,
+        force=args.force,
+        progress=not args.quiet,
+        say=say,
+    )
     if not args.quiet:
-        hid = "" if s["latent_rmse_hidden"] != s["latent_rmse_hidden"] else \
-            f", hidden steps {s['latent_rmse_hidden']:.4f}"
-        print(f"wrote {s['output']}: {s['episodes']} episode(s), {s['steps']} steps, {s['windows']} windows in "
-              f"{s['seconds']:.1f} s; latent RMSE vs encoder targets: all steps {s['latent_rmse_all']:.4f}{hid}",
-              file=sys.stderr)
+        hid = (
+            ""
+            if s["latent_rmse_hidden"] != s["latent_rmse_hidden"]
+            else f", hidden steps {s['latent_rmse_hidden']:.4f}"
+        )
+        print(
+            f"wrote {s['output']}: {s['episodes']} episode(s), {s['steps']} steps, {s['windows']} windows in "
+            f"{s['seconds']:.1f} s; latent RMSE vs encoder targets: all steps {s['latent_rmse_all']:.4f}{hid}",
+            file=sys.stderr,
+        )
     return 0

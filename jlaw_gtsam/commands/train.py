@@ -5,23 +5,28 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("train", help="train a world model (and measurement decoder) on a recording",
-                       description="Train the J-LAW networks on a recording and write a checkpoint directory.")
+    p = sub.add_parser(
+        "train",
+        help="train a world model (and measurement decoder) on a recording",
+        description="Train the J-LAW networks on a recording and write a checkpoint directory.",
+    )
     envs = p.add_subparsers(dest="env", metavar="ENV")
     envs.required = True
     q = envs.add_parser(
-        "pusht", help="PushT: JEPA encoder + predictor (Phase 1), then the proprio decoder h(s_t) (Phase 2)",
+        "pusht",
+        help="PushT: JEPA encoder + predictor (Phase 1), then the proprio decoder h(s_t) (Phase 2)",
         description="Phase 1 trains a small CNN encoder (64 px input, D = 64) and an MLP predictor with the "
-                    "JEPA loss + SIGReg on frames --frameskip raw steps apart (LeWM: 5, the predictor sees the 5 "
-                    "raw actions concatenated, 10 inputs). Phase 2 freezes the encoder and fits h(proprio) ~ "
-                    "E(o_t). Episodes of the split's train part only are used for fitting (the split is the "
-                    "one the PushT experiments use: jlaw_gtsam.data.windows.split_episodes with --split-seed). "
-                    "Writes a checkpoint directory (config.json + safetensors) readable by "
-                    "jlaw_gtsam.models.checkpoint.load_checkpoint.")
+        "JEPA loss + SIGReg on frames --frameskip raw steps apart (LeWM: 5, the predictor sees the 5 "
+        "raw actions concatenated, 10 inputs). Phase 2 freezes the encoder and fits h(proprio) ~ "
+        "E(o_t). Episodes of the split's train part only are used for fitting (the split is the "
+        "one the PushT experiments use: jlaw_gtsam.data.windows.split_episodes with --split-seed). "
+        "Writes a checkpoint directory (config.json + safetensors) readable by "
+        "jlaw_gtsam.models.checkpoint.load_checkpoint.",
+    )
     q.add_argument("recording", metavar="RECORDING.h5", help="a recording made by `jlaw record pusht`")
     q.add_argument("-o", "--output", required=True, metavar="CKPT_DIR", help="checkpoint directory to write")
     q.add_argument("--steps", type=int, default=1500, help="Phase 1 optimisation steps (default 1500)")
@@ -52,17 +57,31 @@ def run_pusht(args) -> int:
         raise JlawError(f"{out} exists; pass --force to replace it")
     if not out.resolve().parent.is_dir():
         raise JlawError(f"output directory {out.resolve().parent} does not exist")
-    from jlaw_gtsam.pusht_pipeline import train_pusht
+    from jlaw_gtsam.pipelines.pusht import train_pusht
 
     def say(msg):
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
 
-    info = train_pusht(args.recording, out, steps=args.steps, decoder_steps=args.decoder_steps,
-                       batch_size=args.batch_size, frameskip=args.frameskip, image_size=args.image_size,
-                       latent_dim=args.latent_dim, seed=args.seed, split_seed=args.split_seed,
-                       threads=args.threads, device=args.device, progress=not args.quiet, say=say)
-    print(f"wrote {out}: phase 1 {info['phase1_seconds']:.0f} s (val pred MSE {info['val_pred_mse']:.4f} vs "
-          f"identity {info['val_identity_mse']:.4f}), phase 2 {info['phase2_seconds']:.0f} s "
-          f"(val MSE {info['decoder_val_mse']:.4f})")
+    info = train_pusht(
+        args.recording,
+        out,
+        steps=args.steps,
+        decoder_steps=args.decoder_steps,
+        batch_size=args.batch_size,
+        frameskip=args.frameskip,
+        image_size=args.image_size,
+        latent_dim=args.latent_dim,
+        seed=args.seed,
+        split_seed=args.split_seed,
+        threads=args.threads,
+        device=args.device,
+        progress=not args.quiet,
+        say=say,
+    )
+    print(
+        f"wrote {out}: phase 1 {info['phase1_seconds']:.0f} s (val pred MSE {info['val_pred_mse']:.4f} vs "
+        f"identity {info['val_identity_mse']:.4f}), phase 2 {info['phase2_seconds']:.0f} s "
+        f"(val MSE {info['decoder_val_mse']:.4f})"
+    )
     return 0

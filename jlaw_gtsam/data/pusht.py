@@ -18,8 +18,8 @@ The scripted policy (``ScriptedPusher``) cycles through waypoint routes:
 it pushes the block from one side, orbits it one to two laps (the block
 rests meanwhile, so the agent comes back to where it was a lap earlier),
 pushes it back the way it came and orbits again, so that both the agent and
-the block return near earlier states: revisits that ``find_revisits`` finds
-from the state column. A block too close to a wall for a clean orbit is
+the block return near earlier states: revisits that `jlaw_gtsam.data.revisits.find_state_revisits`
+finds from the state column. A block too close to a wall for a clean orbit is
 first pushed towards the middle.
 
 Pure numpy / gymnasium: nothing here knows of GTSAM.
@@ -32,10 +32,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 ENV_ID = "gym_pusht/PushT-v0"
 FPS = 10
@@ -44,21 +45,28 @@ OBS_TYPES = ("pixels_agent_pos", "state")
 #: the T's farthest point from its centre of gravity, and the agent's radius (gym-pusht geometry)
 BLOCK_REACH = 76.5
 AGENT_RADIUS = 15.0
-_COG_LOCAL = 45.0   # the centre of gravity lies 45 units from the body origin along the stem
-_MARGIN = 25.0      # keep targets this far inside the walls
+_COG_LOCAL = 45.0  # the centre of gravity lies 45 units from the body origin along the stem
+_MARGIN = 25.0  # keep targets this far inside the walls
 
 
 # --------------------------------------------------------------------------- environment
 
-def make_env(obs_type: str = "pixels_agent_pos", image_size: int = 96, max_episode_steps: int = 10_000):
+
+def make_env(obs_type: str = "pixels_agent_pos", image_size: int = 96, max_episode_steps: int = 10_000) -> Any:
     """A ``gym_pusht/PushT-v0`` environment rendering ``image_size`` x ``image_size`` RGB observations."""
     if obs_type not in OBS_TYPES:
         raise JlawError(f"obs_type must be one of {', '.join(OBS_TYPES)}, got {obs_type!r}")
-    import gymnasium as gym
     import gym_pusht  # noqa: F401  (registers the environment)
+    import gymnasium as gym
 
-    return gym.make(ENV_ID, obs_type=obs_type, render_mode="rgb_array", observation_width=int(image_size),
-                    observation_height=int(image_size), max_episode_steps=int(max_episode_steps))
+    return gym.make(
+        ENV_ID,
+        obs_type=obs_type,
+        render_mode="rgb_array",
+        observation_width=int(image_size),
+        observation_height=int(image_size),
+        max_episode_steps=int(max_episode_steps),
+    )
 
 
 def state_from_info(info: dict) -> np.ndarray:
@@ -83,6 +91,7 @@ def block_cog(state: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- scripted policy
+
 
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v)
@@ -146,14 +155,16 @@ class ScriptedPusher:
             # first bring the block back to where a full orbit fits (it never touches the walls)
             room = np.clip(cog, _MARGIN + radius + 10.0, ARENA - _MARGIN - radius - 10.0) - cog
             self.phase_log.append((self._t, "centre"))
-            self._queue += self._push(agent, cog, _unit(room), min(float(np.linalg.norm(room)) + 20.0, 200.0),
-                                      radius, speed)
+            self._queue += self._push(
+                agent, cog, _unit(room), min(float(np.linalg.norm(room)) + 20.0, 200.0), radius, speed
+            )
             return
         self._phase += 1
         self.phase_log.append((self._t, kind))
         if kind == "orbit":
-            self._queue += self._orbit(agent, cog, radius, speed, self.rng.uniform(*self.laps),
-                                       self.rng.choice([-1.0, 1.0]))
+            self._queue += self._orbit(
+                agent, cog, radius, speed, self.rng.uniform(*self.laps), self.rng.choice([-1.0, 1.0])
+            )
             return
         if kind == "push" or self._last_push is None:
             length = self.rng.uniform(*self.push)
@@ -184,22 +195,24 @@ class ScriptedPusher:
 
     def _push(self, agent, cog, d, length, radius, speed) -> list[np.ndarray]:
         phi0 = float(np.arctan2(*(agent - cog)[::-1]))
-        phi1 = float(np.arctan2(-d[1], -d[0]))                      # behind the block, opposite to d
-        delta = (phi1 - phi0 + np.pi) % (2 * np.pi) - np.pi            # the shorter way round
+        phi1 = float(np.arctan2(-d[1], -d[0]))  # behind the block, opposite to d
+        delta = (phi1 - phi0 + np.pi) % (2 * np.pi) - np.pi  # the shorter way round
         route = _line(agent, self._circle_point(cog, radius, phi0), speed)
         steps = int(np.ceil(abs(delta) * radius / speed))
         route += [self._circle_point(cog, radius, phi0 + delta * k / max(steps, 1)) for k in range(1, steps + 1)]
         start = route[-1] if route else agent
         end = np.clip(cog + d * (length - 50.0), _MARGIN, ARENA - _MARGIN)  # contact 30-90 before the cog
-        route += _line(start, end, speed * 0.6)                       # push slowly
-        route += _line(end, end - d * 40.0, speed)                     # back off
+        route += _line(start, end, speed * 0.6)  # push slowly
+        route += _line(end, end - d * 40.0, speed)  # back off
         return route
 
 
 # --------------------------------------------------------------------------- recording
 
-def rollout(env, policy: Callable[[np.ndarray], np.ndarray], steps: int, seed: int,
-            obs_type: str = "pixels_agent_pos") -> dict[str, np.ndarray]:
+
+def rollout(
+    env, policy: Callable[[np.ndarray], np.ndarray], steps: int, seed: int, obs_type: str = "pixels_agent_pos"
+) -> dict[str, np.ndarray]:
     """One episode of ``steps`` rows: (o_t, a_t) for t < steps, with real PushT physics."""
     obs, info = env.reset(seed=int(seed))
     if hasattr(policy, "reset"):
@@ -247,10 +260,18 @@ def episode_seeds(seed: int, episodes: int) -> np.ndarray:
     return np.random.SeedSequence(int(seed)).generate_state(int(episodes), dtype=np.uint32).astype(np.int64)
 
 
-def record_pusht(path: str | os.PathLike, episodes: int = 10, steps: int = 300, seed: int = 0, *,
-                 image_size: int = 96, obs_type: str = "pixels_agent_pos", compression: str | None = "gzip",
-                 progress: bool | Callable[[int], None] = True,
-                 policy_factory: Callable[[int], Callable] | None = None) -> PushTRecordingInfo:
+def record_pusht(
+    path: str | os.PathLike,
+    episodes: int = 10,
+    steps: int = 300,
+    seed: int = 0,
+    *,
+    image_size: int = 96,
+    obs_type: str = "pixels_agent_pos",
+    compression: str | None = "gzip",
+    progress: bool | Callable[[int], None] = True,
+    policy_factory: Callable[[int], Callable] | None = None,
+) -> PushTRecordingInfo:
     """Record ``episodes`` PushT episodes of ``steps`` steps each into ``path`` (HDF5, written atomically).
 
     ``seed`` fixes the initial states (environment reset seeds) and the
@@ -273,18 +294,25 @@ def record_pusht(path: str | os.PathLike, episodes: int = 10, steps: int = 300, 
     seeds = episode_seeds(seed, episodes)
     env = make_env(obs_type, image_size, max_episode_steps=steps + 1)
     attrs = {
-        "source": ENV_ID, "env_package": f"gym-pusht {_version('gym-pusht')}", "fps": FPS, "frameskip": 1,
-        "seed": int(seed), "obs_type": obs_type, "image_size": int(image_size) if obs_type != "state" else 0,
+        "source": ENV_ID,
+        "env_package": f"gym-pusht {_version('gym-pusht')}",
+        "fps": FPS,
+        "frameskip": 1,
+        "seed": int(seed),
+        "obs_type": obs_type,
+        "image_size": int(image_size) if obs_type != "state" else 0,
         "policy": "jlaw ScriptedPusher (push / orbit / push back / orbit)" if policy_factory is None else "custom",
         "action_space": "absolute agent target xy in [0, 512]^2, PD control",
         "state_fields": "agent_x agent_y block_x block_y block_angle agent_vx agent_vy",
         "proprio_fields": "agent_x agent_y agent_vx agent_vy",
-        "episode_seeds": seeds, "created_by": f"jlaw_gtsam {_version('jlaw_gtsam')}",
+        "episode_seeds": seeds,
+        "created_by": f"jlaw_gtsam {_version('jlaw_gtsam')}",
     }
     require = ("action", "proprio", "state") + (("pixels",) if obs_type != "state" else ())
     bar = None
     if progress is True:
         from tqdm import tqdm
+
         bar = tqdm(total=episodes * steps, unit="step", desc=f"PushT -> {Path(path).name}", dynamic_ncols=True)
     t0 = time.perf_counter()
     try:
@@ -302,6 +330,7 @@ def record_pusht(path: str | os.PathLike, episodes: int = 10, steps: int = 300, 
 
 def _version(package: str) -> str:
     from importlib.metadata import PackageNotFoundError, version
+
     try:
         return version(package)
     except PackageNotFoundError:
@@ -325,119 +354,3 @@ class _Counted:
         elif callable(self.progress):
             self.progress(1)
         return action
-
-
-# --------------------------------------------------------------------------- revisits
-
-@dataclass
-class Revisits:
-    """Revisit pairs (i, j), i earlier than j, found from the state column (global rows and episode/step)."""
-
-    rows: np.ndarray         # (K, 2) global rows
-    episode: np.ndarray      # (K, 2)
-    step: np.ndarray         # (K, 2)
-    block_dist: np.ndarray   # (K,) block xy distance
-    angle_diff: np.ndarray   # (K,) circular block angle difference, radians
-    agent_dist: np.ndarray   # (K,) agent xy distance
-
-    def __len__(self) -> int:
-        return len(self.rows)
-
-    @property
-    def within(self) -> np.ndarray:
-        """(K,) True where both rows are in the same episode."""
-        return self.episode[:, 0] == self.episode[:, 1]
-
-    def subset(self, keep: np.ndarray) -> Revisits:
-        return Revisits(self.rows[keep], self.episode[keep], self.step[keep], self.block_dist[keep],
-                        self.angle_diff[keep], self.agent_dist[keep])
-
-    def within_episode(self) -> Revisits:
-        return self.subset(self.within)
-
-    def across_episodes(self) -> Revisits:
-        return self.subset(~self.within)
-
-    def per_episode(self, num_episodes: int) -> np.ndarray:
-        """Number of pairs whose later row j lies in each episode."""
-        return np.bincount(self.episode[:, 1], minlength=num_episodes)
-
-
-def angle_difference(a, b) -> np.ndarray:
-    """Circular difference |a - b| wrapped into [0, pi]."""
-    d = np.abs((np.asarray(a) - np.asarray(b) + np.pi) % (2 * np.pi) - np.pi)
-    return d
-
-
-def find_revisits(states, episode_idx=None, *, block_tol: float = 20.0, angle_tol: float = np.pi / 9,
-                  agent_tol: float = 20.0, min_gap: int = 20, across: bool = True) -> Revisits:
-    """Pairs of rows where the scene comes back: block xy within ``block_tol``, block angle within
-    ``angle_tol`` (circular), agent xy within ``agent_tol``.
-
-    ``states``: (N, 7) state rows, or a ``Recording`` (its state and episode
-    columns are used). ``episode_idx``: (N,) episode of each row, contiguous
-    (default: one episode). For each row j the closest earlier match i is
-    returned within its episode (``step_j - step_i >= min_gap``) and, with
-    ``across``, the closest match in an earlier episode; "closest" by the sum
-    of squared distances each divided by its tolerance.
-    """
-    if hasattr(states, "column"):
-        rec = states
-        states = rec.column("state")
-        episode_idx = np.repeat(np.arange(rec.num_episodes), rec.ep_len)
-    states = np.asarray(states, dtype=np.float64)
-    if states.ndim != 2 or states.shape[1] < 5:
-        raise JlawError(f"states must be (N, 7) rows (agent xy, block xy, angle, ...), got {states.shape}")
-    n = len(states)
-    ep = np.zeros(n, np.int64) if episode_idx is None else np.asarray(episode_idx, dtype=np.int64)
-    if ep.shape != (n,):
-        raise JlawError(f"episode_idx must have one entry per state row ({n}), got {ep.shape}")
-    if n > 1 and (np.diff(ep) < 0).any():
-        raise JlawError("episode_idx must be non-decreasing (episodes stored one after another)")
-    starts = np.r_[0, np.flatnonzero(np.diff(ep) != 0) + 1] if n else np.zeros(0, np.int64)
-    step = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n])) if n else np.zeros(0, np.int64)
-    for name, tol in (("block_tol", block_tol), ("angle_tol", angle_tol), ("agent_tol", agent_tol)):
-        if not tol > 0:
-            raise JlawError(f"{name} must be positive, got {tol}")
-
-    agent, block, angle = states[:, 0:2], states[:, 2:4], states[:, 4]
-    # hash rows into cells of (block xy, agent xy); matches lie in the 3^4 neighbouring cells
-    keys = np.floor(np.c_[block / block_tol, agent / agent_tol]).astype(np.int64)
-    cells: dict[tuple, np.ndarray] = {}
-    order = np.lexsort(keys.T[::-1])
-    sorted_keys = keys[order]
-    bounds = np.r_[0, np.flatnonzero((np.diff(sorted_keys, axis=0) != 0).any(axis=1)) + 1, n]
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        cells[tuple(sorted_keys[a])] = order[a:b]
-    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * 4, indexing="ij"), -1).reshape(-1, 4)
-
-    found_i, found_j = [], []
-    for key, rows_j in cells.items():
-        neigh = [cells.get(tuple(np.add(key, o))) for o in offsets]
-        cand = np.concatenate([c for c in neigh if c is not None])
-        bd = np.linalg.norm(block[rows_j, None] - block[None, cand], axis=-1)
-        ad = angle_difference(angle[rows_j, None], angle[None, cand])
-        gd = np.linalg.norm(agent[rows_j, None] - agent[None, cand], axis=-1)
-        ok = (bd < block_tol) & (ad < angle_tol) & (gd < agent_tol) & (cand[None, :] < rows_j[:, None])
-        score = (bd / block_tol) ** 2 + (ad / angle_tol) ** 2 + (gd / agent_tol) ** 2
-        same = ep[cand][None, :] == ep[rows_j][:, None]
-        kinds = [ok & same & (step[rows_j][:, None] - step[cand][None, :] >= min_gap)]
-        if across:
-            kinds.append(ok & ~same)
-        for mask in kinds:
-            s = np.where(mask, score, np.inf)
-            best = np.argmin(s, axis=1)
-            hit = np.isfinite(s[np.arange(len(rows_j)), best])
-            found_i.append(cand[best[hit]])
-            found_j.append(rows_j[hit])
-    if found_i:
-        i, j = np.concatenate(found_i), np.concatenate(found_j)
-    else:
-        i = j = np.zeros(0, np.int64)
-    sort = np.lexsort((i, j))
-    i, j = i[sort].astype(np.int64), j[sort].astype(np.int64)
-    return Revisits(rows=np.stack([i, j], 1), episode=np.stack([ep[i], ep[j]], 1),
-                    step=np.stack([step[i], step[j]], 1),
-                    block_dist=np.linalg.norm(block[i] - block[j], axis=-1),
-                    angle_diff=angle_difference(angle[i], angle[j]),
-                    agent_dist=np.linalg.norm(agent[i] - agent[j], axis=-1))

@@ -45,7 +45,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.io import atomic_path
 
 INDEX_DATASETS = ("ep_len", "ep_offset")
 COLUMNS = ("pixels", "action", "proprio", "state", "episode_idx", "step_idx")
@@ -71,6 +72,7 @@ _DESCRIPTIONS = {
 
 
 # --------------------------------------------------------------------------- checks shared by writer and reader
+
 
 def _is_float(dtype) -> bool:
     return np.issubdtype(dtype, np.floating)
@@ -121,6 +123,7 @@ def _first_bad_row(values: np.ndarray, allow_nan_rows: np.ndarray | None = None)
 
 # --------------------------------------------------------------------------- writer
 
+
 def _chunk_rows(row_bytes: int, rows: int | None, episode_len: int) -> int:
     if rows is not None:
         return max(1, int(rows))
@@ -135,8 +138,10 @@ def _filter_args(compression: str | None, opts) -> dict:
         return {}
     if compression == "blosc":
         import hdf5plugin
-        return dict(hdf5plugin.Blosc(cname="lz4", clevel=5 if opts is None else int(opts),
-                                     shuffle=hdf5plugin.Blosc.SHUFFLE))
+
+        return dict(
+            hdf5plugin.Blosc(cname="lz4", clevel=5 if opts is None else int(opts), shuffle=hdf5plugin.Blosc.SHUFFLE)
+        )
     if compression == "gzip":
         return {"compression": "gzip", "compression_opts": 4 if opts is None else int(opts), "shuffle": True}
     return {"compression": "lzf", "shuffle": True}
@@ -155,9 +160,17 @@ class RecordingWriter:
             w.add_episode({"pixels": px, "action": a, "proprio": p, "state": s})
     """
 
-    def __init__(self, path: str | os.PathLike, *, compression: str | None = None, compression_opts=None,
-                 chunk_rows: int | None = None, attrs: Mapping | None = None, validate: bool = True,
-                 require: Iterable[str] = ()):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        compression: str | None = None,
+        compression_opts=None,
+        chunk_rows: int | None = None,
+        attrs: Mapping | None = None,
+        validate: bool = True,
+        require: Iterable[str] = (),
+    ):
         self.path = Path(path)
         self._filters = _filter_args(compression, compression_opts)
         self.compression = compression
@@ -174,7 +187,6 @@ class RecordingWriter:
 
     # context management
     def __enter__(self) -> RecordingWriter:
-        from jlaw_gtsam.io import atomic_path
         stack = ExitStack()
         try:
             self._tmp = stack.enter_context(atomic_path(self.path))
@@ -227,8 +239,9 @@ class RecordingWriter:
         length = max(lengths.values())
         odd = [k for k, n in lengths.items() if n != length]
         if odd:
-            raise JlawError(f"{where}: column lengths differ ("
-                            + ", ".join(f"{k} {n}" for k, n in lengths.items()) + ")")
+            raise JlawError(
+                f"{where}: column lengths differ (" + ", ".join(f"{k} {n}" for k, n in lengths.items()) + ")"
+            )
         if self.validate and length < 2:
             raise JlawError(f"{where} has {length} step(s); an episode needs at least 2")
         cols.setdefault("episode_idx", np.full(length, index, dtype=np.int32))
@@ -256,14 +269,21 @@ class RecordingWriter:
         self._schema = {}
         for name, values in cols.items():
             if values.dtype.kind in "OUS":
-                raise JlawError(f"{where}: column '{name}' holds {values.dtype} values; only numeric columns "
-                                "are written")
+                raise JlawError(
+                    f"{where}: column '{name}' holds {values.dtype} values; only numeric columns are written"
+                )
             _check_column_type(where, name, values.dtype, values.shape)
             trailing = values.shape[1:]
             row_bytes = int(np.prod(trailing, dtype=np.int64)) * values.dtype.itemsize
             chunk = _chunk_rows(row_bytes, self._chunk_rows, len(values))
-            ds = self._file.create_dataset(name, shape=(0, *trailing), maxshape=(None, *trailing),
-                                           dtype=values.dtype, chunks=(chunk, *trailing), **self._filters)
+            ds = self._file.create_dataset(
+                name,
+                shape=(0, *trailing),
+                maxshape=(None, *trailing),
+                dtype=values.dtype,
+                chunks=(chunk, *trailing),
+                **self._filters,
+            )
             if name in _DESCRIPTIONS:
                 ds.attrs["description"] = _DESCRIPTIONS[name]
             self._schema[name] = (values.dtype, trailing)
@@ -272,13 +292,16 @@ class RecordingWriter:
         missing = [k for k in self._schema if k not in cols]
         extra = [k for k in cols if k not in self._schema]
         if missing or extra:
-            raise JlawError(f"{where}: columns differ from episode 0 (missing: {', '.join(missing) or '-'}; "
-                            f"extra: {', '.join(extra) or '-'})")
+            raise JlawError(
+                f"{where}: columns differ from episode 0 (missing: {', '.join(missing) or '-'}; "
+                f"extra: {', '.join(extra) or '-'})"
+            )
         for name, values in cols.items():
             dtype, trailing = self._schema[name]
             if values.shape[1:] != trailing:
-                raise JlawError(f"{where}: column '{name}' has per-step shape {values.shape[1:]}, "
-                                f"episode 0 has {trailing}")
+                raise JlawError(
+                    f"{where}: column '{name}' has per-step shape {values.shape[1:]}, episode 0 has {trailing}"
+                )
             if not np.can_cast(values.dtype, dtype, casting="same_kind"):
                 raise JlawError(f"{where}: column '{name}' is {values.dtype}, episode 0 is {dtype}")
 
@@ -327,10 +350,19 @@ def _attr_value(value):
     return str(value)
 
 
-def write_recording(path: str | os.PathLike, episodes: Iterable[Mapping[str, np.ndarray]] | None = None, *,
-                    columns: Mapping[str, np.ndarray] | None = None, ep_len=None, attrs: Mapping | None = None,
-                    compression: str | None = None, compression_opts=None, chunk_rows: int | None = None,
-                    validate: bool = True, require: Iterable[str] = ()) -> Path:
+def write_recording(
+    path: str | os.PathLike,
+    episodes: Iterable[Mapping[str, np.ndarray]] | None = None,
+    *,
+    columns: Mapping[str, np.ndarray] | None = None,
+    ep_len=None,
+    attrs: Mapping | None = None,
+    compression: str | None = None,
+    compression_opts=None,
+    chunk_rows: int | None = None,
+    validate: bool = True,
+    require: Iterable[str] = (),
+) -> Path:
     """Write a recording atomically, from a list of episodes or from flat columns; returns the path.
 
     ``episodes``: an iterable of mappings column -> (T_e, ...) array.
@@ -346,8 +378,15 @@ def write_recording(path: str | os.PathLike, episodes: Iterable[Mapping[str, np.
         raise JlawError("write_recording needs either episodes or columns")
     if columns is not None:
         episodes = list(_episodes_from_columns(Path(path), columns, ep_len))
-    with RecordingWriter(path, compression=compression, compression_opts=compression_opts, chunk_rows=chunk_rows,
-                         attrs=attrs, validate=validate, require=require) as writer:
+    with RecordingWriter(
+        path,
+        compression=compression,
+        compression_opts=compression_opts,
+        chunk_rows=chunk_rows,
+        attrs=attrs,
+        validate=validate,
+        require=require,
+    ) as writer:
         for episode in episodes:
             writer.add_episode(episode)
     return Path(path)
@@ -367,15 +406,18 @@ def _episodes_from_columns(path: Path, columns: Mapping[str, np.ndarray], ep_len
         ep_len = np.diff(np.r_[starts, n])
     ep_len = np.asarray(ep_len, dtype=np.int64)
     if ep_len.ndim != 1 or (ep_len < 0).any() or ep_len.sum() != n:
-        raise JlawError(f"{path}: ep_len must be non-negative and sum to the {n} rows of the columns, "
-                        f"got sum {int(ep_len.sum()) if ep_len.ndim == 1 else ep_len.shape}")
+        raise JlawError(
+            f"{path}: ep_len must be non-negative and sum to the {n} rows of the columns, "
+            f"got sum {int(ep_len.sum()) if ep_len.ndim == 1 else ep_len.shape}"
+        )
     offset = 0
     for length in ep_len:
-        yield {k: v[offset:offset + length] for k, v in cols.items()}
+        yield {k: v[offset : offset + length] for k, v in cols.items()}
         offset += int(length)
 
 
 # --------------------------------------------------------------------------- reader
+
 
 class Recording:
     """A recording opened read-only; episodes are read lazily.
@@ -386,9 +428,17 @@ class Recording:
     episode (pixels always (T, H, W, 3)); ``rows(start, stop)`` a global slice.
     """
 
-    def __init__(self, file: h5py.File, name: str, names: dict[str, str], ep_len: np.ndarray,
-                 ep_offset: np.ndarray, pixel_layout: str | None, lazy_float: list[str],
-                 final_action_nan: bool):
+    def __init__(
+        self,
+        file: h5py.File,
+        name: str,
+        names: dict[str, str],
+        ep_len: np.ndarray,
+        ep_offset: np.ndarray,
+        pixel_layout: str | None,
+        lazy_float: list[str],
+        final_action_nan: bool,
+    ):
         self._file = file
         self.path = Path(name)
         self._names = names  # canonical column -> dataset name in the file
@@ -402,8 +452,15 @@ class Recording:
 
     # ------------------------------------------------------------------ opening and validation
     @classmethod
-    def open(cls, path: str | os.PathLike, *, require: Iterable[str] = DEFAULT_REQUIRED, min_episode_len: int = 2,
-             eager_check_bytes: int = EAGER_CHECK_BYTES, name: str | None = None) -> Recording:
+    def open(
+        cls,
+        path: str | os.PathLike,
+        *,
+        require: Iterable[str] = DEFAULT_REQUIRED,
+        min_episode_len: int = 2,
+        eager_check_bytes: int = EAGER_CHECK_BYTES,
+        name: str | None = None,
+    ) -> Recording:
         """Open and validate ``path`` read-only. ``require``: the columns that must be present."""
         import hdf5plugin  # noqa: F401  (registers the Blosc/LZ4/Zstd filters of compressed files)
 
@@ -422,20 +479,21 @@ class Recording:
         return rec
 
     @classmethod
-    def _validate(cls, f: h5py.File, where: str, require: tuple[str, ...], min_episode_len: int,
-                  eager_check_bytes: int) -> Recording:
+    def _validate(
+        cls, f: h5py.File, where: str, require: tuple[str, ...], min_episode_len: int, eager_check_bytes: int
+    ) -> Recording:
         datasets = {k: v for k, v in f.items() if isinstance(v, h5py.Dataset)}
         for key in INDEX_DATASETS:
             if key not in datasets:
-                raise JlawError(f"{where}: missing dataset '{key}' (per-episode "
-                                f"{'lengths' if key == 'ep_len' else 'start rows'})")
+                raise JlawError(
+                    f"{where}: missing dataset '{key}' (per-episode {'lengths' if key == 'ep_len' else 'start rows'})"
+                )
         ep_len, ep_offset = datasets["ep_len"], datasets["ep_offset"]
         for key, ds in (("ep_len", ep_len), ("ep_offset", ep_offset)):
             if ds.ndim != 1 or not _is_int(ds.dtype):
                 raise JlawError(f"{where}: '{key}' must be a 1-D integer dataset, got {ds.dtype} {ds.shape}")
         if ep_len.shape != ep_offset.shape:
-            raise JlawError(f"{where}: 'ep_len' has {ep_len.shape[0]} entries but 'ep_offset' has "
-                            f"{ep_offset.shape[0]}")
+            raise JlawError(f"{where}: 'ep_len' has {ep_len.shape[0]} entries but 'ep_offset' has {ep_offset.shape[0]}")
         if ep_len.shape[0] == 0:
             raise JlawError(f"{where}: the file has no episodes ('ep_len' is empty)")
         lengths = ep_len[()].astype(np.int64)
@@ -452,16 +510,21 @@ class Recording:
             names[canon] = key
         missing = [c for c in require if c not in names]
         if missing:
-            raise JlawError(f"{where}: missing column(s) " + ", ".join(f"'{c}'" for c in missing)
-                            + f" (the file has: {', '.join(sorted(datasets)) or 'nothing'})")
+            raise JlawError(
+                f"{where}: missing column(s) "
+                + ", ".join(f"'{c}'" for c in missing)
+                + f" (the file has: {', '.join(sorted(datasets)) or 'nothing'})"
+            )
 
         rows = {c: datasets[k].shape[0] for c, k in names.items()}
         if len(set(rows.values())) > 1:
             ref = max(set(rows.values()), key=list(rows.values()).count)
             odd = [c for c, n in rows.items() if n != ref]
-            raise JlawError(f"{where}: column lengths differ: "
-                            + ", ".join(f"'{c}' has {rows[c]} rows" for c in odd)
-                            + f", the other columns {ref}")
+            raise JlawError(
+                f"{where}: column lengths differ: "
+                + ", ".join(f"'{c}' has {rows[c]} rows" for c in odd)
+                + f", the other columns {ref}"
+            )
         n = next(iter(rows.values())) if rows else int(lengths.sum())
 
         pixel_layout = None
@@ -476,19 +539,26 @@ class Recording:
         shifted = np.flatnonzero(offsets != expected)
         if short.size and (not shifted.size or short[0] <= shifted[0]):
             i = int(short[0])
-            raise JlawError(f"{where}: episode {i} has {lengths[i]} step(s) (ep_len[{i}]={lengths[i]}); an episode "
-                            f"needs at least {min_episode_len}")
+            raise JlawError(
+                f"{where}: episode {i} has {lengths[i]} step(s) (ep_len[{i}]={lengths[i]}); an episode "
+                f"needs at least {min_episode_len}"
+            )
         if shifted.size:
             i = int(shifted[0])
             if i == 0:
-                raise JlawError(f"{where}: ep_offset[0]={offsets[0]}, the first episode (episode 0) must start "
-                                "at row 0")
-            raise JlawError(f"{where}: ep_offset[{i}]={offsets[i]} but episode {i - 1} ends at row {expected[i]} "
-                            f"(ep_offset[{i - 1}]+ep_len[{i - 1}]); episode {i} must start there")
+                raise JlawError(
+                    f"{where}: ep_offset[0]={offsets[0]}, the first episode (episode 0) must start at row 0"
+                )
+            raise JlawError(
+                f"{where}: ep_offset[{i}]={offsets[i]} but episode {i - 1} ends at row {expected[i]} "
+                f"(ep_offset[{i - 1}]+ep_len[{i - 1}]); episode {i} must start there"
+            )
         total = int(lengths.sum())
         if total != n:
-            raise JlawError(f"{where}: the episodes cover {total} rows (sum of ep_len) but the columns have {n} "
-                            f"rows; episode {len(lengths) - 1} (the last) ends at row {total}")
+            raise JlawError(
+                f"{where}: the episodes cover {total} rows (sum of ep_len) but the columns have {n} "
+                f"rows; episode {len(lengths) - 1} (the last) ends at row {total}"
+            )
 
         starts = np.repeat(offsets, lengths)
         episode_of_row = np.repeat(np.arange(len(lengths)), lengths)
@@ -504,8 +574,10 @@ class Recording:
             wrong = np.flatnonzero(ep != np.repeat(first, lengths))
             if wrong.size:
                 r = int(wrong[0])
-                raise JlawError(f"{where}: column '{col}' {at(r)} is {ep[r]} but the episode's first row has "
-                                f"{first[episode_of_row[r]]}")
+                raise JlawError(
+                    f"{where}: column '{col}' {at(r)} is {ep[r]} but the episode's first row has "
+                    f"{first[episode_of_row[r]]}"
+                )
             if len(np.unique(first)) != len(first):
                 values, counts = np.unique(first, return_counts=True)
                 dup = values[counts > 1][0]
@@ -534,7 +606,7 @@ class Recording:
             block = max(1, (64 * 2**20) // max(1, ds.dtype.itemsize * int(np.prod(ds.shape[1:]))))
             for a in range(0, n, block):
                 values = _read(ds, where, c, a, min(n, a + block))
-                bad = _first_bad_row(values, None if is_last is None else is_last[a:a + block])
+                bad = _first_bad_row(values, None if is_last is None else is_last[a : a + block])
                 if bad is not None:
                     raise JlawError(f"{where}: column '{c}' {at(a + bad)} has NaN/Inf")
             if c == "action":
@@ -559,15 +631,15 @@ class Recording:
         return self.num_episodes
 
     @property
-    def fps(self):
+    def fps(self) -> float | None:
         return self.attrs.get("fps")
 
     @property
-    def frameskip(self):
+    def frameskip(self) -> int | None:
         return self.attrs.get("frameskip")
 
     @property
-    def source(self):
+    def source(self) -> str | None:
         return self.attrs.get("source")
 
     def shape(self, column: str) -> tuple[int, ...]:
@@ -609,8 +681,9 @@ class Recording:
                 is_last[-1] = True
                 bad = _first_bad_row(out[c], is_last if c == "action" else None)
                 if bad is not None:
-                    raise JlawError(f"{self.path}: column '{c}' row {start + bad} (episode {i}, step {bad}) "
-                                    "has NaN/Inf")
+                    raise JlawError(
+                        f"{self.path}: column '{c}' row {start + bad} (episode {i}, step {bad}) has NaN/Inf"
+                    )
                 self._checked[c].add(i)
         return out
 
@@ -655,16 +728,20 @@ class Recording:
         self.close()
 
     def __repr__(self) -> str:
-        return (f"Recording({str(self.path)!r}, {self.num_episodes} episodes, {self.num_steps} steps, "
-                f"columns={list(self.columns)})")
+        return (
+            f"Recording({str(self.path)!r}, {self.num_episodes} episodes, {self.num_steps} steps, "
+            f"columns={list(self.columns)})"
+        )
 
 
 def _read(ds: h5py.Dataset, where, column: str, start: int, stop: int) -> np.ndarray:
     try:
         return ds[start:stop]
     except OSError as exc:  # e.g. a compression filter that is not available
-        raise JlawError(f"{where}: cannot read column '{column}' rows {start}:{stop} ({exc}); compressed files "
-                        "need `import hdf5plugin`") from None
+        raise JlawError(
+            f"{where}: cannot read column '{column}' rows {start}:{stop} ({exc}); compressed files "
+            "need `import hdf5plugin`"
+        ) from None
 
 
 def _attr_out(value):

@@ -50,7 +50,7 @@ Same seed and index give identical pixels. `generate_scenes` makes a set:
 scene ``i`` is drawn from ``(seed, i)``; the first half is split "train",
 the rest "test".
 
-**Revisits** (`find_revisits`): pairs of frames at nearly the same place and
+**Revisits** (`jlaw_gtsam.data.revisits.find_pose_revisits`): pairs of frames at nearly the same place and
 viewing direction, apart in time: the classical loop closures.
 """
 
@@ -65,13 +65,24 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from jlaw_gtsam.data.render import Mesh
 
 import numpy as np
 
-from jlaw_gtsam.data.tum import (DEFAULT_DEPTH_SCALE, TumSequence, TumWriter, load_tum, read_relative_poses,
-                                 write_relative_poses)
-from jlaw_gtsam.errors import JlawError
-from jlaw_gtsam.lie import relative, se3_exp, se3_log
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.io import write_json_atomic
+from jlaw_gtsam.core.lie import relative, se3_exp, se3_log
+from jlaw_gtsam.data.tum import (
+    DEFAULT_DEPTH_SCALE,
+    TumSequence,
+    TumWriter,
+    load_tum,
+    read_relative_poses,
+    write_relative_poses,
+)
 
 FORMAT = "jlaw-scene/1"
 TIME_ORIGIN = 1_700_000_000.0
@@ -80,12 +91,26 @@ MIN_CLEARANCE = 0.25
 #: tiled grey photographs for walls, floor and ceiling
 SURFACES = ("brick", "gravel", "grass", "moon")
 #: photographs for posters, cabinets and distractors (colour, then grey)
-PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "cat", "hubble_deep_field", "immunohistochemistry", "retina",
-          "camera", "coins", "clock", "page", "text")
+PHOTOS = (
+    "astronaut",
+    "coffee",
+    "chelsea",
+    "rocket",
+    "cat",
+    "hubble_deep_field",
+    "immunohistochemistry",
+    "retina",
+    "camera",
+    "coins",
+    "clock",
+    "page",
+    "text",
+)
 TEXTURES = SURFACES + PHOTOS
 
 
 # ---------------------------------------------------------------- textures
+
 
 @lru_cache(maxsize=1)
 def _photographs() -> tuple[tuple[np.ndarray, ...], dict[str, float]]:
@@ -122,6 +147,7 @@ def _layer(name: str) -> int:
 
 # ---------------------------------------------------------------- camera model
 
+
 @dataclass(frozen=True)
 class Intrinsics:
     """Pinhole intrinsics in pixels; pixel centres at integer coordinates (OpenCV / TUM)."""
@@ -134,7 +160,7 @@ class Intrinsics:
     cy: float
 
     @staticmethod
-    def for_size(width: int, height: int | None = None, hfov_deg: float = 65.0) -> "Intrinsics":
+    def for_size(width: int, height: int | None = None, hfov_deg: float = 65.0) -> Intrinsics:
         height = width if height is None else height
         if width < 8 or height < 8:
             raise JlawError(f"image size must be at least 8x8, got {width}x{height}")
@@ -145,11 +171,12 @@ class Intrinsics:
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
-    def resized(self, width: int, height: int) -> "Intrinsics":
+    def resized(self, width: int, height: int) -> Intrinsics:
         """The intrinsics of the same camera with images resized to ``width`` x ``height``."""
         sx, sy = width / self.width, height / self.height
-        return Intrinsics(int(width), int(height), self.fx * sx, self.fy * sy,
-                          (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5)
+        return Intrinsics(
+            int(width), int(height), self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5
+        )
 
 
 def look_at(position: np.ndarray, target: np.ndarray, roll: float = 0.0, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -171,6 +198,7 @@ def look_at(position: np.ndarray, target: np.ndarray, roll: float = 0.0, up=(0.0
 
 
 # ---------------------------------------------------------------- room
+
 
 @dataclass
 class Box:
@@ -215,10 +243,10 @@ def _box_pose(xy, height: float, yaw: float) -> np.ndarray:
 
 @dataclass
 class Poster:
-    wall: int              # 0: +x, 1: -x, 2: +y, 3: -y
+    wall: int  # 0: +x, 1: -x, 2: +y, 3: -y
     photo: str
-    along: float           # centre, metres from the wall's left end (seen from inside)
-    height: float          # centre height
+    along: float  # centre, metres from the wall's left end (seen from inside)
+    height: float  # centre height
     width: float
     tint: tuple[float, float, float]
 
@@ -228,13 +256,13 @@ class CameraPath:
     """The parameters of the camera loop (see the module docstring)."""
 
     lap_seconds: float
-    direction: float       # +1 counter-clockwise seen from above, -1 clockwise
+    direction: float  # +1 counter-clockwise seen from above, -1 clockwise
     ellipse: tuple[float, float]
     height: float
     phases: tuple[float, ...]
     sway: tuple[tuple[float, float, float], ...]  # (amplitude, frequency Hz, phase) per sway term
 
-    def theta(self, t):
+    def theta(self, t) -> np.ndarray:
         w = 2 * np.pi / self.lap_seconds
         return self.direction * (w * t + 0.25 * np.sin(w * t / 1.7 + self.phases[0]) + self.phases[1])
 
@@ -244,12 +272,12 @@ class Room:
     """One seeded room: geometry, textures, distractor paths, light and camera path (no rendering state)."""
 
     seed: tuple[int, int]
-    half: tuple[float, float]          # half-extents in x and y
+    half: tuple[float, float]  # half-extents in x and y
     height: float
     wall_panels: list[list[tuple[str, tuple[float, float, float], float]]]  # per wall: (surface, tint, length)
     floor: tuple[str, tuple[float, float, float]]
     ceiling: tuple[str, tuple[float, float, float]]
-    tile: float                        # metres per texture tile on walls, floor and ceiling
+    tile: float  # metres per texture tile on walls, floor and ceiling
     posters: list[Poster]
     cabinets: list[Box]
     distractors: list[Distractor]
@@ -268,12 +296,19 @@ class Room:
         ph = c.phases
         th = c.theta(t)
         r = 1 + 0.05 * np.sin(3 * th + ph[2]) + 0.05 * np.sin(2 * np.pi * t / 23.0 + ph[3])
-        pos = np.stack([c.ellipse[0] * r * np.cos(th), c.ellipse[1] * r * np.sin(th),
-                        c.height + 0.12 * np.sin(2 * th + ph[4]) + 0.18 * np.sin(2 * np.pi * t / 31.0 + ph[5])], 1)
+        pos = np.stack(
+            [
+                c.ellipse[0] * r * np.cos(th),
+                c.ellipse[1] * r * np.sin(th),
+                c.height + 0.12 * np.sin(2 * th + ph[4]) + 0.18 * np.sin(2 * np.pi * t / 31.0 + ph[5]),
+            ],
+            1,
+        )
         delta = 0.5 * np.sin(th + ph[6]) + 0.2 * np.sin(2 * np.pi * t / 37.0 + ph[7])
         look = th + np.pi + delta
-        target = np.stack([0.45 * self.half[0] * np.cos(look), 0.45 * self.half[1] * np.sin(look),
-                           1.1 + 0.25 * np.sin(th + ph[8])], 1)
+        target = np.stack(
+            [0.45 * self.half[0] * np.cos(look), 0.45 * self.half[1] * np.sin(look), 1.1 + 0.25 * np.sin(th + ph[8])], 1
+        )
         roll = 0.02 * np.sin(2 * np.pi * t / 5.3 + ph[9])
         for k, (amp, freq, phase) in enumerate(c.sway):
             wave = amp * np.sin(2 * np.pi * freq * t + phase)
@@ -297,8 +332,8 @@ class Room:
         return float(min(dist))
 
     # ---- geometry for the renderer
-    def static_mesh(self):
-        from jlaw_gtsam.render import Mesh, box, quad, transform_mesh
+    def static_mesh(self) -> Mesh:
+        from jlaw_gtsam.data.render import Mesh, box, quad, transform_mesh
 
         a, b, h = self.half[0], self.half[1], self.height
         parts = []
@@ -308,33 +343,54 @@ class Room:
             for surface, tint, length in panels:
                 p0, p1 = left + right * s, left + right * (s + length)
                 corners = [np.r_[p0, h], np.r_[p1, h], np.r_[p1, 0.0], np.r_[p0, 0.0]]
-                parts.append(quad(corners, np.r_[normal, 0.0], _layer(surface), tint,
-                                  (length / self.tile, h / self.tile)))
+                parts.append(
+                    quad(corners, np.r_[normal, 0.0], _layer(surface), tint, (length / self.tile, h / self.tile))
+                )
                 s += length
         fl, ft = self.floor
-        parts.append(quad([[-a, b, 0], [a, b, 0], [a, -b, 0], [-a, -b, 0]], [0, 0, 1], _layer(fl), ft,
-                          (2 * a / self.tile, 2 * b / self.tile)))
+        parts.append(
+            quad(
+                [[-a, b, 0], [a, b, 0], [a, -b, 0], [-a, -b, 0]],
+                [0, 0, 1],
+                _layer(fl),
+                ft,
+                (2 * a / self.tile, 2 * b / self.tile),
+            )
+        )
         cl, ct = self.ceiling
-        parts.append(quad([[-a, -b, h], [a, -b, h], [a, b, h], [-a, b, h]], [0, 0, -1], _layer(cl), ct,
-                          (2 * a / self.tile, 2 * b / self.tile)))
+        parts.append(
+            quad(
+                [[-a, -b, h], [a, -b, h], [a, b, h], [-a, b, h]],
+                [0, 0, -1],
+                _layer(cl),
+                ct,
+                (2 * a / self.tile, 2 * b / self.tile),
+            )
+        )
         for p in self.posters:
             left, right, normal = _wall_frame(p.wall, a, b)
             ph = p.width * photo_aspect(p.photo)
             c0 = left + right * (p.along - p.width / 2) + normal * 0.01
             c1 = left + right * (p.along + p.width / 2) + normal * 0.01
             top, bot = p.height + ph / 2, p.height - ph / 2
-            parts.append(quad([np.r_[c0, top], np.r_[c1, top], np.r_[c1, bot], np.r_[c0, bot]], np.r_[normal, 0.0],
-                              _layer(p.photo), p.tint))
+            parts.append(
+                quad(
+                    [np.r_[c0, top], np.r_[c1, top], np.r_[c1, bot], np.r_[c0, bot]],
+                    np.r_[normal, 0.0],
+                    _layer(p.photo),
+                    p.tint,
+                )
+            )
         for c in self.cabinets:
             parts.append(transform_mesh(box(c.size, [_layer(f) for f in c.faces], c.tints), c.pose()))
         return Mesh.concat(parts)
 
-    def moving_meshes(self):
-        from jlaw_gtsam.render import box
+    def moving_meshes(self) -> list[Mesh]:
+        from jlaw_gtsam.data.render import box
 
         return [box(d.box.size, [_layer(f) for f in d.box.faces], d.box.tints) for d in self.distractors]
 
-    def renderer(self, intrinsics: Intrinsics, supersample: int = 2, context=None) -> "RoomRenderer":
+    def renderer(self, intrinsics: Intrinsics, supersample: int = 2, context=None) -> RoomRenderer:
         return RoomRenderer(self, intrinsics, supersample=supersample, context=context)
 
     def describe(self) -> dict:
@@ -342,14 +398,26 @@ class Room:
         return {
             "size": [2 * self.half[0], 2 * self.half[1], self.height],
             "walls": [[p[0] for p in panels] for panels in self.wall_panels],
-            "floor": self.floor[0], "ceiling": self.ceiling[0],
+            "floor": self.floor[0],
+            "ceiling": self.ceiling[0],
             "posters": [p.photo for p in self.posters],
             "cabinets": len(self.cabinets),
-            "distractors": [{"size": list(d.box.size), "faces": list(d.box.faces), "amplitude": list(d.amp),
-                             "period_s": [2 * math.pi / w for w in d.omega]} for d in self.distractors],
+            "distractors": [
+                {
+                    "size": list(d.box.size),
+                    "faces": list(d.box.faces),
+                    "amplitude": list(d.amp),
+                    "period_s": [2 * math.pi / w for w in d.omega],
+                }
+                for d in self.distractors
+            ],
             "light": list(self.light),
-            "camera": {"lap_seconds": self.camera.lap_seconds, "direction": self.camera.direction,
-                       "ellipse": list(self.camera.ellipse), "height": self.camera.height},
+            "camera": {
+                "lap_seconds": self.camera.lap_seconds,
+                "direction": self.camera.direction,
+                "ellipse": list(self.camera.ellipse),
+                "height": self.camera.height,
+            },
         }
 
 
@@ -426,32 +494,66 @@ def make_room(seed: int, index: int = 0) -> Room:
         centre = (float(dyn.uniform(-0.03, 0.03) * a), float(dyn.uniform(-0.03, 0.03) * b))
         omega = tuple(float(2 * np.pi / dyn.uniform(5.0, 12.0)) for _ in range(2))
         phase = tuple(float(v) for v in dyn.uniform(0, 2 * np.pi, 2))
-        distractors.append(Distractor(Box(centre, size, float(dyn.uniform(0, 2 * np.pi)), faces,
-                                          tuple((1.0, 1.0, 1.0) for _ in range(6))),
-                                      amp, omega, phase, float(dyn.uniform(-0.6, 0.6)), float(dyn.uniform(0.0, 0.5))))
+        distractors.append(
+            Distractor(
+                Box(centre, size, float(dyn.uniform(0, 2 * np.pi)), faces, tuple((1.0, 1.0, 1.0) for _ in range(6))),
+                amp,
+                omega,
+                phase,
+                float(dyn.uniform(-0.6, 0.6)),
+                float(dyn.uniform(0.0, 0.5)),
+            )
+        )
     light = (float(layout.uniform(-0.3, 0.3) * a), float(layout.uniform(-0.3, 0.3) * b), h - 0.3)
-    sway = tuple((float(cam.uniform(0.004, 0.012)), float(cam.uniform(0.3, 1.5)), float(cam.uniform(0, 2 * np.pi)))
-                 for _ in range(6))
-    camera = CameraPath(lap_seconds=float(cam.uniform(9.0, 13.0)), direction=float(cam.choice([-1.0, 1.0])),
-                        ellipse=(0.62 * a, 0.62 * b), height=float(cam.uniform(1.2, 1.5)),
-                        phases=tuple(float(v) for v in cam.uniform(0, 2 * np.pi, 10)), sway=sway)
-    return Room(seed=(int(seed), int(index)), half=(a, b), height=h, wall_panels=panels, floor=floor,
-                ceiling=ceiling, tile=tile, posters=posters, cabinets=cabinets, distractors=distractors,
-                light=light, camera=camera)
+    sway = tuple(
+        (float(cam.uniform(0.004, 0.012)), float(cam.uniform(0.3, 1.5)), float(cam.uniform(0, 2 * np.pi)))
+        for _ in range(6)
+    )
+    camera = CameraPath(
+        lap_seconds=float(cam.uniform(9.0, 13.0)),
+        direction=float(cam.choice([-1.0, 1.0])),
+        ellipse=(0.62 * a, 0.62 * b),
+        height=float(cam.uniform(1.2, 1.5)),
+        phases=tuple(float(v) for v in cam.uniform(0, 2 * np.pi, 10)),
+        sway=sway,
+    )
+    return Room(
+        seed=(int(seed), int(index)),
+        half=(a, b),
+        height=h,
+        wall_panels=panels,
+        floor=floor,
+        ceiling=ceiling,
+        tile=tile,
+        posters=posters,
+        cabinets=cabinets,
+        distractors=distractors,
+        light=light,
+        camera=camera,
+    )
 
 
 class RoomRenderer:
-    """Renders a `Room` through `jlaw_gtsam.render.Renderer`: ``render(pose, t) -> (rgb, depth)``."""
+    """Renders a `Room` through `jlaw_gtsam.data.render.Renderer`: ``render(pose, t) -> (rgb, depth)``."""
 
     def __init__(self, room: Room, intrinsics: Intrinsics, supersample: int = 2, context=None):
-        from jlaw_gtsam.render import Renderer
+        from jlaw_gtsam.data.render import Renderer
 
         self.room = room
         self.intrinsics = intrinsics
-        self.renderer = Renderer(intrinsics.width, intrinsics.height, intrinsics.K, texture_images(),
-                                 room.static_mesh(), room.moving_meshes(), light_pos=room.light,
-                                 falloff=max(room.half) * 1.5, supersample=supersample,
-                                 texture_size=TEXTURE_SIZE, context=context)
+        self.renderer = Renderer(
+            intrinsics.width,
+            intrinsics.height,
+            intrinsics.K,
+            texture_images(),
+            room.static_mesh(),
+            room.moving_meshes(),
+            light_pos=room.light,
+            falloff=max(room.half) * 1.5,
+            supersample=supersample,
+            texture_size=TEXTURE_SIZE,
+            context=context,
+        )
 
     def render(self, pose: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(rgb (H, W, 3) uint8, depth (H, W) float32 metres) seen from ``pose`` with distractors at time ``t``."""
@@ -469,25 +571,32 @@ class RoomRenderer:
 
 # ---------------------------------------------------------------- odometry
 
+
 @dataclass(frozen=True)
 class OdometryModel:
     """Drifting odometry (see the module docstring). Bias ranges are drawn per scene with a random sign."""
 
-    rot_sigma: float = 0.001                 # rad per step, per axis
-    trans_sigma: float = 0.0005              # m per step, per axis
-    trans_sigma_rel: float = 0.02            # extra per-axis sigma, as a fraction of the step length
-    yaw_bias_range: tuple[float, float] = (0.003, 0.008)   # rad/s
+    rot_sigma: float = 0.001  # rad per step, per axis
+    trans_sigma: float = 0.0005  # m per step, per axis
+    trans_sigma_rel: float = 0.02  # extra per-axis sigma, as a fraction of the step length
+    yaw_bias_range: tuple[float, float] = (0.003, 0.008)  # rad/s
     scale_bias_range: tuple[float, float] = (0.01, 0.03)
 
     @staticmethod
-    def exact() -> "OdometryModel":
+    def exact() -> OdometryModel:
         """No noise and no bias: odometry equal to the true relative poses."""
         return OdometryModel(0.0, 0.0, 0.0, (0.0, 0.0), (0.0, 0.0))
 
 
-def simulate_odometry(poses: np.ndarray, timestamps: np.ndarray, model: OdometryModel = OdometryModel(),
-                      rng: np.random.Generator | int = 0, *, yaw_bias: float | None = None,
-                      scale_bias: float | None = None) -> tuple[np.ndarray, dict]:
+def simulate_odometry(
+    poses: np.ndarray,
+    timestamps: np.ndarray,
+    model: OdometryModel = OdometryModel(),
+    rng: np.random.Generator | int = 0,
+    *,
+    yaw_bias: float | None = None,
+    scale_bias: float | None = None,
+) -> tuple[np.ndarray, dict]:
     """Measured relative poses (N-1, 4, 4) of a trajectory, and the biases drawn ({'yaw_bias', 'scale_bias'}).
 
     ``yaw_bias`` / ``scale_bias`` override the drawn values.
@@ -515,60 +624,8 @@ def simulate_odometry(poses: np.ndarray, timestamps: np.ndarray, model: Odometry
     return out, {"yaw_bias": yaw_bias, "scale_bias": scale_bias}
 
 
-def compose(start: np.ndarray, relatives: np.ndarray) -> np.ndarray:
-    """Dead reckoning: (N+1, 4, 4) poses from a start pose and N relative poses."""
-    out = [np.asarray(start, float)]
-    for R in relatives:
-        out.append(out[-1] @ R)
-    return np.stack(out)
-
-
-# ---------------------------------------------------------------- revisits
-
-def find_revisits(poses: np.ndarray, *, max_distance: float = 0.3, max_angle_deg: float = 20.0,
-                  min_gap: int = 90, timestamps: np.ndarray | None = None,
-                  min_gap_seconds: float | None = None) -> list[tuple[int, int]]:
-    """Loop-closure pairs (i, j), i < j, from ground-truth camera-to-world poses.
-
-    Frame ``j`` revisits ``i`` when their camera centres are within
-    ``max_distance`` metres, their optical axes within ``max_angle_deg``, and
-    they are at least ``min_gap`` frames apart (or ``min_gap_seconds`` apart
-    when given, which needs ``timestamps``). For each ``j`` the best ``i`` is
-    kept (smallest ``distance / max_distance + angle / max_angle``); pairs are
-    sorted by ``j``.
-    """
-    P = np.asarray(poses, float)
-    if P.ndim != 3 or P.shape[1:] != (4, 4):
-        raise JlawError(f"poses must be (N, 4, 4), got {P.shape}")
-    if max_distance <= 0 or not 0 < max_angle_deg <= 180:
-        raise JlawError(f"need max_distance > 0 and 0 < max_angle_deg <= 180, got {max_distance}, {max_angle_deg}")
-    n = len(P)
-    if min_gap_seconds is not None:
-        if timestamps is None or len(timestamps) != n:
-            raise JlawError("min_gap_seconds needs one timestamp per pose")
-        ts = np.asarray(timestamps, float)
-    elif min_gap < 1:
-        raise JlawError(f"min_gap must be at least 1 frame, got {min_gap}")
-    pos = P[:, :3, 3]
-    axis = P[:, :3, 2] / np.linalg.norm(P[:, :3, 2], axis=1, keepdims=True)
-    cos_max = math.cos(math.radians(max_angle_deg))
-    pairs = []
-    for j in range(n):
-        last = int(np.searchsorted(ts, ts[j] - min_gap_seconds, side="right")) if min_gap_seconds is not None \
-            else j - min_gap + 1
-        if last <= 0:
-            continue
-        d = np.linalg.norm(pos[:last] - pos[j], axis=1)
-        c = np.clip(axis[:last] @ axis[j], -1.0, 1.0)
-        ok = (d <= max_distance) & (c >= cos_max)
-        if ok.any():
-            idx = np.nonzero(ok)[0]
-            score = d[idx] / max_distance + np.degrees(np.arccos(c[idx])) / max_angle_deg
-            pairs.append((int(idx[np.argmin(score)]), j))
-    return pairs
-
-
 # ---------------------------------------------------------------- scene directories
+
 
 def scene_name(index: int) -> str:
     return f"scene_{index:02d}"
@@ -584,10 +641,21 @@ def _identity(meta: dict) -> dict:
     return {k: meta.get(k) for k in keys}
 
 
-def generate_scene(out_dir: str | os.PathLike, seed: int, index: int = 0, *, frames: int = 600, size: int = 128,
-                   fps: float = 30.0, split: str = "train", depth: bool = True, supersample: int = 2,
-                   odometry: OdometryModel = OdometryModel(), progress: Callable[[int], None] | None = None,
-                   context=None) -> Path:
+def generate_scene(
+    out_dir: str | os.PathLike,
+    seed: int,
+    index: int = 0,
+    *,
+    frames: int = 600,
+    size: int = 128,
+    fps: float = 30.0,
+    split: str = "train",
+    depth: bool = True,
+    supersample: int = 2,
+    odometry: OdometryModel = OdometryModel(),
+    progress: Callable[[int], None] | None = None,
+    context=None,
+) -> Path:
     """Render scene ``index`` of ``seed`` into the directory ``out_dir`` (created; its parent must exist).
 
     The scene is written into a hidden sibling directory and renamed into
@@ -613,8 +681,10 @@ def generate_scene(out_dir: str | os.PathLike, seed: int, index: int = 0, *, fra
     for k in range(frames):  # the generator's promise: the camera never enters or grazes a box
         c = room.clearance(poses[k, :3, 3], rel_t[k])
         if c < MIN_CLEARANCE:
-            raise JlawError(f"scene {index} of seed {seed}: camera within {c:.2f} m of an object at frame {k} "
-                            f"(generator bug; try another seed)")
+            raise JlawError(
+                f"scene {index} of seed {seed}: camera within {c:.2f} m of an object at frame {k} "
+                f"(generator bug; try another seed)"
+            )
     odo_rng = np.random.default_rng(np.random.SeedSequence([seed, index, 1]))
     odo, biases = simulate_odometry(poses, rel_t, odometry, odo_rng)
     tmp = out.parent / f".{out.name}.partial"
@@ -632,20 +702,36 @@ def generate_scene(out_dir: str | os.PathLike, seed: int, index: int = 0, *, fra
                         progress(k + 1)
         finally:
             rr.close()
-        write_relative_poses(tmp / "odometry.txt", stamps[:-1], stamps[1:], odo,
-                             header=f"{header}\nsimulated odometry (see scene.json 'odometry')")
-        from jlaw_gtsam.io import write_json_atomic
+        write_relative_poses(
+            tmp / "odometry.txt",
+            stamps[:-1],
+            stamps[1:],
+            odo,
+            header=f"{header}\nsimulated odometry (see scene.json 'odometry')",
+        )
 
         meta = {
-            "format": FORMAT, "seed": int(seed), "index": int(index), "split": split, "frames": int(frames),
-            "fps": float(fps), "time_origin": TIME_ORIGIN, "intrinsics": asdict(intr), "depth": bool(depth),
-            "depth_scale": DEFAULT_DEPTH_SCALE, "depth_kind": "camera-frame z in metres, 0 = none",
-            "supersample": int(supersample), "distractors": len(room.distractors),
+            "format": FORMAT,
+            "seed": int(seed),
+            "index": int(index),
+            "split": split,
+            "frames": int(frames),
+            "fps": float(fps),
+            "time_origin": TIME_ORIGIN,
+            "intrinsics": asdict(intr),
+            "depth": bool(depth),
+            "depth_scale": DEFAULT_DEPTH_SCALE,
+            "depth_kind": "camera-frame z in metres, 0 = none",
+            "supersample": int(supersample),
+            "distractors": len(room.distractors),
             "camera_frame": "OpenCV (x right, y down, z forward); poses camera-to-world; world z up, floor z=0",
             "room": room.describe(),
-            "odometry": {**asdict(odometry), **biases,
-                         "model": "w_m = w + yaw_bias*dt*R^T e_z + rot_sigma*n; "
-                                  "v_m = (1+scale_bias) v + (trans_sigma + trans_sigma_rel |v|) n"},
+            "odometry": {
+                **asdict(odometry),
+                **biases,
+                "model": "w_m = w + yaw_bias*dt*R^T e_z + rot_sigma*n; "
+                "v_m = (1+scale_bias) v + (trans_sigma + trans_sigma_rel |v|) n",
+            },
         }
         write_json_atomic(tmp / "scene.json", meta)
         os.replace(tmp, out)
@@ -655,9 +741,19 @@ def generate_scene(out_dir: str | os.PathLike, seed: int, index: int = 0, *, fra
     return out
 
 
-def generate_scenes(out_dir: str | os.PathLike, *, frames: int = 600, size: int = 128, scenes: int = 8, seed: int = 0,
-                    depth: bool = True, supersample: int = 2, overwrite: bool = False, progress: bool = True,
-                    say: Callable[[str], None] | None = None) -> list[Path]:
+def generate_scenes(
+    out_dir: str | os.PathLike,
+    *,
+    frames: int = 600,
+    size: int = 128,
+    scenes: int = 8,
+    seed: int = 0,
+    depth: bool = True,
+    supersample: int = 2,
+    overwrite: bool = False,
+    progress: bool = True,
+    say: Callable[[str], None] | None = None,
+) -> list[Path]:
     """Generate ``scenes`` scenes ``scene_00 ...`` under ``out_dir`` (created if its parent exists).
 
     A scene already there with the same parameters is kept (the output is
@@ -679,12 +775,23 @@ def generate_scenes(out_dir: str | os.PathLike, *, frames: int = 600, size: int 
         if not root.parent.is_dir():
             raise JlawError(f"output directory {root.parent} does not exist")
         root.mkdir()
-    from jlaw_gtsam.render import shared_context
+    from jlaw_gtsam.data.render import shared_context
 
     ctx = shared_context()  # fail early, with the reason, if there is no EGL
-    want = [{"format": FORMAT, "seed": seed, "index": i, "split": split_of(i, scenes), "frames": frames,
-             "fps": 30.0, "intrinsics": asdict(Intrinsics.for_size(size)), "depth": depth,
-             "supersample": supersample} for i in range(scenes)]
+    want = [
+        {
+            "format": FORMAT,
+            "seed": seed,
+            "index": i,
+            "split": split_of(i, scenes),
+            "frames": frames,
+            "fps": 30.0,
+            "intrinsics": asdict(Intrinsics.for_size(size)),
+            "depth": depth,
+            "supersample": supersample,
+        }
+        for i in range(scenes)
+    ]
     todo = []
     for i in range(scenes):
         d = root / scene_name(i)
@@ -718,8 +825,18 @@ def generate_scenes(out_dir: str | os.PathLike, *, frames: int = 600, size: int 
                 done[0] = k
 
             try:
-                generate_scene(d, seed, i, frames=frames, size=size, split=want[i]["split"], depth=depth,
-                               supersample=supersample, progress=tick, context=ctx)
+                generate_scene(
+                    d,
+                    seed,
+                    i,
+                    frames=frames,
+                    size=size,
+                    split=want[i]["split"],
+                    depth=depth,
+                    supersample=supersample,
+                    progress=tick,
+                    context=ctx,
+                )
             except BaseException:
                 if old is not None and not d.exists():
                     os.replace(old, d)
@@ -733,22 +850,29 @@ def generate_scenes(out_dir: str | os.PathLike, *, frames: int = 600, size: int 
     finally:
         if bar is not None:
             bar.close()
-    from jlaw_gtsam.io import write_json_atomic
 
-    write_json_atomic(root / "index.json", {"format": FORMAT, "seed": seed, "frames": frames, "size": size,
-                                            "scenes": [{"name": scene_name(i), "split": want[i]["split"]}
-                                                       for i in range(scenes)]})
+    write_json_atomic(
+        root / "index.json",
+        {
+            "format": FORMAT,
+            "seed": seed,
+            "frames": frames,
+            "size": size,
+            "scenes": [{"name": scene_name(i), "split": want[i]["split"]} for i in range(scenes)],
+        },
+    )
     return [root / scene_name(i) for i in range(scenes)]
 
 
 # ---------------------------------------------------------------- loading
+
 
 @dataclass
 class Scene:
     """A generated scene read back: the TUM sequence, its odometry and its metadata."""
 
     sequence: TumSequence
-    odometry: np.ndarray          # (N-1, 4, 4): T_k^-1 T_{k+1} as measured
+    odometry: np.ndarray  # (N-1, 4, 4): T_k^-1 T_{k+1} as measured
     meta: dict
     intrinsics: Intrinsics
 
@@ -802,8 +926,10 @@ def load_scene(path: str | os.PathLike, *, size=None, depth: bool | None = None)
     tol = seq.info["max_difference"]
     bad = np.nonzero((np.abs(t_from - seq.timestamps[:-1]) > tol) | (np.abs(t_to - seq.timestamps[1:]) > tol))[0]
     if len(bad):
-        raise JlawError(f"{odo_path}: relative pose {int(bad[0]) + 1} (data line) does not join frames "
-                        f"{int(bad[0])} and {int(bad[0]) + 1} of rgb.txt")
+        raise JlawError(
+            f"{odo_path}: relative pose {int(bad[0]) + 1} (data line) does not join frames "
+            f"{int(bad[0])} and {int(bad[0]) + 1} of rgb.txt"
+        )
     if size is not None:
         intr = intr.resized(*seq.size)
     return Scene(seq, odo, meta, intr)

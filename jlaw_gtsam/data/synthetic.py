@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from jlaw_gtsam.lie import relative, se3_exp, se3_log
+from jlaw_gtsam.core.lie import relative, se3_exp, se3_log
+from jlaw_gtsam.data.revisits import find_pose_revisits
 from jlaw_gtsam.models.networks import mlp, pose_features
 
 
@@ -47,12 +48,12 @@ class WorldLatentMap(torch.nn.Module):
 class CoupledRecording:
     """One recorded trajectory of the synthetic world (arrays, one row per step)."""
 
-    poses: np.ndarray            # (T, 4, 4) true camera-to-world poses
-    latents: np.ndarray          # (T, D) true latents f(x_t)
-    targets: np.ndarray          # (T, D) encoder observations (rows outside `observed` are meaningless)
-    observed: np.ndarray         # (T,) bool
-    actions: np.ndarray          # (T-1, 6) commanded twists
-    odometry: np.ndarray         # (T-1, 4, 4) measured relative poses
+    poses: np.ndarray  # (T, 4, 4) true camera-to-world poses
+    latents: np.ndarray  # (T, D) true latents f(x_t)
+    targets: np.ndarray  # (T, D) encoder observations (rows outside `observed` are meaningless)
+    observed: np.ndarray  # (T,) bool
+    actions: np.ndarray  # (T-1, 6) commanded twists
+    odometry: np.ndarray  # (T-1, 4, 4) measured relative poses
     revisits: list[tuple[int, int]] = field(default_factory=list)
 
     @property
@@ -75,8 +76,11 @@ def circuit(steps: int, laps: float = 2.0, radius: float = 3.0, seed: int = 0) -
         yaw = th + np.pi / 2
         pitch = 0.15 * np.sin(3 * th + phase[1])
         roll = 0.1 * np.sin(2 * th + phase[2])
-        poses[i] = se3_exp(np.r_[0, 0, yaw, 0, 0, 0]) @ se3_exp(np.r_[0, pitch, 0, 0, 0, 0]) @ \
-            se3_exp(np.r_[roll, 0, 0, 0, 0, 0])
+        poses[i] = (
+            se3_exp(np.r_[0, 0, yaw, 0, 0, 0])
+            @ se3_exp(np.r_[0, pitch, 0, 0, 0, 0])
+            @ se3_exp(np.r_[roll, 0, 0, 0, 0, 0])
+        )
         poses[i, :3, 3] = pos
     return poses
 
@@ -102,10 +106,18 @@ def decode_world(world: WorldLatentMap, poses: np.ndarray) -> np.ndarray:
         return world(torch.as_tensor(poses)).numpy()
 
 
-def record(world: WorldLatentMap, poses: np.ndarray, seed: int = 0, obs_sigma: float = 0.05,
-           outlier_rate: float = 0.05, outage: tuple[float, float] | None = (0.55, 0.75),
-           odo_sigma: tuple[float, float] = (0.004, 0.01), odo_drift: float = 0.004,
-           revisit_radius: float = 0.35, revisit_min_gap: int = 10) -> CoupledRecording:
+def record(
+    world: WorldLatentMap,
+    poses: np.ndarray,
+    seed: int = 0,
+    obs_sigma: float = 0.05,
+    outlier_rate: float = 0.05,
+    outage: tuple[float, float] | None = (0.55, 0.75),
+    odo_sigma: tuple[float, float] = (0.004, 0.01),
+    odo_drift: float = 0.004,
+    revisit_radius: float = 0.35,
+    revisit_min_gap: int = 10,
+) -> CoupledRecording:
     """Record a trajectory of the world: noisy observations, actions, drifting odometry, revisits."""
     rng = np.random.default_rng(seed)
     T = poses.shape[0]
@@ -116,7 +128,7 @@ def record(world: WorldLatentMap, poses: np.ndarray, seed: int = 0, obs_sigma: f
     targets[outliers] += rng.normal(0, 1.0, size=(int(outliers.sum()), D))
     observed = np.ones(T, bool)
     if outage is not None:
-        observed[int(outage[0] * T):int(outage[1] * T)] = False
+        observed[int(outage[0] * T) : int(outage[1] * T)] = False
     observed[0] = True
     actions = np.stack([se3_log(relative(poses[t], poses[t + 1])) for t in range(T - 1)])
     odometry = np.empty((T - 1, 4, 4))
@@ -124,23 +136,17 @@ def record(world: WorldLatentMap, poses: np.ndarray, seed: int = 0, obs_sigma: f
         noise = np.r_[rng.normal(0, odo_sigma[0], 3), rng.normal(0, odo_sigma[1], 3)]
         noise[2] += odo_drift  # a constant yaw bias: dead reckoning drifts
         odometry[t] = se3_exp(actions[t]) @ se3_exp(noise)
-    return CoupledRecording(poses=poses, latents=latents, targets=targets, observed=observed,
-                            actions=actions, odometry=odometry,
-                            revisits=find_revisits(poses, revisit_radius, revisit_min_gap))
-
-
-def find_revisits(poses: np.ndarray, radius: float, min_gap: int) -> list[tuple[int, int]]:
-    """(i, j), i < j - min_gap, where j comes back within ``radius`` of i: the nearest i per j."""
-    pos = poses[:, :3, 3]
-    pairs = []
-    for j in range(len(pos)):
-        if j <= min_gap:
-            continue
-        d = np.linalg.norm(pos[: j - min_gap] - pos[j], axis=1)
-        i = int(np.argmin(d))
-        if d[i] < radius and (not pairs or pairs[-1][1] != j):
-            pairs.append((i, j))
-    return pairs
+    return CoupledRecording(
+        poses=poses,
+        latents=latents,
+        targets=targets,
+        observed=observed,
+        actions=actions,
+        odometry=odometry,
+        revisits=find_pose_revisits(
+            poses, max_distance=revisit_radius, max_angle_deg=None, min_gap=revisit_min_gap + 1
+        ).pairs(),
+    )
 
 
 def transitions(world: WorldLatentMap, walks: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

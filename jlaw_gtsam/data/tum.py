@@ -34,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.io import atomic_path
 
 DEFAULT_MAX_DIFFERENCE = 0.02
 DEFAULT_DEPTH_SCALE = 5000.0
@@ -44,6 +45,7 @@ _SPLIT = re.compile(r"[\s,]+")
 
 # ---------------------------------------------------------------- rotations
 
+
 def quaternion_to_rotation(q: Sequence[float]) -> np.ndarray:
     """3x3 rotation of the quaternion ``(qx, qy, qz, qw)`` (normalised first; not for a zero quaternion)."""
     x, y, z, w = (float(c) for c in q)
@@ -51,11 +53,13 @@ def quaternion_to_rotation(q: Sequence[float]) -> np.ndarray:
     if not n > 1e-12:
         raise JlawError(f"the zero quaternion {tuple(q)} is no rotation")
     x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
@@ -94,14 +98,15 @@ def pose_to_tum(T: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- parsing
 
+
 @dataclass
 class ListFile:
     """The data lines of one TUM text file: stamps, the other fields as strings, and their line numbers."""
 
     path: Path
-    stamps: np.ndarray       # (N,) float64
+    stamps: np.ndarray  # (N,) float64
     fields: list[list[str]]  # the fields after the stamp
-    lines: np.ndarray        # (N,) int, 1-based line numbers
+    lines: np.ndarray  # (N,) int, 1-based line numbers
 
     def where(self, k: int) -> str:
         return f"{self.path}, line {int(self.lines[k])}"
@@ -137,13 +142,14 @@ def read_list_file(path: str | os.PathLike, names: Sequence[str], *, what: str =
             continue
         parts = [p for p in _SPLIT.split(line) if p]
         if len(parts) != len(names):
-            raise JlawError(f"{path}, line {no}: expected {len(names)} fields ({' '.join(names)}), "
-                            f"found {len(parts)}")
+            raise JlawError(f"{path}, line {no}: expected {len(names)} fields ({' '.join(names)}), found {len(parts)}")
         t = _float(parts[0], path, no, names[0])
         if stamps and t <= stamps[-1]:
             kind = "duplicate" if t == stamps[-1] else "unsorted"
-            raise JlawError(f"{path}, line {no}: {kind} timestamp {parts[0]} (line {lines[-1]} has "
-                            f"{stamps[-1]!r}); timestamps must increase strictly")
+            raise JlawError(
+                f"{path}, line {no}: {kind} timestamp {parts[0]} (line {lines[-1]} has "
+                f"{stamps[-1]!r}); timestamps must increase strictly"
+            )
         stamps.append(t)
         fields.append(parts[1:])
         lines.append(no)
@@ -197,8 +203,10 @@ def read_relative_poses(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray
 
 # ---------------------------------------------------------------- association
 
-def associate(first: np.ndarray, second: np.ndarray, max_difference: float = DEFAULT_MAX_DIFFERENCE,
-              offset: float = 0.0) -> list[tuple[int, int]]:
+
+def associate(
+    first: np.ndarray, second: np.ndarray, max_difference: float = DEFAULT_MAX_DIFFERENCE, offset: float = 0.0
+) -> list[tuple[int, int]]:
     """Index pairs (i, j) matching ``first[i]`` with ``second[j] + offset``, as TUM's associate.py does.
 
     Candidates are all pairs closer than ``max_difference``; the closest are
@@ -231,6 +239,7 @@ def associate(first: np.ndarray, second: np.ndarray, max_difference: float = DEF
 
 # ---------------------------------------------------------------- images
 
+
 def _open_image(path: Path, size: tuple[int, int] | None, depth: bool):
     from PIL import Image, UnidentifiedImageError
 
@@ -256,10 +265,11 @@ def read_rgb(path: str | os.PathLike, size: tuple[int, int] | None = None) -> np
     return _open_image(Path(path), size, depth=False)
 
 
-def read_depth(path: str | os.PathLike, depth_scale: float = DEFAULT_DEPTH_SCALE,
-               size: tuple[int, int] | None = None) -> np.ndarray:
+def read_depth(
+    path: str | os.PathLike, depth_scale: float = DEFAULT_DEPTH_SCALE, size: tuple[int, int] | None = None
+) -> np.ndarray:
     """(H, W) float32 metres from a 16-bit depth PNG (0 = no measurement); resizing is nearest-neighbour."""
-    return (_open_image(Path(path), size, depth=True).astype(np.float32) / np.float32(depth_scale))
+    return _open_image(Path(path), size, depth=True).astype(np.float32) / np.float32(depth_scale)
 
 
 def _normalise_size(size) -> tuple[int, int] | None:
@@ -275,6 +285,7 @@ def _normalise_size(size) -> tuple[int, int] | None:
 
 # ---------------------------------------------------------------- sequences
 
+
 @dataclass
 class TumSequence:
     """An associated sequence: one row per frame with RGB, optional depth and a ground-truth pose.
@@ -283,15 +294,15 @@ class TumSequence:
     """
 
     root: Path
-    timestamps: np.ndarray           # (N,) RGB stamps
-    poses: np.ndarray                # (N, 4, 4) camera-to-world ground truth
+    timestamps: np.ndarray  # (N,) RGB stamps
+    poses: np.ndarray  # (N, 4, 4) camera-to-world ground truth
     rgb_files: list[Path]
     depth_files: list[Path] | None = None
-    pose_timestamps: np.ndarray | None = None   # (N,) the ground-truth stamps matched
+    pose_timestamps: np.ndarray | None = None  # (N,) the ground-truth stamps matched
     depth_timestamps: np.ndarray | None = None  # (N,) the depth stamps matched
-    dropped: int = 0                 # RGB frames without a pose (or depth) within max_difference
-    rgb_count: int = 0               # data lines of rgb.txt
-    size: tuple[int, int] | None = None         # (width, height) images are resized to, None = as stored
+    dropped: int = 0  # RGB frames without a pose (or depth) within max_difference
+    rgb_count: int = 0  # data lines of rgb.txt
+    size: tuple[int, int] | None = None  # (width, height) images are resized to, None = as stored
     depth_scale: float = DEFAULT_DEPTH_SCALE
     info: dict = field(default_factory=dict)
 
@@ -324,23 +335,35 @@ class TumSequence:
         for i in range(start, len(self) if stop is None else min(stop, len(self))):
             yield float(self.timestamps[i]), self.poses[i], self.rgb(i)
 
-    def resized(self, size) -> "TumSequence":
+    def resized(self, size) -> TumSequence:
         """The same sequence with images resized to ``size`` (an int for square, or (width, height))."""
         return replace(self, size=_normalise_size(size))
 
-    def subset(self, index) -> "TumSequence":
+    def subset(self, index) -> TumSequence:
         """The frames at ``index`` (a slice, or integer / boolean array)."""
         idx = np.arange(len(self))[index]
         pick = lambda a: None if a is None else a[idx]  # noqa: E731
-        return replace(self, timestamps=self.timestamps[idx], poses=self.poses[idx],
-                       rgb_files=[self.rgb_files[i] for i in idx],
-                       depth_files=None if self.depth_files is None else [self.depth_files[i] for i in idx],
-                       pose_timestamps=pick(self.pose_timestamps), depth_timestamps=pick(self.depth_timestamps))
+        return replace(
+            self,
+            timestamps=self.timestamps[idx],
+            poses=self.poses[idx],
+            rgb_files=[self.rgb_files[i] for i in idx],
+            depth_files=None if self.depth_files is None else [self.depth_files[i] for i in idx],
+            pose_timestamps=pick(self.pose_timestamps),
+            depth_timestamps=pick(self.depth_timestamps),
+        )
 
 
-def load_tum(root: str | os.PathLike, *, max_difference: float = DEFAULT_MAX_DIFFERENCE,
-             depth: bool | None = None, size=None, check_files: bool = True,
-             depth_scale: float = DEFAULT_DEPTH_SCALE, groundtruth: str = "groundtruth.txt") -> TumSequence:
+def load_tum(
+    root: str | os.PathLike,
+    *,
+    max_difference: float = DEFAULT_MAX_DIFFERENCE,
+    depth: bool | None = None,
+    size=None,
+    check_files: bool = True,
+    depth_scale: float = DEFAULT_DEPTH_SCALE,
+    groundtruth: str = "groundtruth.txt",
+) -> TumSequence:
     """Load a TUM-layout sequence directory (images are read later, on access).
 
     ``depth``: None reads ``depth.txt`` when it exists, True requires it, False
@@ -370,9 +393,11 @@ def load_tum(root: str | os.PathLike, *, max_difference: float = DEFAULT_MAX_DIF
     frames = keep[sel] if len(sel) else np.zeros(0, int)
     if len(frames) == 0:
         lists = "rgb.txt, depth.txt and groundtruth.txt" if use_depth else "rgb.txt and groundtruth.txt"
-        raise JlawError(f"{root}: no frame of {lists} match within {max_difference} s (empty sequence after "
-                        f"association; rgb {rgb.stamps[0]:.6f}..{rgb.stamps[-1]:.6f}, "
-                        f"groundtruth {gt_stamps[0]:.6f}..{gt_stamps[-1]:.6f})")
+        raise JlawError(
+            f"{root}: no frame of {lists} match within {max_difference} s (empty sequence after "
+            f"association; rgb {rgb.stamps[0]:.6f}..{rgb.stamps[-1]:.6f}, "
+            f"groundtruth {gt_stamps[0]:.6f}..{gt_stamps[-1]:.6f})"
+        )
     rgb_files = [root / rgb.fields[i][0] for i in frames]
     depth_files = None
     depth_stamps = None
@@ -380,14 +405,24 @@ def load_tum(root: str | os.PathLike, *, max_difference: float = DEFAULT_MAX_DIF
         dsel = d_idx[sel]
         depth_files = [root / dl.fields[j][0] for j in dsel]
         depth_stamps = dl.stamps[dsel]
-    return TumSequence(root=root, timestamps=rgb.stamps[frames], poses=gt_poses[g_idx], rgb_files=rgb_files,
-                       depth_files=depth_files, pose_timestamps=gt_stamps[g_idx], depth_timestamps=depth_stamps,
-                       dropped=int(len(rgb.stamps) - len(frames)), rgb_count=int(len(rgb.stamps)), size=size,
-                       depth_scale=float(depth_scale),
-                       info={"max_difference": float(max_difference), "groundtruth_count": int(len(gt_stamps))})
+    return TumSequence(
+        root=root,
+        timestamps=rgb.stamps[frames],
+        poses=gt_poses[g_idx],
+        rgb_files=rgb_files,
+        depth_files=depth_files,
+        pose_timestamps=gt_stamps[g_idx],
+        depth_timestamps=depth_stamps,
+        dropped=int(len(rgb.stamps) - len(frames)),
+        rgb_count=int(len(rgb.stamps)),
+        size=size,
+        depth_scale=float(depth_scale),
+        info={"max_difference": float(max_difference), "groundtruth_count": int(len(gt_stamps))},
+    )
 
 
 # ---------------------------------------------------------------- writing
+
 
 def format_stamp(t: float) -> str:
     """Stamps as TUM writes them: seconds with 6 decimals."""
@@ -405,7 +440,6 @@ def _check_pose(T: np.ndarray, what: str) -> np.ndarray:
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
-    from jlaw_gtsam.io import atomic_path
 
     with atomic_path(path) as tmp:
         with open(tmp, "w", encoding="utf-8") as fh:
@@ -430,8 +464,13 @@ def write_trajectory(path: str | os.PathLike, stamps: Sequence[float], poses: np
     _write_text_atomic(Path(path), trajectory_text(stamps, poses, header))
 
 
-def write_relative_poses(path: str | os.PathLike, stamps_from: Sequence[float], stamps_to: Sequence[float],
-                         relative: np.ndarray, header: str = "") -> None:
+def write_relative_poses(
+    path: str | os.PathLike,
+    stamps_from: Sequence[float],
+    stamps_to: Sequence[float],
+    relative: np.ndarray,
+    header: str = "",
+) -> None:
     """Write ``t_from t_to tx ty tz qx qy qz qw`` lines atomically (``relative[k] = T_from^-1 T_to``)."""
     a, b = np.asarray(stamps_from, float), np.asarray(stamps_to, float)
     if not len(a) == len(b) == len(relative):
@@ -470,8 +509,16 @@ class TumWriter:
     the first error.
     """
 
-    def __init__(self, root: str | os.PathLike, *, depth: bool = False, depth_scale: float = DEFAULT_DEPTH_SCALE,
-                 header: str = "", threads: int = 0, overwrite: bool = False):
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        *,
+        depth: bool = False,
+        depth_scale: float = DEFAULT_DEPTH_SCALE,
+        header: str = "",
+        threads: int = 0,
+        overwrite: bool = False,
+    ):
         self.root = Path(root)
         if not self.root.parent.is_dir():
             raise JlawError(f"output directory {self.root.parent} does not exist")
@@ -530,8 +577,10 @@ class TumWriter:
         if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
             raise JlawError(f"{self.root}: frame {k}: rgb must be (H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
         if (depth is None) == self.with_depth:
-            raise JlawError(f"{self.root}: frame {k}: depth {'missing' if self.with_depth else 'given'} but the "
-                            f"writer was made with depth={self.with_depth}")
+            raise JlawError(
+                f"{self.root}: frame {k}: depth {'missing' if self.with_depth else 'given'} but the "
+                f"writer was made with depth={self.with_depth}"
+            )
         name = format_stamp(t) + ".png"
         if depth is not None:
             d = np.asarray(depth, float)
@@ -539,8 +588,10 @@ class TumWriter:
                 raise JlawError(f"{self.root}: frame {k}: depth shape {d.shape} differs from rgb {rgb.shape[:2]}")
             limit = 65535 / self.depth_scale
             if not np.isfinite(d).all() or d.min() < 0 or d.max() > limit:
-                raise JlawError(f"{self.root}: frame {k}: depth must be finite, in [0, {limit:.3f}] m "
-                                f"(16 bit at scale {self.depth_scale:g}); got [{np.nanmin(d):.3f}, {np.nanmax(d):.3f}]")
+                raise JlawError(
+                    f"{self.root}: frame {k}: depth must be finite, in [0, {limit:.3f}] m "
+                    f"(16 bit at scale {self.depth_scale:g}); got [{np.nanmin(d):.3f}, {np.nanmax(d):.3f}]"
+                )
             self._save(self.root / "depth" / name, np.round(d * self.depth_scale).astype(np.uint16))
         self._save(self.root / "rgb" / name, np.ascontiguousarray(rgb).copy())
         self.stamps.append(t)
@@ -558,9 +609,14 @@ class TumWriter:
             lines = head + [f"# {kind} images", "# timestamp filename"]
             lines += [f"{format_stamp(t)} {kind}/{format_stamp(t)}.png" for t in self.stamps]
             _write_text_atomic(self.root / f"{kind}.txt", "\n".join(lines) + "\n")
-        _write_text_atomic(self.root / "groundtruth.txt",
-                           trajectory_text(self.stamps, np.stack(self.poses),
-                                           "\n".join(filter(None, [self.header, "ground truth, camera-to-world"]))))
+        _write_text_atomic(
+            self.root / "groundtruth.txt",
+            trajectory_text(
+                self.stamps,
+                np.stack(self.poses),
+                "\n".join(filter(None, [self.header, "ground truth, camera-to-world"])),
+            ),
+        )
         self._closed = True
 
     def __enter__(self):
@@ -577,9 +633,17 @@ class TumWriter:
             self._closed = True
 
 
-def write_tum(root: str | os.PathLike, timestamps: Sequence[float], poses: np.ndarray, rgb: Sequence[np.ndarray],
-              depth: Sequence[np.ndarray] | None = None, *, depth_scale: float = DEFAULT_DEPTH_SCALE,
-              header: str = "", overwrite: bool = False) -> Path:
+def write_tum(
+    root: str | os.PathLike,
+    timestamps: Sequence[float],
+    poses: np.ndarray,
+    rgb: Sequence[np.ndarray],
+    depth: Sequence[np.ndarray] | None = None,
+    *,
+    depth_scale: float = DEFAULT_DEPTH_SCALE,
+    header: str = "",
+    overwrite: bool = False,
+) -> Path:
     """Write a whole sequence in the TUM layout (see `TumWriter`); returns the directory."""
     if not len(timestamps) == len(poses) == len(rgb) or (depth is not None and len(depth) != len(rgb)):
         raise JlawError(f"{root}: timestamps, poses, rgb (and depth) must have the same length")

@@ -1,11 +1,11 @@
-"""Train / validation / test splits by episode, fixed-length windows with a frameskip, observation masks.
+"""Episodes and windows: splits by episode, fixed-length windows with a frameskip, observation masks.
 
-Windows follow LeWM / stable-worldmodel: a window of ``length`` H with
-``frameskip`` k spans ``H * k`` consecutive rows of one episode starting at
-``start``. Its observations are the rows ``start, start + k, ..., start + (H-1) k``;
-its action at window step h is the concatenation of the k raw actions of rows
-``start + h k, ..., start + h k + k - 1`` (the actions taken between
-observation h and observation h + 1), so a PushT window with frameskip 5 has
+One window convention everywhere (training, experiments, smoothing): a
+window of ``frames`` observations with frameskip k starting at raw row ``s``
+observes rows ``s, s + k, ..., s + (frames - 1) k`` (a span of
+``(frames - 1) k + 1`` rows); its action at window step h is the k raw
+actions of rows ``s + h k, ..., s + h k + k - 1`` concatenated (what was done
+between observation h and h + 1), so a PushT window with frameskip 5 has
 5 x 2 = 10 action inputs per step, as LeWM's action encoder expects.
 
 Pure numpy: nothing here knows of GTSAM.
@@ -13,17 +13,15 @@ Pure numpy: nothing here knows of GTSAM.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from jlaw_gtsam.errors import JlawError
-
-WINDOW_COLUMNS = ("pixels", "action", "proprio", "state")
-
+from jlaw_gtsam.core.errors import JlawError
 
 # --------------------------------------------------------------------------- splits
+
 
 @dataclass(frozen=True)
 class Split:
@@ -73,8 +71,10 @@ def split_episodes(episodes, fractions: Sequence[float] = (0.8, 0.1, 0.1), seed:
     n = len(ids)
     need = int((fr > 0).sum())
     if n < need:
-        raise JlawError(f"{n} episode(s) cannot fill {need} non-empty splits (fractions {tuple(fractions)}); "
-                        "use fewer parts, e.g. fractions (1, 0, 0)")
+        raise JlawError(
+            f"{n} episode(s) cannot fill {need} non-empty splits (fractions {tuple(fractions)}); "
+            "use fewer parts, e.g. fractions (1, 0, 0)"
+        )
     exact = fr * n
     counts = np.floor(exact).astype(int)
     for i in np.argsort(-(exact - counts), kind="stable")[: n - counts.sum()]:
@@ -90,146 +90,109 @@ def split_episodes(episodes, fractions: Sequence[float] = (0.8, 0.1, 0.1), seed:
 
 # --------------------------------------------------------------------------- windows
 
+
 @dataclass
-class Windows:
-    """A batch of W windows of ``length`` H observations (arrays are None for columns not loaded)."""
+class Episode:
+    """One episode's per-row arrays: latent targets E(o_t), raw actions, and proprio / state when recorded."""
 
-    length: int
-    frameskip: int
-    episode: np.ndarray                 # (W,) episode index of each window
-    start: np.ndarray                   # (W,) step (within the episode) of the first row
-    steps: np.ndarray                   # (W, H) global row of each observation
-    actions: np.ndarray | None = None   # (W, H, frameskip * A) concatenated raw actions
-    pixels: np.ndarray | None = None    # (W, H, h, w, 3) uint8
-    proprio: np.ndarray | None = None   # (W, H, 4)
-    state: np.ndarray | None = None     # (W, H, 7)
-
-    def __len__(self) -> int:
-        return len(self.episode)
-
-    def __getitem__(self, sel) -> Windows:
-        """A subset of the windows (an index array, a slice or a boolean mask)."""
-        pick = (lambda a: None if a is None else a[sel])
-        sel = np.arange(len(self))[sel] if not isinstance(sel, np.ndarray) or sel.dtype != bool else sel
-        return Windows(self.length, self.frameskip, pick(self.episode), pick(self.start), pick(self.steps),
-                       pick(self.actions), pick(self.pixels), pick(self.proprio), pick(self.state))
+    index: int
+    targets: np.ndarray  # (T, D)
+    action: np.ndarray  # (T, A) raw actions
+    proprio: np.ndarray | None = None
+    state: np.ndarray | None = None
 
 
-def _lengths(source) -> np.ndarray:
-    if hasattr(source, "ep_len"):
-        return np.asarray(source.ep_len, dtype=np.int64)
-    return np.atleast_1d(np.asarray(source, dtype=np.int64))
+@dataclass
+class Window:
+    """``length`` frames ``frameskip`` raw steps apart from one episode, as plain (picklable) arrays."""
+
+    episode: int
+    start: int  # raw step of frame 0 within the episode
+    rows: np.ndarray  # (H,) raw steps within the episode
+    targets: np.ndarray  # (H, D)
+    actions: np.ndarray  # (H - 1, frameskip * A)
+    proprio: np.ndarray | None = None
+    state: np.ndarray | None = None
+    revisits: list = field(default_factory=list)  # (i, j) frame pairs, e.g. state-derived
+
+    @property
+    def length(self) -> int:
+        return len(self.rows)
 
 
-def _check_window_args(length: int, frameskip: int, stride: int) -> None:
-    for name, value in (("length", length), ("frameskip", frameskip), ("stride", stride)):
-        if int(value) != value or value < 1:
-            raise JlawError(f"window {name} must be a positive integer, got {value}")
+def window_span(frames: int, frameskip: int) -> int:
+    """Raw rows covered by a window of ``frames`` observations ``frameskip`` apart."""
+    return (int(frames) - 1) * int(frameskip) + 1
 
 
-def window_index(source, length: int, frameskip: int = 1, stride: int = 1,
-                 episodes: Iterable[int] | None = None) -> np.ndarray:
-    """(W, 2) array of (episode, start step) of every window that fits.
+def window_starts(T: int, frames: int, frameskip: int, stride: int = 1) -> np.ndarray:
+    """Start rows of every window of ``frames`` frames that fits in an episode of ``T`` rows, ``stride`` apart."""
+    if int(frames) < 1 or int(frameskip) < 1 or int(stride) < 1:
+        raise JlawError(f"frames, frameskip and stride must be >= 1, got {frames}, {frameskip}, {stride}")
+    span = window_span(frames, frameskip)
+    return np.arange(0, T - span + 1, int(stride)) if T >= span else np.zeros(0, np.int64)
 
-    ``source``: a ``Recording`` or the per-episode lengths. A window needs
-    ``length * frameskip`` rows; starts are ``0, stride, 2 stride, ...``.
-    Episodes shorter than a window contribute none.
+
+def episode_window_starts(ep_len: np.ndarray, episodes: Sequence[int], frames: int, frameskip: int) -> np.ndarray:
+    """Absolute start rows (into rows concatenated episode after episode) of every window of the chosen episodes."""
+    ep_len = np.asarray(ep_len, np.int64)
+    offsets = np.concatenate([[0], np.cumsum(ep_len)[:-1]])
+    starts = [offsets[e] + window_starts(int(ep_len[e]), frames, frameskip) for e in episodes]
+    return np.concatenate(starts).astype(np.int64) if starts else np.zeros(0, dtype=np.int64)
+
+
+def stack_actions(actions: np.ndarray, starts: np.ndarray, steps: int, frameskip: int) -> np.ndarray:
+    """(B, steps, frameskip * A): raw actions [s + j k, s + (j + 1) k) concatenated for each step j."""
+    idx = np.asarray(starts)[:, None] + np.arange(steps * frameskip)[None]
+    a = actions[idx]  # (B, steps * k, A)
+    return a.reshape(len(starts), steps, frameskip * actions.shape[1])
+
+
+def cut_window(ep: Episode, start: int, frames: int, frameskip: int) -> Window | None:
+    """The window of ``ep`` starting at raw row ``start``; None when one of its actions is not finite."""
+    rows = start + frameskip * np.arange(frames)
+    acts = stack_actions(ep.action, np.array([start]), frames - 1, frameskip)[0]
+    if not np.all(np.isfinite(acts)):
+        return None
+    return Window(
+        ep.index,
+        int(start),
+        rows,
+        ep.targets[rows],
+        acts,
+        None if ep.proprio is None else ep.proprio[rows],
+        None if ep.state is None else ep.state[rows],
+    )
+
+
+def covering_windows(T: int, frames: int, frameskip: int) -> list[tuple[int, int, int]]:
+    """(phase, start frame, frames) windows that cover every raw row 0..T-1 of one episode exactly once or more.
+
+    The episode is cut into ``frameskip`` phase chains (rows phi, phi + k, ...), each chain into windows
+    of ``frames`` frames, the last one moved back to end with the chain.
     """
-    _check_window_args(length, frameskip, stride)
-    lengths = _lengths(source)
-    eps = np.arange(len(lengths)) if episodes is None else np.asarray(list(episodes), dtype=np.int64)
-    if eps.size and (eps.min() < 0 or eps.max() >= len(lengths)):
-        raise JlawError(f"episode {int(eps.max()) if eps.max() >= len(lengths) else int(eps.min())} out of range "
-                        f"(there are {len(lengths)} episodes)")
-    span = length * frameskip
-    rows = [np.stack([np.full(len(s), e), s], axis=1)
-            for e in eps for s in [np.arange(0, lengths[e] - span + 1, stride, dtype=np.int64)] if len(s)]
-    return np.concatenate(rows) if rows else np.zeros((0, 2), dtype=np.int64)
-
-
-def windows_from_episode(episode: dict, starts, length: int, frameskip: int = 1, *, episode_id: int = 0,
-                         first_row: int = 0) -> Windows:
-    """Cut windows out of one episode held in memory (a dict as ``Recording.episode`` returns)."""
-    _check_window_args(length, frameskip, 1)
-    starts = np.asarray(starts, dtype=np.int64).reshape(-1)
-    n = len(next(iter(episode.values())))
-    span = length * frameskip
-    if starts.size and (starts.min() < 0 or starts.max() + span > n):
-        bad = int(starts.max() if starts.max() + span > n else starts.min())
-        raise JlawError(f"episode {episode_id}: a window at step {bad} of {length} x frameskip {frameskip} does "
-                        f"not fit in its {n} steps")
-    obs = starts[:, None] + frameskip * np.arange(length)[None, :]          # (W, H)
-    out = Windows(length, frameskip, np.full(len(starts), episode_id, dtype=np.int64), starts, first_row + obs)
-    if "action" in episode:
-        act = np.asarray(episode["action"])
-        raw = starts[:, None] + np.arange(span)[None, :]                    # (W, H*k) raw rows
-        out.actions = act[raw].reshape(len(starts), length, frameskip * act.shape[1])
-    for col in ("pixels", "proprio", "state"):
-        if col in episode:
-            setattr(out, col, np.asarray(episode[col])[obs])
+    out = []
+    for phi in range(min(frameskip, T)):
+        n = (T - 1 - phi) // frameskip + 1  # frames of this phase chain
+        if n < 2:
+            continue
+        L = min(frames, n)
+        starts = list(range(0, n - L + 1, L))
+        if starts[-1] + L < n:
+            starts.append(n - L)
+        out.extend((phi, s, L) for s in starts)
     return out
 
 
-def concat_windows(parts: Sequence[Windows], length: int, frameskip: int) -> Windows:
-    if not parts:
-        return Windows(length, frameskip, np.zeros(0, np.int64), np.zeros(0, np.int64),
-                       np.zeros((0, length), np.int64))
-
-    def cat(name):
-        values = [getattr(p, name) for p in parts]
-        return None if any(v is None for v in values) else np.concatenate(values)
-
-    return Windows(length, frameskip, cat("episode"), cat("start"), cat("steps"), cat("actions"), cat("pixels"),
-                   cat("proprio"), cat("state"))
+def spread(items: list, n: int | None) -> list:
+    """At most ``n`` items evenly spaced through ``items`` (all of them when n is None)."""
+    if n is None or len(items) <= n:
+        return list(items)
+    return [items[int(i)] for i in np.linspace(0, len(items) - 1, n).round()]
 
 
-def load_windows(recording, index: np.ndarray, length: int, frameskip: int = 1,
-                 columns: Iterable[str] = WINDOW_COLUMNS) -> Windows:
-    """Read the windows ``index`` ((W, 2) episode, start) from a ``Recording``, one episode read each.
+# --------------------------------------------------------------------------- observation masks
 
-    The result keeps the order of ``index``. ``columns``: which of pixels,
-    action, proprio, state to load (others stay None).
-    """
-    index = np.asarray(index, dtype=np.int64).reshape(-1, 2)
-    cols = [c for c in columns if c in recording.columns]
-    parts, order = [], []
-    for e in np.unique(index[:, 0]):
-        rows = np.flatnonzero(index[:, 0] == e)
-        episode = recording.episode(int(e), cols)
-        parts.append(windows_from_episode(episode, index[rows, 1], length, frameskip, episode_id=int(e),
-                                          first_row=int(recording.ep_offset[e])))
-        order.append(rows)
-    out = concat_windows(parts, length, frameskip)
-    if order:
-        out = out[np.argsort(np.concatenate(order), kind="stable")]
-    return out
-
-
-def sample_windows(recording, length: int, frameskip: int = 1, stride: int = 1, *,
-                   episodes: Iterable[int] | None = None, max_windows: int | None = None, seed: int = 0,
-                   columns: Iterable[str] = WINDOW_COLUMNS, skip_nonfinite_actions: bool = True) -> Windows:
-    """Windows of a recording (all of them, or ``max_windows`` drawn without replacement by ``seed``).
-
-    ``episodes``: restrict to these episodes (e.g. ``split.train``). With
-    ``skip_nonfinite_actions`` windows whose actions contain NaN are dropped
-    (stable-worldmodel files store NaN as the action of each episode's last
-    row, which the last window of an episode may reach).
-    """
-    index = window_index(recording, length, frameskip, stride, episodes)
-    if skip_nonfinite_actions and "action" in recording.columns and len(index) and recording.final_action_nan:
-        last_ok = np.asarray(recording.ep_len)[index[:, 0]] - length * frameskip  # start reaching the last row
-        act = recording.column("action")
-        end_nan = np.isnan(act[recording.ep_offset + recording.ep_len - 1]).any(axis=1)
-        index = index[~((index[:, 1] == last_ok) & end_nan[index[:, 0]])]
-    if max_windows is not None and max_windows < len(index):
-        if max_windows < 0:
-            raise JlawError(f"max_windows must be non-negative, got {max_windows}")
-        pick = np.sort(np.random.default_rng(seed).choice(len(index), size=max_windows, replace=False))
-        index = index[pick]
-    return load_windows(recording, index, length, frameskip, columns)
-
-
-# --------------------------------------------------------------------------- masks (True = observed)
 
 def _mask_shape(shape) -> tuple[int, ...]:
     shape = (int(shape),) if np.ndim(shape) == 0 else tuple(int(s) for s in shape)
@@ -260,9 +223,8 @@ def outage_mask(shape, outage: int) -> np.ndarray:
     shape = _mask_shape(shape)
     horizon = shape[-1]
     if int(outage) != outage or not 0 <= outage < horizon:
-        raise JlawError(f"outage must be an integer in [0, {horizon - 1}] for windows of {horizon} steps, "
-                        f"got {outage}")
+        raise JlawError(f"outage must be an integer in [0, {horizon - 1}] for windows of {horizon} steps, got {outage}")
     mask = np.ones(shape, dtype=bool)
     if outage:
-        mask[..., horizon - int(outage):] = False
+        mask[..., horizon - int(outage) :] = False
     return mask

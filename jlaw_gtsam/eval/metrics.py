@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 
 def _pair(est, ref, what):
@@ -43,7 +43,7 @@ def relative_residual(latents, pairs) -> float:
     return float(np.mean([np.linalg.norm(z[i] - z[j]) for i, j in pairs]))
 
 
-def umeyama_alignment(est_xyz, ref_xyz, with_scale: bool = False):
+def umeyama_alignment(est_xyz, ref_xyz, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """(R, t, s) minimising ||ref - (s R est + t)||, Umeyama's closed form (as evo's ATE uses)."""
     e, r = _pair(est_xyz, ref_xyz, "umeyama_alignment")
     if e.ndim != 2 or e.shape[1] != 3 or e.shape[0] < 3:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 
 def _inverse(T: np.ndarray) -> np.ndarray:
@@ -48,5 +48,10 @@ def relative_errors(est_poses, ref_poses, delta: int = 1) -> tuple[np.ndarray, n
 def rpe(est_poses, ref_poses, delta: int = 1) -> dict[str, float]:
     """{'trans_rmse', 'rot_rmse_deg', 'trans_mean', 'rot_mean_deg', 'pairs'} for frame delta ``delta``."""
     t, r = relative_errors(est_poses, ref_poses, delta)
-    return {"trans_rmse": float(np.sqrt(np.mean(t**2))), "rot_rmse_deg": float(np.sqrt(np.mean(r**2))),
-            "trans_mean": float(t.mean()), "rot_mean_deg": float(r.mean()), "pairs": int(len(t))}
+    return {
+        "trans_rmse": float(np.sqrt(np.mean(t**2))),
+        "rot_rmse_deg": float(np.sqrt(np.mean(r**2))),
+        "trans_mean": float(t.mean()),
+        "rot_mean_deg": float(r.mean()),
+        "pairs": int(len(t)),
+    }

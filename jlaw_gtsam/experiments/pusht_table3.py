@@ -3,7 +3,7 @@
 Masked: in each held-out window of 16 frames a random half of the visual
 observations is hidden (`random_mask`, first frame kept). Methods: no loop;
 learned loops (a loop-proposal model, `jlaw_gtsam.models.loops`, trained on
-train-split pairs labelled from state by `find_revisits`, threshold by F1 on
+train-split pairs labelled from state by `find_state_revisits`, threshold by F1 on
 validation pairs; it proposes pairs among the window's frames, scoring a hidden
 frame by its no-loop estimate, i.e. a second pass after the no-loop solve); learned loops +
 landmarks; state-derived loops + landmarks (oracle diagnostic). Landmarks
@@ -31,113 +31,50 @@ All weights are chosen on validation windows; test windows are only reported.
 
 from __future__ import annotations
 
-import numpy as np
+import time
 
+import numpy as np
+import torch
+
+from jlaw_gtsam.core.components import components_of_pairs
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.parallel import map_windows
+from jlaw_gtsam.core.settings import Settings
+from jlaw_gtsam.data.windows import outage_mask, random_mask
+from jlaw_gtsam.eval.metrics import latent_rmse
 from jlaw_gtsam.experiments import markdown_table
+from jlaw_gtsam.models.loops import LoopModel, choose_threshold, fit_loop_model, precision_recall, propose_loops
+from jlaw_gtsam.pipelines.places import LOOP_GAP, loop_pairs
+from jlaw_gtsam.pipelines.pusht import (
+    decode_proprio,
+    load_model,
+    prepare,
+    pusht_weights,
+    select_obs_sigma,
+    solve_window,
+    transition_residual_sigma,
+)
+from jlaw_gtsam.pipelines.stats import bootstrap_ci
 
 TITLE = "PushT Table III: masked-latent state estimation and visual-outage imputation"
 HIDE_PROB = 0.5
 OUTAGE = 6
-LOOP_GAP = 4            # frames (20 raw steps at frameskip 5), as find_revisits' min_gap
-PLACE_RADIUS = 1.0      # in units of the revisit tolerances
 COUPLE_WEIGHTS = (0.03, 0.1, 0.3, 1.0, 3.0)
 MASKED = ["No loop", "Learned loops", "Learned loops + landmarks", "GT-state loops + landmarks"]
 OUTAGE_METHODS = ["No coupling", "Direct proprio predictor", "Paired coupling", "Permuted coupling control"]
 
 
-# --------------------------------------------------------------------------- place map
-
-def place_features(state) -> np.ndarray:
-    s = np.atleast_2d(np.asarray(state, float))
-    a = s[:, 4]
-    r = 1.0 / (np.pi / 9)
-    return np.c_[s[:, 0:4] / 20.0, r * np.cos(a), r * np.sin(a)]
-
-
-def build_place_map(windows, min_members: int = 3, seed: int = 0) -> dict:
-    """Leader clustering of train-window states with radius PLACE_RADIUS (in revisit tolerances).
-
-    Frames are visited in a seeded random order; a frame joins the nearest place within the radius of
-    its centre (the first member) or founds a new one. Places with fewer than ``min_members`` frames are
-    dropped; a place's prototype is the mean train latent of its members.
-    """
-    seen = {}
-    for w in windows:
-        for t, r in enumerate(w.rows):
-            seen[(w.episode, int(r))] = (w.state[t], w.targets[t])
-    states = np.array([v[0] for v in seen.values()])
-    lat = np.array([v[1] for v in seen.values()])
-    f = place_features(states)
-    centers, members = [], []
-    for i in np.random.default_rng(seed).permutation(len(f)):
-        if centers:
-            d = np.linalg.norm(np.asarray(centers) - f[i], axis=1)
-            k = int(d.argmin())
-            if d[k] < PLACE_RADIUS:
-                members[k].append(i)
-                continue
-        centers.append(f[i])
-        members.append([i])
-    keep = [k for k in range(len(centers)) if len(members[k]) >= min_members]
-    D = lat.shape[1] if len(lat) else 0
-    return {"centers": np.array([centers[k] for k in keep]).reshape(-1, f.shape[1]),
-            "prototypes": np.array([lat[members[k]].mean(0) for k in keep]).reshape(-1, D)}
-
-
-def state_places(place_map, state) -> list[tuple[int, int]]:
-    if not len(place_map["centers"]):
-        return []
-    d = np.linalg.norm(place_features(state)[:, None] - place_map["centers"][None], axis=-1)
-    k = d.argmin(1)
-    return [(t, int(k[t])) for t in range(len(k)) if d[t, k[t]] < PLACE_RADIUS]
-
-
-def learned_places(loop_model, place_map, latents) -> list[tuple[int, int]]:
-    P = place_map["prototypes"]
-    if not len(P):
-        return []
-    out = []
-    for t, z in enumerate(np.asarray(latents, float)):
-        p = loop_model.prob(np.repeat(z[None], len(P), 0), P)
-        k = int(np.argmax(p))
-        if p[k] >= loop_model.threshold:
-            out.append((t, k))
-    return out
-
-
-# --------------------------------------------------------------------------- loop model data
-
-def loop_pairs(windows, negatives: int = 6, seed: int = 0):
-    """(zi, zj, label) from windows: state revisits as positives, random far-apart non-revisits as negatives."""
-    rng = np.random.default_rng(seed)
-    zi, zj, y = [], [], []
-    for w in windows:
-        pos = set(w.revisits)
-        for i, j in pos:
-            zi.append(w.targets[i]), zj.append(w.targets[j]), y.append(1)
-        H = w.length
-        for _ in range(negatives):
-            i = int(rng.integers(0, H - LOOP_GAP))
-            j = int(rng.integers(i + LOOP_GAP, H))
-            if (i, j) not in pos:
-                zi.append(w.targets[i]), zj.append(w.targets[j]), y.append(0)
-    return np.array(zi), np.array(zj), np.array(y)
-
-
 # --------------------------------------------------------------------------- per-window workers
+
 
 def masked_window(item) -> dict:
     """Masked-setting methods on one window. ``specs``: list of (name, loops, landmarks, overrides)."""
-    from jlaw_gtsam.eval.metrics import latent_rmse
-    from jlaw_gtsam.models.loops import LoopModel, precision_recall, propose_loops
-    from jlaw_gtsam.pusht_pipeline import Weights, load_model, loop_components, solve_window
-
     ckpt, w, wd, mask, lm_dict, pmap, specs = item
     model = load_model(ckpt)
     lm = LoopModel.from_dict(lm_dict)
     hidden = ~mask
-    base, _ = solve_window(model, w, mask, Weights(**wd))
-    guess = np.where(mask[:, None], w.targets, base)   # hidden frames: their no-loop estimate (two passes)
+    base, _ = solve_window(model, w, mask, pusht_weights(**wd))
+    guess = np.where(mask[:, None], w.targets, base)  # hidden frames: their no-loop estimate (two passes)
     learned = propose_loops(lm, guess, min_gap=LOOP_GAP)
     truth_usable = list(w.revisits)
     out = {"_loops": precision_recall(learned, truth_usable)}
@@ -146,36 +83,35 @@ def masked_window(item) -> dict:
             z = base
         else:
             L = {"none": [], "learned": learned, "state": w.revisits}[loops]
-            A = [] if lmks is None else loop_components(w.revisits if lmks == "state" else learned)
+            A = [] if lmks is None else components_of_pairs(w.revisits if lmks == "state" else learned)
             if not L and not A:
                 z = base
             else:
-                z = solve_window(model, w, mask, Weights(**{**wd, **over}), loops=L, landmarks=A)[0]
+                z = solve_window(model, w, mask, pusht_weights(**{**wd, **over}), loops=L, landmarks=A)[0]
         out[name] = latent_rmse(z, w.targets, hidden)
     return out
 
 
 def outage_window(item) -> dict:
-    from jlaw_gtsam.eval.metrics import latent_rmse
-    from jlaw_gtsam.pusht_pipeline import Weights, decode_proprio, load_model, solve_window
-
     ckpt, w, wd, outage, perm_proprio, couple_weights = item
     model = load_model(ckpt)
-    from jlaw_gtsam.data.windows import outage_mask
-
     mask = outage_mask(w.length, outage)
     hid = ~mask
-    out = {"No coupling": latent_rmse(solve_window(model, w, mask, Weights(**wd))[0], w.targets, hid)}
+    out = {"No coupling": latent_rmse(solve_window(model, w, mask, pusht_weights(**wd))[0], w.targets, hid)}
     direct = np.where(mask[:, None], w.targets, decode_proprio(model, w.proprio))
     out["Direct proprio predictor"] = latent_rmse(direct, w.targets, hid)
     for cw in couple_weights:
-        wts = Weights(**{**wd, "couple_weight": cw})
-        out[f"paired@{cw}"] = latent_rmse(solve_window(model, w, mask, wts, coupling_proprio=w.proprio,
-                                                       coupling_steps=np.flatnonzero(hid))[0],
-                                          w.targets, hid)
-        out[f"permuted@{cw}"] = latent_rmse(solve_window(model, w, mask, wts, coupling_proprio=perm_proprio,
-                                                       coupling_steps=np.flatnonzero(hid))[0],
-                                            w.targets, hid)
+        wts = pusht_weights(**{**wd, "couple_weight": cw})
+        out[f"paired@{cw}"] = latent_rmse(
+            solve_window(model, w, mask, wts, coupling_proprio=w.proprio, coupling_steps=np.flatnonzero(hid))[0],
+            w.targets,
+            hid,
+        )
+        out[f"permuted@{cw}"] = latent_rmse(
+            solve_window(model, w, mask, wts, coupling_proprio=perm_proprio, coupling_steps=np.flatnonzero(hid))[0],
+            w.targets,
+            hid,
+        )
     return out
 
 
@@ -190,34 +126,48 @@ def permuted_partner(windows) -> list[int]:
                 out.append(j)
                 break
         else:
-            from jlaw_gtsam.errors import JlawError
             raise JlawError("the permuted coupling control needs windows from at least two episodes")
     return out
 
 
 # --------------------------------------------------------------------------- the experiment
 
-def run(quick: bool = False, seed: int = 0, say=None, *, recording=None, checkpoint=None, workers=None,
-        max_test=-1, max_val=-1, data=None) -> dict:
-    import time
 
-    import torch
-
-    from jlaw_gtsam.data.windows import random_mask
-    from jlaw_gtsam.models.loops import choose_threshold, fit_loop_model
-    from jlaw_gtsam.pusht_pipeline import (Weights, bootstrap_ci, map_items, prepare, select_obs_sigma,
-                                           transition_residual_sigma)
-
+def run(
+    quick: bool = False,
+    seed: int = 0,
+    say=None,
+    *,
+    settings: Settings | None = None,
+    recording=None,
+    checkpoint=None,
+    max_test=-1,
+    max_val=-1,
+    data=None,
+) -> dict:
+    settings = settings or Settings()
     torch.set_num_threads(1)
     say = say or (lambda m: None)
     t0 = time.perf_counter()
-    d = data or prepare(quick, seed, recording=recording, checkpoint=checkpoint, say=say, max_test=max_test,
-                        max_val=max_val)
+    d = data or prepare(
+        quick,
+        seed,
+        cache_dir=settings.cache_dir,
+        recording=recording,
+        checkpoint=checkpoint,
+        say=say,
+        max_test=max_test,
+        max_val=max_val,
+    )
+
+    def map_items(fn, items):
+        return map_windows(fn, items, workers=settings.workers)
+
     ckpt = d.model.path
     val = d.val
     pred_sigma = transition_residual_sigma(d.model, d.train)
     obs_sigma, grid = select_obs_sigma(d.model, val, pred_sigma, hide_prob=HIDE_PROB, seed=seed, say=say)
-    wd = Weights(obs_sigma=obs_sigma, pred_sigma=pred_sigma).as_dict()
+    wd = {"obs_sigma": obs_sigma, "pred_sigma": pred_sigma}
 
     # loop model (train pairs) and its threshold (val pairs); place map (train states)
     lm = fit_loop_model(*loop_pairs(d.train, seed=seed))
@@ -231,28 +181,37 @@ def run(quick: bool = False, seed: int = 0, say=None, *, recording=None, checkpo
     loop_opts = [(20.0, 0.5), (0.1, 0.1), (1.0, 0.5)]
     lmk_opts = [1.0, 3.0, 10.0]
     specs = [(f"loops@{lw},{c}", "learned", None, {"loop_weight": lw, "loop_cauchy": c}) for lw, c in loop_opts]
-    specs += [(f"lmk@{s}", "learned", "learned", {"loop_weight": 20.0, "loop_cauchy": 0.5,
-                                                   "lmk_sigma": s * obs_sigma}) for s in lmk_opts]
-    vper = map_items(masked_window, [(ckpt, w, wd, m, lm.to_dict(), pmap, specs) for w, m in zip(val, vmask)],
-                     workers=workers)
+    specs += [
+        (f"lmk@{s}", "learned", "learned", {"loop_weight": 20.0, "loop_cauchy": 0.5, "lmk_sigma": s * obs_sigma})
+        for s in lmk_opts
+    ]
+    vper = map_items(masked_window, [(ckpt, w, wd, m, lm.to_dict(), pmap, specs) for w, m in zip(val, vmask)])
     vmean = {s[0]: float(np.mean([p[s[0]] for p in vper])) for s in specs}
     say("  val masked RMSE: " + ", ".join(f"{k} {v:.4f}" for k, v in vmean.items()))
     lw, lc = min(loop_opts, key=lambda o: vmean[f"loops@{o[0]},{o[1]}"])
     ls = min(lmk_opts, key=lambda s: vmean[f"lmk@{s}"])
     loop_over = {"loop_weight": lw, "loop_cauchy": lc}
     lmk_over = {"lmk_sigma": ls * obs_sigma}
-    test_specs = [("No loop", "none", None, {}), ("Learned loops", "learned", None, loop_over),
-                  ("Learned loops + landmarks", "learned", "learned", {**loop_over, **lmk_over}),
-                  ("GT-state loops + landmarks", "state", "state", {**loop_over, **lmk_over})]
+    test_specs = [
+        ("No loop", "none", None, {}),
+        ("Learned loops", "learned", None, loop_over),
+        ("Learned loops + landmarks", "learned", "learned", {**loop_over, **lmk_over}),
+        ("GT-state loops + landmarks", "state", "state", {**loop_over, **lmk_over}),
+    ]
     tmask = random_mask((len(d.test), d.config["window_length"]), HIDE_PROB, seed=seed + 23)
     say(f"masked: {len(d.test)} test windows")
-    per = map_items(masked_window, [(ckpt, w, wd, m, lm.to_dict(), pmap, test_specs)
-                                    for w, m in zip(d.test, tmask)], workers=workers)
+    per = map_items(masked_window, [(ckpt, w, wd, m, lm.to_dict(), pmap, test_specs) for w, m in zip(d.test, tmask)])
     rows = []
     for name in MASKED:
         v = np.array([p[name] for p in per])
-        rows.append({"setting": "Masked", "method": name, "latent_rmse": float(np.nanmean(v)),
-                     "windows": int(np.isfinite(v).sum())})
+        rows.append(
+            {
+                "setting": "Masked",
+                "method": name,
+                "latent_rmse": float(np.nanmean(v)),
+                "windows": int(np.isfinite(v).sum()),
+            }
+        )
     tp = sum(p["_loops"]["tp"] for p in per)
     fp = sum(p["_loops"]["fp"] for p in per)
     fn = sum(p["_loops"]["fn"] for p in per)
@@ -264,35 +223,42 @@ def run(quick: bool = False, seed: int = 0, say=None, *, recording=None, checkpo
 
     # outage: choose w_couple on validation by the paired advantage over the permuted control
     vpart = permuted_partner(val)
-    vout = map_items(outage_window, [(ckpt, w, wd, OUTAGE, val[j].proprio, COUPLE_WEIGHTS)
-                                     for w, j in zip(val, vpart)], workers=workers)
+    vout = map_items(outage_window, [(ckpt, w, wd, OUTAGE, val[j].proprio, COUPLE_WEIGHTS) for w, j in zip(val, vpart)])
     adv = {cw: float(np.mean([p[f"permuted@{cw}"] - p[f"paired@{cw}"] for p in vout])) for cw in COUPLE_WEIGHTS}
     cw = max(COUPLE_WEIGHTS, key=lambda c: adv[c])
     say("  val paired advantage over permuted: " + ", ".join(f"w={c:g}: {a:.4f}" for c, a in adv.items()))
     tpart = permuted_partner(d.test)
     say(f"outage: {len(d.test)} test windows, w_couple {cw:g}")
-    out = map_items(outage_window, [(ckpt, w, wd, OUTAGE, d.test[j].proprio, (cw,))
-                                    for w, j in zip(d.test, tpart)], workers=workers)
-    vals = {"No coupling": np.array([p["No coupling"] for p in out]),
-            "Direct proprio predictor": np.array([p["Direct proprio predictor"] for p in out]),
-            "Paired coupling": np.array([p[f"paired@{cw}"] for p in out]),
-            "Permuted coupling control": np.array([p[f"permuted@{cw}"] for p in out])}
+    out = map_items(outage_window, [(ckpt, w, wd, OUTAGE, d.test[j].proprio, (cw,)) for w, j in zip(d.test, tpart)])
+    vals = {
+        "No coupling": np.array([p["No coupling"] for p in out]),
+        "Direct proprio predictor": np.array([p["Direct proprio predictor"] for p in out]),
+        "Paired coupling": np.array([p[f"paired@{cw}"] for p in out]),
+        "Permuted coupling control": np.array([p[f"permuted@{cw}"] for p in out]),
+    }
     for name in OUTAGE_METHODS:
-        rows.append({"setting": "Outage", "method": name, "latent_rmse": float(vals[name].mean()),
-                     "windows": len(out)})
+        rows.append({"setting": "Outage", "method": name, "latent_rmse": float(vals[name].mean()), "windows": len(out)})
     diffs_o = {}
     for other in ("No coupling", "Permuted coupling control", "Direct proprio predictor"):
         diffs_o[f"Paired coupling - {other}"] = bootstrap_ci(vals["Paired coupling"] - vals[other], seed=seed)
     cfg = dict(d.config)
-    cfg.update({"pred_sigma": pred_sigma, "obs_sigma": obs_sigma, "obs_sigma_grid": grid, "hide_prob": HIDE_PROB,
-                "outage": OUTAGE, "loop_model": {"threshold": lm.threshold, "test": loop_stats},
-                "val_masked": vmean,
-                "selected": {"loop_weight": lw, "loop_cauchy": lc, "lmk_sigma": ls * obs_sigma,
-                             "couple_weight": cw},
-                "val_paired_advantage": {str(k): v for k, v in adv.items()},
-                "paired_differences": {k: {"mean": m, "ci95": [lo, hi]} for k, (m, lo, hi) in
-                                       {**diffs_m, **diffs_o}.items()},
-                "seconds": time.perf_counter() - t0})
+    cfg.update(
+        {
+            "pred_sigma": pred_sigma,
+            "obs_sigma": obs_sigma,
+            "obs_sigma_grid": grid,
+            "hide_prob": HIDE_PROB,
+            "outage": OUTAGE,
+            "loop_model": {"threshold": lm.threshold, "test": loop_stats},
+            "val_masked": vmean,
+            "selected": {"loop_weight": lw, "loop_cauchy": lc, "lmk_sigma": ls * obs_sigma, "couple_weight": cw},
+            "val_paired_advantage": {str(k): v for k, v in adv.items()},
+            "paired_differences": {
+                k: {"mean": m, "ci95": [lo, hi]} for k, (m, lo, hi) in {**diffs_m, **diffs_o}.items()
+            },
+            "seconds": time.perf_counter() - t0,
+        }
+    )
     return {"rows": rows, "config": cfg}
 
 
@@ -305,10 +271,13 @@ def markdown(result: dict) -> str:
         lines.append(f"| {k} | {v['mean']:.4f} | [{v['ci95'][0]:.4f}, {v['ci95'][1]:.4f}] |")
     t = c["loop_model"]["test"]
     s = c["selected"]
-    lines.append(f"\nLearned loops on test (all frame pairs, hidden frames by their no-loop estimate, vs state-derived revisits): precision "
-                 f"{t['precision']:.3f}, recall {t['recall']:.3f} (tp {t['tp']}, fp {t['fp']}, fn {t['fn']}; "
-                 f"threshold {c['loop_model']['threshold']:.2f}). Selected on validation: loop w={s['loop_weight']:g}, "
-                 f"c={s['loop_cauchy']:g}, landmark sigma {s['lmk_sigma']:.4f}, w_couple={s['couple_weight']:g}. "
-                 f"{c['windows']['test']} test windows from {c['recording']}; "
-                 f"hide prob {c['hide_prob']}, outage {c['outage']} of {c['window_length']} frames.\n")
+    lines.append(
+        "\nLearned loops on test (all frame pairs, hidden frames by their no-loop estimate, vs state-derived "
+        f"revisits): precision "
+        f"{t['precision']:.3f}, recall {t['recall']:.3f} (tp {t['tp']}, fp {t['fp']}, fn {t['fn']}; "
+        f"threshold {c['loop_model']['threshold']:.2f}). Selected on validation: loop w={s['loop_weight']:g}, "
+        f"c={s['loop_cauchy']:g}, landmark sigma {s['lmk_sigma']:.4f}, w_couple={s['couple_weight']:g}. "
+        f"{c['windows']['test']} test windows from {c['recording']}; "
+        f"hide prob {c['hide_prob']}, outage {c['outage']} of {c['window_length']} frames.\n"
+    )
     return "\n".join(lines)

@@ -13,14 +13,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from jlaw_gtsam.core.io import atomic_path
+from jlaw_gtsam.core.lie import relative, se3_exp
+from jlaw_gtsam.core.values import stack_poses, stack_vectors
 from jlaw_gtsam.data.synthetic import WorldLatentMap, circuit, record
 from jlaw_gtsam.eval.metrics import ate_rmse, latent_rmse
 from jlaw_gtsam.experiments import markdown_table
-from jlaw_gtsam.graph import TermWeights, build_graph
-from jlaw_gtsam.lie import relative, se3_exp
-from jlaw_gtsam.pipeline import fit_world_models
+from jlaw_gtsam.factors.build import TermWeights, build_graph
+from jlaw_gtsam.pipelines.synthetic import fit_world_models
 from jlaw_gtsam.solvers.lm import optimize
-from jlaw_gtsam.values import stack_poses, stack_vectors
 
 TITLE = "Robustness to false loop closures (Cauchy vs Gaussian)"
 RATIOS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
@@ -38,8 +39,17 @@ def _false_pairs(poses, count, min_distance, rng):
     return sorted(pairs)
 
 
-def run(quick: bool = False, seed: int = 0, say=None, steps: int = 160, cauchy_scale: float = 1.0,
-        min_false_distance: float = 2.0, true_loop_stride: int = 2) -> dict:
+def run(
+    quick: bool = False,
+    seed: int = 0,
+    say=None,
+    *,
+    settings=None,
+    steps: int = 160,
+    cauchy_scale: float = 1.0,
+    min_false_distance: float = 2.0,
+    true_loop_stride: int = 2,
+) -> dict:
     ratios = (0.0, 0.3, 0.6) if quick else RATIOS
     seeds = [seed] if quick else [seed + k for k in range(3)]
     world = WorldLatentMap(8, seed=0)
@@ -49,37 +59,70 @@ def run(quick: bool = False, seed: int = 0, say=None, steps: int = 160, cauchy_s
         rec = record(world, circuit(steps, laps=2.0, seed=s), seed=s, outage=None)
         rng = np.random.default_rng(1000 + s)
         true = rec.revisits[::true_loop_stride]
-        true_rel = [relative(rec.poses[i], rec.poses[j]) @ se3_exp(rng.normal(0, [0.005] * 3 + [0.02] * 3))
-                    for i, j in true]
+        true_rel = [
+            relative(rec.poses[i], rec.poses[j]) @ se3_exp(rng.normal(0, [0.005] * 3 + [0.02] * 3)) for i, j in true
+        ]
         for r in ratios:
             n_false = int(round(r / (1 - r) * len(true))) if r < 1 else 0
             false = _false_pairs(rec.poses, n_false, min_false_distance, rng)
             for kernel in ("cauchy", "gaussian"):
                 c = cauchy_scale if kernel == "cauchy" else None
-                w = TermWeights(obs_sigma=0.05, pred_sigma=pred_rms, loop_sigma=0.05, loop_cauchy=c,
-                                loop_x_sigmas=(0.01,) * 3 + (0.03,) * 3, loop_x_cauchy=c,
-                                mot_sigmas=(0.006,) * 3 + (0.01,) * 3)
-                lat = build_graph(steps=rec.length, predictor=predictor, targets=rec.targets,
-                                  observed=rec.observed, actions=rec.actions, latent_loops=true + false, weights=w)
+                w = TermWeights(
+                    obs_sigma=0.05,
+                    pred_sigma=pred_rms,
+                    loop_sigma=0.05,
+                    loop_cauchy=c,
+                    loop_x_sigmas=(0.01,) * 3 + (0.03,) * 3,
+                    loop_x_cauchy=c,
+                    mot_sigmas=(0.006,) * 3 + (0.01,) * 3,
+                )
+                lat = build_graph(
+                    steps=rec.length,
+                    predictor=predictor,
+                    targets=rec.targets,
+                    observed=rec.observed,
+                    actions=rec.actions,
+                    latent_loops=true + false,
+                    weights=w,
+                )
                 est, _ = optimize(lat.graph, lat.initial, terms=lat.terms)
                 z_rmse = latent_rmse(stack_vectors(est, lat.latent_keys()), rec.latents)
-                pose_loops = [(i, j, T) for (i, j), T in zip(true, true_rel)] + \
-                             [(i, j, np.eye(4)) for i, j in false]
-                pg = build_graph(steps=rec.length, odometry=rec.odometry, prior_pose=rec.poses[0],
-                                 pose_loops=pose_loops, weights=w)
+                pose_loops = [(i, j, T) for (i, j), T in zip(true, true_rel)] + [(i, j, np.eye(4)) for i, j in false]
+                pg = build_graph(
+                    steps=rec.length, odometry=rec.odometry, prior_pose=rec.poses[0], pose_loops=pose_loops, weights=w
+                )
                 est, _ = optimize(pg.graph, pg.initial, terms=pg.terms)
                 ate = ate_rmse(stack_poses(est, pg.pose_keys()), rec.poses)
-                rows.append({"setting": f"seed {s}", "method": kernel, "false_ratio": r,
-                             "false_loops": len(false), "true_loops": len(true),
-                             "latent_rmse": z_rmse, "ate": ate})
+                rows.append(
+                    {
+                        "setting": f"seed {s}",
+                        "method": kernel,
+                        "false_ratio": r,
+                        "false_loops": len(false),
+                        "true_loops": len(true),
+                        "latent_rmse": z_rmse,
+                        "ate": ate,
+                    }
+                )
             if say:
                 last = rows[-2:]
-                say(f"seed {s} false {r:.0%}: latent RMSE cauchy {last[0]['latent_rmse']:.4f} gaussian "
-                    f"{last[1]['latent_rmse']:.4f}; ATE cauchy {last[0]['ate']:.4f} gaussian {last[1]['ate']:.4f}")
-    return {"rows": rows, "summary": summarize(rows),
-            "config": {"quick": quick, "seeds": seeds, "ratios": list(ratios), "steps": steps,
-                       "cauchy_scale": cauchy_scale, "min_false_distance": min_false_distance,
-                       "true_loop_stride": true_loop_stride}}
+                say(
+                    f"seed {s} false {r:.0%}: latent RMSE cauchy {last[0]['latent_rmse']:.4f} gaussian "
+                    f"{last[1]['latent_rmse']:.4f}; ATE cauchy {last[0]['ate']:.4f} gaussian {last[1]['ate']:.4f}"
+                )
+    return {
+        "rows": rows,
+        "summary": summarize(rows),
+        "config": {
+            "quick": quick,
+            "seeds": seeds,
+            "ratios": list(ratios),
+            "steps": steps,
+            "cauchy_scale": cauchy_scale,
+            "min_false_distance": min_false_distance,
+            "true_loop_stride": true_loop_stride,
+        },
+    }
 
 
 def summarize(rows: list[dict]) -> list[dict]:
@@ -90,9 +133,18 @@ def summarize(rows: list[dict]) -> list[dict]:
             sel = [row for row in rows if row["false_ratio"] == r and row["method"] == kernel]
             z = np.array([row["latent_rmse"] for row in sel])
             a = np.array([row["ate"] for row in sel])
-            out.append({"setting": f"{r:.0%} false", "method": kernel, "false_ratio": r,
-                        "latent_rmse": float(z.mean()), "latent_rmse_std": float(z.std()),
-                        "ate": float(a.mean()), "ate_std": float(a.std()), "runs": len(sel)})
+            out.append(
+                {
+                    "setting": f"{r:.0%} false",
+                    "method": kernel,
+                    "false_ratio": r,
+                    "latent_rmse": float(z.mean()),
+                    "latent_rmse_std": float(z.std()),
+                    "ate": float(a.mean()),
+                    "ate_std": float(a.std()),
+                    "runs": len(sel),
+                }
+            )
     return out
 
 
@@ -103,18 +155,18 @@ def markdown(result: dict) -> str:
 
 def plot(result: dict, path: str) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from jlaw_gtsam.io import atomic_path
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for kernel, style in (("cauchy", "o-"), ("gaussian", "s--")):
         sel = [r for r in result["summary"] if r["method"] == kernel]
         x = [100 * r["false_ratio"] for r in sel]
         for ax, key, label in ((axes[0], "latent_rmse", "latent RMSE"), (axes[1], "ate", "ATE [m]")):
-            ax.errorbar(x, [r[key] for r in sel], yerr=[r[key + "_std"] for r in sel], fmt=style, capsize=3,
-                        label=kernel)
+            ax.errorbar(
+                x, [r[key] for r in sel], yerr=[r[key + "_std"] for r in sel], fmt=style, capsize=3, label=kernel
+            )
             ax.set_xlabel("false loops [% of loop set]")
             ax.set_ylabel(label)
             ax.set_yscale("log")

@@ -4,18 +4,22 @@ from __future__ import annotations
 
 from jlaw_gtsam.experiments import markdown_table
 from jlaw_gtsam.experiments.wildgs import per_horizon_mean, run_sweep, save_fig, setup_line
-from jlaw_gtsam.se3_pipeline import summarize
+from jlaw_gtsam.pipelines.se3 import summarize
 
 TITLE = "WildGS-style endpoint latent drift against trajectory length (Table IV)"
 METHODS = ("pose-only", "alternating", "open-loop", "alternating/heldout-sigma", "alternating/scene-h")
 
 
-def run(quick: bool = False, seed: int = 0, say=None) -> dict:
-    res = run_sweep(quick, seed, say, heldout=True)
+def run(quick: bool = False, seed: int = 0, say=None, *, settings=None) -> dict:
+    res = run_sweep(quick, seed, say, heldout=True, settings=settings)
     rows = [r for r in res["rows"] if r["method"] in METHODS]
     summary = summarize(rows, ("endpoint_error", "latent_rmse"), METHODS)
-    return {"rows": rows, "summary": summary, "mean_over_H": per_horizon_mean(summary, "endpoint_error", METHODS),
-            "config": res["config"]}
+    return {
+        "rows": rows,
+        "summary": summary,
+        "mean_over_H": per_horizon_mean(summary, "endpoint_error", METHODS),
+        "config": res["config"],
+    }
 
 
 def markdown(result: dict) -> str:
@@ -30,20 +34,31 @@ def markdown(result: dict) -> str:
     for s in result["mean_over_H"]:
         r[s["method"]] = s["endpoint_error"]
     wide.append(r)
-    return (f"## {TITLE}\n\n{setup_line(result)}\n\nEndpoint error, mean over test scenes. alternating/scene-h: J-LAW with h(x) fine-tuned on the window's observed frames (the train-scene h does not transfer to the unseen test rooms); alternating/heldout-sigma: J-LAW with the coupling sigma of h measured on a train scene left out of its fit.\n\n"
-            + markdown_table(wide, ["H", *METHODS]) + "\n")
+    return (
+        f"## {TITLE}\n\n{setup_line(result)}\n\nEndpoint error, mean over test scenes. alternating/scene-h: J-LAW "
+        "with h(x) fine-tuned on the window's observed frames (the train-scene h does not transfer to the unseen "
+        "test rooms); alternating/heldout-sigma: J-LAW with the coupling sigma of h measured on a train scene left "
+        "out of its fit.\n\n" + markdown_table(wide, ["H", *METHODS]) + "\n"
+    )
 
 
 def plot(result: dict, path: str) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for m, style in zip(METHODS, ("s--", "o-", "^:", "o:", "d-")):
         sel = [s for s in result["summary"] if s["method"] == m]
-        ax.errorbar([s["H"] for s in sel], [s["endpoint_error"] for s in sel],
-                    yerr=[s["endpoint_error_std"] for s in sel], fmt=style, capsize=3, label=m)
+        ax.errorbar(
+            [s["H"] for s in sel],
+            [s["endpoint_error"] for s in sel],
+            yerr=[s["endpoint_error_std"] for s in sel],
+            fmt=style,
+            capsize=3,
+            label=m,
+        )
     ax.set_xlabel("H [frames]")
     ax.set_ylabel("endpoint latent error")
     ax.legend()

@@ -15,26 +15,17 @@ import math
 import gtsam
 import numpy as np
 
-from jlaw_gtsam.errors import JlawError
-
-
-def _positive(name: str, value: float) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise JlawError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0.0:
-        raise JlawError(f"{name} must be positive and finite, got {value!r}")
-    return v
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.validation import check_positive
 
 
 def weight_to_sigma(weight: float, base_sigma: float = 1.0) -> float:
     """sigma such that GTSAM's 0.5*||r/sigma||^2 equals the paper's weight * ||r/base_sigma||^2 (up to 0.5)."""
-    return _positive("base_sigma", base_sigma) / math.sqrt(_positive("weight", weight))
+    return check_positive(base_sigma, "base_sigma") / math.sqrt(check_positive(weight, "weight"))
 
 
 def sigma_to_weight(sigma: float, base_sigma: float = 1.0) -> float:
-    return (_positive("base_sigma", base_sigma) / _positive("sigma", sigma)) ** 2
+    return (check_positive(base_sigma, "base_sigma") / check_positive(sigma, "sigma")) ** 2
 
 
 def gaussian(dim: int, sigma) -> gtsam.noiseModel.Base:
@@ -43,7 +34,7 @@ def gaussian(dim: int, sigma) -> gtsam.noiseModel.Base:
         raise JlawError(f"noise dimension must be positive, got {dim}")
     s = np.asarray(sigma, dtype=float)
     if s.ndim == 0:
-        return gtsam.noiseModel.Isotropic.Sigma(int(dim), _positive("sigma", float(s)))
+        return gtsam.noiseModel.Isotropic.Sigma(int(dim), check_positive(float(s), "sigma"))
     if s.shape != (int(dim),):
         raise JlawError(f"sigmas have shape {s.shape}, expected ({dim},)")
     if not np.all(np.isfinite(s)) or np.any(s <= 0):
@@ -54,7 +45,7 @@ def gaussian(dim: int, sigma) -> gtsam.noiseModel.Base:
 def cauchy(dim: int, sigma, scale: float) -> gtsam.noiseModel.Base:
     """Gaussian noise wrapped in GTSAM's Cauchy M-estimator of scale ``scale`` (on the whitened norm)."""
     return gtsam.noiseModel.Robust.Create(
-        gtsam.noiseModel.mEstimator.Cauchy.Create(_positive("Cauchy scale", scale)), gaussian(dim, sigma)
+        gtsam.noiseModel.mEstimator.Cauchy.Create(check_positive(scale, "Cauchy scale")), gaussian(dim, sigma)
     )
 
 
@@ -74,17 +65,32 @@ def check_noise_model(model, dim: int | None, what: str) -> gtsam.noiseModel.Bas
     return model
 
 
-def base_gaussian(model):
+def base_gaussian(model) -> gtsam.noiseModel.Base:
     """The Gaussian inside a robust model, or the model itself."""
     return model.noise() if isinstance(model, gtsam.noiseModel.Robust) else model
 
 
-def scaled(model, factor: float):
+def clone_noise_model(model: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+    """A new noise-model object equal to ``model`` (a robust model shares its m-estimator)."""
+    if isinstance(model, gtsam.noiseModel.Robust):
+        return gtsam.noiseModel.Robust.Create(model.robust(), clone_noise_model(model.noise()))
+    if isinstance(model, gtsam.noiseModel.Unit):
+        return gtsam.noiseModel.Unit.Create(int(model.dim()))
+    if isinstance(model, gtsam.noiseModel.Isotropic):
+        return gtsam.noiseModel.Isotropic.Sigma(int(model.dim()), float(model.sigma()))
+    if isinstance(model, gtsam.noiseModel.Diagonal):
+        return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(model.sigmas()), False)
+    if isinstance(model, gtsam.noiseModel.Gaussian):
+        return gtsam.noiseModel.Gaussian.SqrtInformation(np.asarray(model.R()), False)
+    raise JlawError(f"unsupported noise model {type(model).__name__} for a learned factor")
+
+
+def scaled(model, factor: float) -> gtsam.noiseModel.Base:
     """The same noise model with every sigma multiplied by ``factor`` (robust kernel kept).
 
     Used by IRLS: a weight ``c`` on a term is ``scaled(model, 1/sqrt(c))``.
     """
-    f = _positive("scale factor", factor)
+    f = check_positive(factor, "scale factor")
     base = base_gaussian(model)
     if isinstance(base, gtsam.noiseModel.Diagonal) or type(base) is gtsam.noiseModel.Isotropic:
         new = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(base.sigmas()) * f)

@@ -8,13 +8,13 @@ measured relative pose itself (a ``gtsam.Pose3``, a 4x4 matrix or a twist).
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import gtsam
 import numpy as np
 
-from jlaw_gtsam.errors import JlawError
-from jlaw_gtsam.factors.learned import _check_key
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.validation import check_key
 from jlaw_gtsam.factors.noise import check_noise_model, maybe_robust
 
 MotionModel = Callable[[object], gtsam.Pose3]
@@ -48,21 +48,32 @@ def _pose_model(sigmas, cauchy_scale, noise_model, what):
     return maybe_robust(6, sigmas, cauchy_scale)
 
 
-def motion_factor(key_a, key_b, action, sigmas=0.1, motion_model: MotionModel = odometry_motion, noise_model=None):
+def motion_factor(
+    key_a, key_b, action, sigmas=0.1, motion_model: MotionModel = odometry_motion, noise_model=None
+) -> gtsam.BetweenFactorPose3:
     """Phi_mot: x_{t+1} boxminus g(x_t, a_t), as a BetweenFactorPose3. Sigmas are [rot(3), trans(3)]."""
-    return gtsam.BetweenFactorPose3(_check_key(key_a, "key_a"), _check_key(key_b, "key_b"),
-                                    as_pose3(motion_model(action), "motion model output"),
-                                    _pose_model(sigmas, None, noise_model, "motion"))
+    return gtsam.BetweenFactorPose3(
+        check_key(key_a, "key_a"),
+        check_key(key_b, "key_b"),
+        as_pose3(motion_model(action), "motion model output"),
+        _pose_model(sigmas, None, noise_model, "motion"),
+    )
 
 
-def pose_loop_factor(key_i, key_j, relative_pose, sigmas=0.1, cauchy_scale=None, noise_model=None):
+def pose_loop_factor(
+    key_i, key_j, relative_pose, sigmas=0.1, cauchy_scale=None, noise_model=None
+) -> gtsam.BetweenFactorPose3:
     """Phi_loop^X: a metric loop closure between two poses (identity for a return to the same place)."""
-    return gtsam.BetweenFactorPose3(_check_key(key_i, "key_i"), _check_key(key_j, "key_j"),
-                                    as_pose3(relative_pose, "loop relative pose"),
-                                    _pose_model(sigmas, cauchy_scale, noise_model, "pose loop"))
+    return gtsam.BetweenFactorPose3(
+        check_key(key_i, "key_i"),
+        check_key(key_j, "key_j"),
+        as_pose3(relative_pose, "loop relative pose"),
+        _pose_model(sigmas, cauchy_scale, noise_model, "pose loop"),
+    )
 
 
-def pose_prior(key, pose, sigmas=1e-3, noise_model=None):
+def pose_prior(key, pose, sigmas=1e-3, noise_model=None) -> gtsam.PriorFactorPose3:
     """Anchor a pose (gauge freedom of a pose graph)."""
-    return gtsam.PriorFactorPose3(_check_key(key, "key"), as_pose3(pose, "prior pose"),
-                                  _pose_model(sigmas, None, noise_model, "pose prior"))
+    return gtsam.PriorFactorPose3(
+        check_key(key, "key"), as_pose3(pose, "prior pose"), _pose_model(sigmas, None, noise_model, "pose prior")
+    )

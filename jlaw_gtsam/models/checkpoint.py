@@ -38,16 +38,18 @@ import shutil
 import struct
 import uuid
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from torch import nn
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.models.encoder import ENCODERS, build_encoder
 from jlaw_gtsam.models.predictor import DECODERS, PREDICTORS, SingleStepPredictor, build_decoder, build_predictor
+from jlaw_gtsam.models.world_model import WorldModel
 
 FORMAT = "jlaw-checkpoint"
 VERSION = 1
@@ -61,7 +63,7 @@ _DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.
 # torch.load, safely
 
 
-def safe_torch_load(path, map_location="cpu"):
+def safe_torch_load(path, map_location="cpu") -> Any:
     """``torch.load(path, weights_only=True)``: tensors and plain containers only; anything else is refused unrun."""
     path = Path(path)
     if not path.is_file():
@@ -72,8 +74,10 @@ def safe_torch_load(path, map_location="cpu"):
             return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise JlawError(f"refusing to load {path}: it holds Python objects other than tensors, which could run "
-                        f"code when unpickled ({first[:200]})") from None
+        raise JlawError(
+            f"refusing to load {path}: it holds Python objects other than tensors, which could run "
+            f"code when unpickled ({first[:200]})"
+        ) from None
     except (RuntimeError, EOFError, ValueError, OSError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise JlawError(f"cannot read {path} as a torch tensor file: {first[:200]}") from None
@@ -112,8 +116,9 @@ def read_safetensors(path) -> dict[str, torch.Tensor]:
                 first = f.read(1)
                 ok = first == b"{"
     if not ok:
-        raise JlawError(f"refusing to load {path}: it is {_sniff(path)}, not safetensors "
-                        f"(checkpoints are never unpickled)")
+        raise JlawError(
+            f"refusing to load {path}: it is {_sniff(path)}, not safetensors (checkpoints are never unpickled)"
+        )
     try:
         return load_file(str(path), device="cpu")
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
@@ -143,8 +148,6 @@ def build_component(cfg: Mapping[str, Any], name: str = "component") -> nn.Modul
 
 
 def _components_of(model) -> tuple[dict[str, nn.Module], dict[str, Any]]:
-    from jlaw_gtsam.models.train import WorldModel  # train imports this module's siblings only
-
     extra: dict[str, Any] = {}
     if isinstance(model, WorldModel):
         comps = {"encoder": model.encoder, "predictor": model.predictor}
@@ -169,8 +172,10 @@ def _components_of(model) -> tuple[dict[str, nn.Module], dict[str, Any]]:
         if "." in name or not name:
             raise JlawError(f"component name {name!r} must be non-empty and contain no '.'")
         if not isinstance(mod, nn.Module) or not callable(getattr(mod, "config", None)):
-            raise JlawError(f"cannot save component {name!r}: a {type(mod).__name__} has no config(); only the "
-                            f"networks of jlaw_gtsam.models (encoder, predictor, decoder) can be saved")
+            raise JlawError(
+                f"cannot save component {name!r}: a {type(mod).__name__} has no config(); only the "
+                f"networks of jlaw_gtsam.models (encoder, predictor, decoder) can be saved"
+            )
     return comps, extra
 
 
@@ -196,9 +201,13 @@ def save_checkpoint(path, model, meta: Mapping[str, Any] | None = None, overwrit
 
     path = Path(path)
     comps, extra = _components_of(model)
-    config: dict[str, Any] = {"format": FORMAT, "version": VERSION,
-                              "components": {n: m.config() for n, m in comps.items()},
-                              "dtypes": {n: _dtype_of(m) for n, m in comps.items()}, **extra}
+    config: dict[str, Any] = {
+        "format": FORMAT,
+        "version": VERSION,
+        "components": {n: m.config() for n, m in comps.items()},
+        "dtypes": {n: _dtype_of(m) for n, m in comps.items()},
+        **extra,
+    }
     tensors: dict[str, torch.Tensor] = {}
     for name, mod in comps.items():
         for key, t in mod.state_dict().items():
@@ -281,10 +290,25 @@ class Checkpoint:
     def decoder(self) -> nn.Module:
         return self["decoder"]
 
-    def world_model(self):
-        from jlaw_gtsam.models.train import WorldModel
+    @property
+    def frameskip(self) -> int:
+        """Raw steps per model step: the config's ``frameskip`` (written by `save_checkpoint` for a WorldModel)
+        or, for checkpoints that keep it in their meta (``jlaw train``), the meta's; 1 when neither has one."""
+        for where, source in (("config", self.config), ("meta", self.meta)):
+            if "frameskip" in source:
+                value = source["frameskip"]
+                if (
+                    isinstance(value, bool)
+                    or not isinstance(value, (int, float))
+                    or int(value) != value
+                    or int(value) < 1
+                ):
+                    raise JlawError(f"checkpoint {self.path}: {where} frameskip must be an integer >= 1, got {value!r}")
+                return int(value)
+        return 1
 
-        return WorldModel(self.encoder, self.predictor, int(self.config.get("frameskip", 1)))
+    def world_model(self) -> WorldModel:
+        return WorldModel(self.encoder, self.predictor, self.frameskip)
 
 
 def _read_config(path: Path) -> dict[str, Any]:
@@ -300,8 +324,10 @@ def _read_config(path: Path) -> dict[str, Any]:
     if not isinstance(cfg, dict):
         raise JlawError(f"{cfg_path} must hold a JSON object")
     if cfg.get("format") != FORMAT:
-        raise JlawError(f"{cfg_path} is not a jlaw checkpoint config (format {cfg.get('format')!r}); "
-                        f"for a LeWM release use jlaw_gtsam.models.lewm.load_lewm")
+        raise JlawError(
+            f"{cfg_path} is not a jlaw checkpoint config (format {cfg.get('format')!r}); "
+            f"for a LeWM release use jlaw_gtsam.models.lewm.load_lewm"
+        )
     if cfg.get("version") != VERSION:
         raise JlawError(f"{cfg_path} has checkpoint version {cfg.get('version')!r}; this code reads {VERSION}")
     comps = cfg.get("components")
@@ -310,8 +336,9 @@ def _read_config(path: Path) -> dict[str, Any]:
     return cfg
 
 
-def check_state(expected: Mapping[str, Any], found: Mapping[str, Any], source: str,
-                implied_by: str = "the config"):
+def check_state(
+    expected: Mapping[str, Any], found: Mapping[str, Any], source: str, implied_by: str = "the config"
+) -> None:
     """Raise JlawError naming every missing / unexpected tensor and the first shape mismatches.
 
     Both mappings go from tensor name to a tensor or a shape.
@@ -375,16 +402,26 @@ def load_checkpoint(path, device="cpu") -> Checkpoint:
     check_state(expected, found, str(path / WEIGHTS_NAME))
     for name, mod in comps.items():
         prefix = name + "."
-        state = {k[len(prefix):]: v for k, v in found.items() if k.startswith(prefix)}
+        state = {k[len(prefix) :]: v for k, v in found.items() if k.startswith(prefix)}
         mod.load_state_dict(state, strict=True)
         mod.to(device).eval()
     return Checkpoint(comps, cfg, dict(cfg.get("meta") or {}), path)
 
 
-def load_world_model(path, device="cpu"):
+def load_world_model(path, device="cpu") -> WorldModel:
     """The WorldModel (encoder + predictor) of a checkpoint."""
     return load_checkpoint(path, device).world_model()
 
 
-__all__ = ["save_checkpoint", "load_checkpoint", "load_world_model", "Checkpoint", "safe_torch_load",
-           "read_safetensors", "check_state", "build_component", "FORMAT", "VERSION"]
+__all__ = [
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_world_model",
+    "Checkpoint",
+    "safe_torch_load",
+    "read_safetensors",
+    "check_state",
+    "build_component",
+    "FORMAT",
+    "VERSION",
+]

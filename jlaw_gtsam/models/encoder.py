@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -89,8 +89,7 @@ class PixelPreprocess(nn.Module):
             raise JlawError("pixels hold no images (batch of 0)")
         if tuple(x.shape[-2:]) != (self.size, self.size):
             shrink = x.shape[-1] > self.size or x.shape[-2] > self.size
-            x = F.interpolate(x, size=(self.size, self.size), mode="bilinear", align_corners=False,
-                              antialias=shrink)
+            x = F.interpolate(x, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=shrink)
         return (x - self.mean) / self.std
 
 
@@ -131,8 +130,15 @@ class CNNEncoder(nn.Module):
 
     kind = "cnn"
 
-    def __init__(self, image_size: int = 64, latent_dim: int = 64, channels=(16, 32, 64, 128),
-                 projector_hidden: int = 256, mean=IMAGENET_MEAN, std=IMAGENET_STD):
+    def __init__(
+        self,
+        image_size: int = 64,
+        latent_dim: int = 64,
+        channels=(16, 32, 64, 128),
+        projector_hidden: int = 256,
+        mean=IMAGENET_MEAN,
+        std=IMAGENET_STD,
+    ):
         super().__init__()
         channels = [int(c) for c in channels]
         if not channels:
@@ -142,16 +148,21 @@ class CNNEncoder(nn.Module):
             feat = (feat + 2 - 4) // 2 + 1
         if feat < 1:
             raise JlawError(f"image_size {image_size} is too small for {len(channels)} stride-2 convolutions")
-        self._cfg = dict(image_size=int(image_size), latent_dim=int(latent_dim), channels=channels,
-                         projector_hidden=int(projector_hidden), mean=list(mean), std=list(std))
+        self._cfg = dict(
+            image_size=int(image_size),
+            latent_dim=int(latent_dim),
+            channels=channels,
+            projector_hidden=int(projector_hidden),
+            mean=list(mean),
+            std=list(std),
+        )
         self.latent_dim = int(latent_dim)
         self.image_size = int(image_size)
         self.preprocess = PixelPreprocess(image_size, mean, std)
         layers: list[nn.Module] = []
         c_in = 3
         for c in channels:
-            layers += [nn.Conv2d(c_in, c, kernel_size=4, stride=2, padding=1),
-                       nn.GroupNorm(min(8, c), c), nn.GELU()]
+            layers += [nn.Conv2d(c_in, c, kernel_size=4, stride=2, padding=1), nn.GroupNorm(min(8, c), c), nn.GELU()]
             c_in = c
         self.convs = nn.Sequential(*layers)
         self.flat_dim = c_in * feat * feat
@@ -211,16 +222,36 @@ class ViTEncoder(nn.Module):
 
     kind = "vit"
 
-    def __init__(self, image_size: int = 224, patch_size: int = 14, width: int = 192, depth: int = 12,
-                 heads: int = 3, mlp_dim: int = 768, latent_dim: int = 192, projector_hidden: int = 2048,
-                 ln_eps: float = 1e-12, mean=IMAGENET_MEAN, std=IMAGENET_STD):
+    def __init__(
+        self,
+        image_size: int = 224,
+        patch_size: int = 14,
+        width: int = 192,
+        depth: int = 12,
+        heads: int = 3,
+        mlp_dim: int = 768,
+        latent_dim: int = 192,
+        projector_hidden: int = 2048,
+        ln_eps: float = 1e-12,
+        mean=IMAGENET_MEAN,
+        std=IMAGENET_STD,
+    ):
         super().__init__()
         if image_size % patch_size:
             raise JlawError(f"ViT image_size {image_size} is not a multiple of patch_size {patch_size}")
-        self._cfg = dict(image_size=int(image_size), patch_size=int(patch_size), width=int(width),
-                         depth=int(depth), heads=int(heads), mlp_dim=int(mlp_dim), latent_dim=int(latent_dim),
-                         projector_hidden=int(projector_hidden), ln_eps=float(ln_eps),
-                         mean=list(mean), std=list(std))
+        self._cfg = dict(
+            image_size=int(image_size),
+            patch_size=int(patch_size),
+            width=int(width),
+            depth=int(depth),
+            heads=int(heads),
+            mlp_dim=int(mlp_dim),
+            latent_dim=int(latent_dim),
+            projector_hidden=int(projector_hidden),
+            ln_eps=float(ln_eps),
+            mean=list(mean),
+            std=list(std),
+        )
         self.latent_dim = int(latent_dim)
         self.image_size = int(image_size)
         self.preprocess = PixelPreprocess(image_size, mean, std)
@@ -259,8 +290,17 @@ ENCODERS = {"cnn": CNNEncoder, "vit": ViTEncoder}
 def lewm_encoder_config() -> dict[str, Any]:
     """The LeWM encoder: ViT-tiny, patch 14, 224 px, projector 192 -> 2048 -> 192."""
     return dict(
-        kind="vit", image_size=224, patch_size=14, width=192, depth=12, heads=3, mlp_dim=768,
-        latent_dim=192, projector_hidden=2048, ln_eps=1e-12)
+        kind="vit",
+        image_size=224,
+        patch_size=14,
+        width=192,
+        depth=12,
+        heads=3,
+        mlp_dim=768,
+        latent_dim=192,
+        projector_hidden=2048,
+        ln_eps=1e-12,
+    )
 
 
 def build_encoder(config: dict[str, Any] | None = None, **overrides) -> nn.Module:
@@ -297,6 +337,22 @@ def construct(cls, cfg: dict, what: str):
         raise JlawError(f"cannot build {what} from its config: {exc}") from None
 
 
+def resize_frames(pixels: np.ndarray, size: int, chunk: int = 512) -> np.ndarray:
+    """A uint8 (N, H, W, 3) stack resized once to ``size`` (bilinear, antialiased when shrinking), as the encoder
+    would do at every call."""
+    if pixels.shape[1:3] == (size, size):
+        return pixels
+    if pixels.dtype != np.uint8:
+        return pixels
+    out = np.empty((pixels.shape[0], size, size, 3), dtype=np.uint8)
+    for i in range(0, pixels.shape[0], chunk):
+        x = torch.from_numpy(np.ascontiguousarray(pixels[i : i + chunk])).permute(0, 3, 1, 2).float()
+        shrink = x.shape[-1] > size or x.shape[-2] > size
+        y = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=shrink)
+        out[i : i + chunk] = y.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    return out
+
+
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
@@ -314,7 +370,7 @@ def encode(encoder: nn.Module, pixels, batch_size: int = 256, device=None) -> np
     try:
         with torch.no_grad():
             for i in range(0, n, max(1, int(batch_size))):
-                chunk = pixels[i:i + batch_size]
+                chunk = pixels[i : i + batch_size]
                 if isinstance(chunk, np.ndarray):
                     chunk = torch.from_numpy(np.ascontiguousarray(chunk))
                 out.append(encoder(chunk.to(dev)).to("cpu", torch.float64).numpy())
@@ -325,5 +381,17 @@ def encode(encoder: nn.Module, pixels, batch_size: int = 256, device=None) -> np
     return np.concatenate(out, axis=0)
 
 
-__all__ = ["CNNEncoder", "ViTEncoder", "ProjectorMLP", "PixelPreprocess", "build_encoder", "encode",
-           "lewm_encoder_config", "to_image_tensor", "count_parameters", "IMAGENET_MEAN", "IMAGENET_STD"]
+__all__ = [
+    "CNNEncoder",
+    "ViTEncoder",
+    "ProjectorMLP",
+    "PixelPreprocess",
+    "build_encoder",
+    "encode",
+    "lewm_encoder_config",
+    "to_image_tensor",
+    "resize_frames",
+    "count_parameters",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+]

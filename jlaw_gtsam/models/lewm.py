@@ -64,12 +64,16 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from jlaw_gtsam.models.world_model import WorldModel
 
 import torch
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.models.checkpoint import check_state, safe_torch_load
 from jlaw_gtsam.models.encoder import ViTEncoder
 from jlaw_gtsam.models.predictor import TransformerPredictor
@@ -113,8 +117,10 @@ _RULES: list[tuple[str, str]] = [
     (r"predictor\.transformer\.layers\.(\d+)\.mlp\.net\.0\.(weight|bias)", r"predictor.blocks.\1.mlp.norm.\2"),
     (r"predictor\.transformer\.layers\.(\d+)\.mlp\.net\.1\.(weight|bias)", r"predictor.blocks.\1.mlp.fc1.\2"),
     (r"predictor\.transformer\.layers\.(\d+)\.mlp\.net\.4\.(weight|bias)", r"predictor.blocks.\1.mlp.fc2.\2"),
-    (r"predictor\.transformer\.layers\.(\d+)\.adaLN_modulation\.1\.(weight|bias)",
-     r"predictor.blocks.\1.modulation.\2"),
+    (
+        r"predictor\.transformer\.layers\.(\d+)\.adaLN_modulation\.1\.(weight|bias)",
+        r"predictor.blocks.\1.modulation.\2",
+    ),
     (r"predictor\.transformer\.norm\.(weight|bias)", r"predictor.norm.\1"),
     (r"predictor\.transformer\.(input_proj|cond_proj|output_proj)\.(weight|bias)", r"predictor.\1.\2"),
     # --- action encoder
@@ -123,8 +129,10 @@ _RULES: list[tuple[str, str]] = [
     (r"action_encoder\.embed\.2\.(weight|bias)", r"predictor.action_encoder.fc2.\1"),
     # --- predictor head
     (r"pred_proj\.net\.0\.(weight|bias)", r"predictor.out_projector.fc1.\1"),
-    (r"pred_proj\.net\.1\.(weight|bias|running_mean|running_var|num_batches_tracked)",
-     r"predictor.out_projector.bn.\1"),
+    (
+        r"pred_proj\.net\.1\.(weight|bias|running_mean|running_var|num_batches_tracked)",
+        r"predictor.out_projector.bn.\1",
+    ),
     (r"pred_proj\.net\.3\.(weight|bias)", r"predictor.out_projector.fc2.\1"),
 ]
 _COMPILED = [(re.compile(p + r"\Z"), r) for p, r in _RULES]
@@ -137,7 +145,7 @@ def translate_name(name: str) -> str | None:
     """Our parameter name for a LeWM name; None for a name that is known and ignored. Raises for an unknown name."""
     for prefix in _PREFIXES:
         while name.startswith(prefix):
-            name = name[len(prefix):]
+            name = name[len(prefix) :]
     if any(p.match(name) for p in _IGNORED):
         return None
     for pat, rep in _COMPILED:
@@ -170,8 +178,10 @@ def translate_state_dict(state: Mapping[str, torch.Tensor]) -> dict[str, torch.T
     if unknown:
         shown = ", ".join(repr(n) for n in sorted(unknown)[:8])
         more = f" and {len(unknown) - 8} more" if len(unknown) > 8 else ""
-        raise JlawError(f"LeWM weights hold tensor names this loader does not know: {shown}{more} "
-                        f"(the assumed names are listed in jlaw_gtsam/models/lewm.py)")
+        raise JlawError(
+            f"LeWM weights hold tensor names this loader does not know: {shown}{more} "
+            f"(the assumed names are listed in jlaw_gtsam/models/lewm.py)"
+        )
     return out
 
 
@@ -205,22 +215,32 @@ def _encoder_config(cfg: Mapping, proj: Mapping, state: Mapping[str, torch.Tenso
     width0, depth0, heads0 = _VIT_SIZES[size]
     width_cfg = _value(cfg, "hidden_size", width0)
     pw = _require(state, "encoder.patch_embed.weight")
-    width = _agree("encoder hidden_size", width_cfg, pw.shape[0],
-                   "encoder.embeddings.patch_embeddings.projection.weight")
-    patch = _agree("encoder patch_size", _value(cfg, "patch_size"), pw.shape[-1],
-                   "encoder.embeddings.patch_embeddings.projection.weight")
+    width = _agree(
+        "encoder hidden_size", width_cfg, pw.shape[0], "encoder.embeddings.patch_embeddings.projection.weight"
+    )
+    patch = _agree(
+        "encoder patch_size",
+        _value(cfg, "patch_size"),
+        pw.shape[-1],
+        "encoder.embeddings.patch_embeddings.projection.weight",
+    )
     n_pos = _require(state, "encoder.pos_embed").shape[1] - 1
-    side = int(round(n_pos ** 0.5))
+    side = int(round(n_pos**0.5))
     if side * side != n_pos:
         raise JlawError(f"encoder position embeddings hold {n_pos} patches, not a square grid")
-    image = _agree("encoder image_size", _value(cfg, "image_size"), side * patch,
-                   "encoder.embeddings.position_embeddings")
+    image = _agree(
+        "encoder image_size", _value(cfg, "image_size"), side * patch, "encoder.embeddings.position_embeddings"
+    )
     depth = len({k.split(".")[2] for k in state if k.startswith("encoder.blocks.")})
-    depth = _agree("encoder num_hidden_layers", _value(cfg, "num_hidden_layers", depth0), depth,
-                   "encoder.encoder.layer.*")
-    mlp_dim = _agree("encoder intermediate_size", _value(cfg, "intermediate_size", 4 * width),
-                     _require(state, "encoder.blocks.0.fc1.weight").shape[0],
-                     "encoder.encoder.layer.0.intermediate.dense.weight")
+    depth = _agree(
+        "encoder num_hidden_layers", _value(cfg, "num_hidden_layers", depth0), depth, "encoder.encoder.layer.*"
+    )
+    mlp_dim = _agree(
+        "encoder intermediate_size",
+        _value(cfg, "intermediate_size", 4 * width),
+        _require(state, "encoder.blocks.0.fc1.weight").shape[0],
+        "encoder.encoder.layer.0.intermediate.dense.weight",
+    )
     heads = int(_value(cfg, "num_attention_heads", heads0))
     has_proj = "encoder.projector.fc1.weight" in state
     hidden = state["encoder.projector.fc1.weight"].shape[0] if has_proj else 0
@@ -228,52 +248,88 @@ def _encoder_config(cfg: Mapping, proj: Mapping, state: Mapping[str, torch.Tenso
     if has_proj:
         _agree("projector hidden_dim", _value(proj, "hidden_dim"), hidden, "projector.net.0.weight")
         _agree("projector output_dim", _value(proj, "output_dim"), latent, "projector.net.3.weight")
-    return dict(image_size=image, patch_size=patch, width=width, depth=depth, heads=heads, mlp_dim=mlp_dim,
-                latent_dim=latent, projector_hidden=hidden, ln_eps=float(_value(cfg, "layer_norm_eps", 1e-12)))
+    return dict(
+        image_size=image,
+        patch_size=patch,
+        width=width,
+        depth=depth,
+        heads=heads,
+        mlp_dim=mlp_dim,
+        latent_dim=latent,
+        projector_hidden=hidden,
+        ln_eps=float(_value(cfg, "layer_norm_eps", 1e-12)),
+    )
 
 
-def _predictor_config(cfg: Mapping, act: Mapping, head: Mapping, state: Mapping[str, torch.Tensor],
-                      latent_dim: int) -> dict[str, Any]:
+def _predictor_config(
+    cfg: Mapping, act: Mapping, head: Mapping, state: Mapping[str, torch.Tensor], latent_dim: int
+) -> dict[str, Any]:
     pos = _require(state, "predictor.pos_embed")
     history = _agree("predictor num_frames", _value(cfg, "num_frames"), pos.shape[1], "predictor.pos_embedding")
     _agree("predictor input_dim", _value(cfg, "input_dim"), pos.shape[2], "predictor.pos_embedding")
     if pos.shape[2] != latent_dim:
-        raise JlawError(f"predictor input_dim {pos.shape[2]} (predictor.pos_embedding) differs from the encoder's "
-                        f"latent dim {latent_dim}")
+        raise JlawError(
+            f"predictor input_dim {pos.shape[2]} (predictor.pos_embedding) differs from the encoder's "
+            f"latent dim {latent_dim}"
+        )
     depth = len({k.split(".")[2] for k in state if k.startswith("predictor.blocks.")})
     depth = _agree("predictor depth", _value(cfg, "depth"), depth, "predictor.transformer.layers.*")
-    hidden = _agree("predictor hidden_dim", _value(cfg, "hidden_dim"),
-                    _require(state, "predictor.blocks.0.modulation.weight").shape[1],
-                    "predictor.transformer.layers.0.adaLN_modulation.1.weight")
+    hidden = _agree(
+        "predictor hidden_dim",
+        _value(cfg, "hidden_dim"),
+        _require(state, "predictor.blocks.0.modulation.weight").shape[1],
+        "predictor.transformer.layers.0.adaLN_modulation.1.weight",
+    )
     inner3 = _require(state, "predictor.blocks.0.attn.qkv.weight").shape[0]
     heads, dim_head = _value(cfg, "heads"), _value(cfg, "dim_head", 64)
     if heads is None:
         heads = inner3 // (3 * int(dim_head))
     if 3 * int(heads) * int(dim_head) != inner3:
-        raise JlawError(f"config.json gives heads = {heads}, dim_head = {dim_head}, but tensor "
-                        f"'predictor.transformer.layers.0.attn.to_qkv.weight' has {inner3} rows, not "
-                        f"3 x {heads} x {dim_head}")
-    mlp_dim = _agree("predictor mlp_dim", _value(cfg, "mlp_dim"),
-                     _require(state, "predictor.blocks.0.mlp.fc1.weight").shape[0],
-                     "predictor.transformer.layers.0.mlp.net.1.weight")
+        raise JlawError(
+            f"config.json gives heads = {heads}, dim_head = {dim_head}, but tensor "
+            f"'predictor.transformer.layers.0.attn.to_qkv.weight' has {inner3} rows, not "
+            f"3 x {heads} x {dim_head}"
+        )
+    mlp_dim = _agree(
+        "predictor mlp_dim",
+        _value(cfg, "mlp_dim"),
+        _require(state, "predictor.blocks.0.mlp.fc1.weight").shape[0],
+        "predictor.transformer.layers.0.mlp.net.1.weight",
+    )
     smooth = _require(state, "predictor.action_encoder.smooth.weight")
-    action_dim = _agree("action_encoder input_dim", _value(act, "input_dim"), smooth.shape[1],
-                        "action_encoder.patch_embed.weight")
-    _agree("action_encoder smoothed_dim", _value(act, "smoothed_dim"), smooth.shape[0],
-           "action_encoder.patch_embed.weight")
+    action_dim = _agree(
+        "action_encoder input_dim", _value(act, "input_dim"), smooth.shape[1], "action_encoder.patch_embed.weight"
+    )
+    _agree(
+        "action_encoder smoothed_dim", _value(act, "smoothed_dim"), smooth.shape[0], "action_encoder.patch_embed.weight"
+    )
     fc1 = _require(state, "predictor.action_encoder.fc1.weight")
     if fc1.shape[0] % latent_dim:
         raise JlawError(f"action_encoder.embed.0.weight has {fc1.shape[0]} rows, not a multiple of {latent_dim}")
-    scale = _agree("action_encoder mlp_scale", _value(act, "mlp_scale"), fc1.shape[0] // latent_dim,
-                   "action_encoder.embed.0.weight")
+    scale = _agree(
+        "action_encoder mlp_scale",
+        _value(act, "mlp_scale"),
+        fc1.shape[0] // latent_dim,
+        "action_encoder.embed.0.weight",
+    )
     has_head = "predictor.out_projector.fc1.weight" in state
     head_hidden = state["predictor.out_projector.fc1.weight"].shape[0] if has_head else 0
     if has_head:
         _agree("pred_proj hidden_dim", _value(head, "hidden_dim"), head_hidden, "pred_proj.net.0.weight")
-    return dict(latent_dim=latent_dim, action_dim=action_dim, history=history, depth=depth, heads=int(heads),
-                dim_head=int(dim_head), mlp_dim=mlp_dim, hidden_dim=hidden, action_smoothed_dim=smooth.shape[0],
-                action_mlp_scale=scale, dropout=float(_value(cfg, "dropout", 0.0) or 0.0),
-                out_projector_hidden=head_hidden)
+    return dict(
+        latent_dim=latent_dim,
+        action_dim=action_dim,
+        history=history,
+        depth=depth,
+        heads=int(heads),
+        dim_head=int(dim_head),
+        mlp_dim=mlp_dim,
+        hidden_dim=hidden,
+        action_smoothed_dim=smooth.shape[0],
+        action_mlp_scale=scale,
+        dropout=float(_value(cfg, "dropout", 0.0) or 0.0),
+        out_projector_hidden=head_hidden,
+    )
 
 
 def _unwrap(obj, path: Path) -> Mapping[str, torch.Tensor]:
@@ -285,7 +341,7 @@ def _unwrap(obj, path: Path) -> Mapping[str, torch.Tensor]:
     return obj
 
 
-def load_lewm(path, action_mean=None, action_std=None, frameskip: int | None = None, device="cpu"):
+def load_lewm(path, action_mean=None, action_std=None, frameskip: int | None = None, device="cpu") -> WorldModel:
     """A ``WorldModel`` (ViTEncoder + TransformerPredictor) from a LeWM release directory.
 
     ``path``: the directory with ``weights.pt`` and ``config.json`` (or the
@@ -296,7 +352,7 @@ def load_lewm(path, action_mean=None, action_std=None, frameskip: int | None = N
     actions from raw steps) defaults to the config's, else 5 for 10 action
     inputs (PushT: 5 x 2), else 1. The model is returned in eval mode.
     """
-    from jlaw_gtsam.models.train import WorldModel
+    from jlaw_gtsam.models.world_model import WorldModel
 
     path = Path(path)
     weights = path if path.is_file() else path / WEIGHTS
@@ -315,12 +371,19 @@ def load_lewm(path, action_mean=None, action_std=None, frameskip: int | None = N
             cfg = {**cfg["model"], **{k: v for k, v in cfg.items() if k != "model"}}
     state = translate_state_dict(_unwrap(safe_torch_load(weights), weights))
     enc_cfg = _encoder_config(cfg.get("encoder") or {}, cfg.get("projector") or {}, state)
-    pred_cfg = _predictor_config(cfg.get("predictor") or {}, cfg.get("action_encoder") or {},
-                                 cfg.get("pred_proj") or {}, state, enc_cfg["latent_dim"])
+    pred_cfg = _predictor_config(
+        cfg.get("predictor") or {},
+        cfg.get("action_encoder") or {},
+        cfg.get("pred_proj") or {},
+        state,
+        enc_cfg["latent_dim"],
+    )
     encoder = ViTEncoder(**enc_cfg)
     predictor = TransformerPredictor(**pred_cfg, action_mean=action_mean, action_std=action_std)
-    expected = {**{f"encoder.{k}": v for k, v in encoder.state_dict().items()},
-                **{f"predictor.{k}": v for k, v in predictor.state_dict().items()}}
+    expected = {
+        **{f"encoder.{k}": v for k, v in encoder.state_dict().items()},
+        **{f"predictor.{k}": v for k, v in predictor.state_dict().items()},
+    }
     # BatchNorm's counter is bookkeeping only; some saves drop it
     for k in list(expected):
         if k.endswith("num_batches_tracked") and k not in state:
@@ -329,8 +392,11 @@ def load_lewm(path, action_mean=None, action_std=None, frameskip: int | None = N
     encoder.load_state_dict({k[8:]: v for k, v in state.items() if k.startswith("encoder.")}, strict=True)
     predictor.load_state_dict({k[10:]: v for k, v in state.items() if k.startswith("predictor.")}, strict=True)
     if frameskip is None:
-        frameskip = _value(cfg, "frameskip") or _value(cfg.get("data") or {}, "frameskip") \
+        frameskip = (
+            _value(cfg, "frameskip")
+            or _value(cfg.get("data") or {}, "frameskip")
             or (5 if pred_cfg["action_dim"] == 10 else 1)
+        )
     return WorldModel(encoder, predictor, int(frameskip)).to(device).eval()
 
 
@@ -342,8 +408,10 @@ def lewm_state_dict(model) -> dict[str, torch.Tensor]:
     """Our WorldModel (ViTEncoder + TransformerPredictor) as a state dict with LeWM's names (inverse of the rules)."""
     if not isinstance(model.encoder, ViTEncoder) or not isinstance(model.predictor, TransformerPredictor):
         raise JlawError("only a ViTEncoder + TransformerPredictor world model has a LeWM layout")
-    ours = {**{f"encoder.{k}": v for k, v in model.encoder.state_dict().items()},
-            **{f"predictor.{k}": v for k, v in model.predictor.state_dict().items()}}
+    ours = {
+        **{f"encoder.{k}": v for k, v in model.encoder.state_dict().items()},
+        **{f"predictor.{k}": v for k, v in model.predictor.state_dict().items()},
+    }
     inverse = {}
     for name in _lewm_names(model):
         inverse[translate_name(name)] = name
@@ -360,25 +428,43 @@ def lewm_state_dict(model) -> dict[str, torch.Tensor]:
 
 def _lewm_names(model) -> list[str]:
     e, p = model.encoder, model.predictor
-    names = ["encoder.embeddings.cls_token", "encoder.embeddings.position_embeddings",
-             "encoder.embeddings.patch_embeddings.projection.weight",
-             "encoder.embeddings.patch_embeddings.projection.bias",
-             "encoder.layernorm.weight", "encoder.layernorm.bias"]
+    names = [
+        "encoder.embeddings.cls_token",
+        "encoder.embeddings.position_embeddings",
+        "encoder.embeddings.patch_embeddings.projection.weight",
+        "encoder.embeddings.patch_embeddings.projection.bias",
+        "encoder.layernorm.weight",
+        "encoder.layernorm.bias",
+    ]
     for i in range(len(e.blocks)):
         b = f"encoder.encoder.layer.{i}."
-        for part in ("layernorm_before", "layernorm_after", "attention.attention.query", "attention.attention.key",
-                     "attention.attention.value", "attention.output.dense", "intermediate.dense", "output.dense"):
+        for part in (
+            "layernorm_before",
+            "layernorm_after",
+            "attention.attention.query",
+            "attention.attention.key",
+            "attention.attention.value",
+            "attention.output.dense",
+            "intermediate.dense",
+            "output.dense",
+        ):
             names += [b + part + ".weight", b + part + ".bias"]
     for head, mod in (("projector", e.projector), ("pred_proj", p.out_projector)):
         if hasattr(mod, "bn"):
             names += [f"{head}.net.0.weight", f"{head}.net.0.bias", f"{head}.net.3.weight", f"{head}.net.3.bias"]
-            names += [f"{head}.net.1.{s}" for s in ("weight", "bias", "running_mean", "running_var",
-                                                     "num_batches_tracked")]
+            names += [
+                f"{head}.net.1.{s}" for s in ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
+            ]
     names.append("predictor.pos_embedding")
     for i in range(len(p.blocks)):
         b = f"predictor.transformer.layers.{i}."
-        names += [b + "attn.norm.weight", b + "attn.norm.bias", b + "attn.to_qkv.weight",
-                  b + "attn.to_out.0.weight", b + "attn.to_out.0.bias"]
+        names += [
+            b + "attn.norm.weight",
+            b + "attn.norm.bias",
+            b + "attn.to_qkv.weight",
+            b + "attn.to_out.0.weight",
+            b + "attn.to_out.0.bias",
+        ]
         for j in (0, 1, 4):
             names += [b + f"mlp.net.{j}.weight", b + f"mlp.net.{j}.bias"]
         names += [b + "adaLN_modulation.1.weight", b + "adaLN_modulation.1.bias"]
@@ -386,9 +472,14 @@ def _lewm_names(model) -> list[str]:
     for proj in ("input_proj", "cond_proj", "output_proj"):
         if isinstance(getattr(p, proj), torch.nn.Linear):
             names += [f"predictor.transformer.{proj}.weight", f"predictor.transformer.{proj}.bias"]
-    names += ["action_encoder.patch_embed.weight", "action_encoder.patch_embed.bias",
-              "action_encoder.embed.0.weight", "action_encoder.embed.0.bias",
-              "action_encoder.embed.2.weight", "action_encoder.embed.2.bias"]
+    names += [
+        "action_encoder.patch_embed.weight",
+        "action_encoder.patch_embed.bias",
+        "action_encoder.embed.0.weight",
+        "action_encoder.embed.0.bias",
+        "action_encoder.embed.2.weight",
+        "action_encoder.embed.2.bias",
+    ]
     return names
 
 
@@ -398,18 +489,40 @@ def export_lewm(model, path) -> Path:
     path.mkdir(parents=True, exist_ok=True)
     e, p = model.encoder.config(), model.predictor.config()
     cfg = {
-        "encoder": {"size": "tiny", "patch_size": e["patch_size"], "image_size": e["image_size"],
-                    "hidden_size": e["width"], "num_hidden_layers": e["depth"], "num_attention_heads": e["heads"],
-                    "intermediate_size": e["mlp_dim"], "layer_norm_eps": e["ln_eps"]},
-        "predictor": {"num_frames": p["history"], "input_dim": p["latent_dim"], "hidden_dim": p["hidden_dim"],
-                      "output_dim": p["latent_dim"], "depth": p["depth"], "heads": p["heads"],
-                      "mlp_dim": p["mlp_dim"], "dim_head": p["dim_head"], "dropout": p["dropout"],
-                      "emb_dropout": 0.0},
-        "action_encoder": {"input_dim": p["action_dim"], "smoothed_dim": p["action_smoothed_dim"],
-                           "emb_dim": p["latent_dim"], "mlp_scale": p["action_mlp_scale"]},
+        "encoder": {
+            "size": "tiny",
+            "patch_size": e["patch_size"],
+            "image_size": e["image_size"],
+            "hidden_size": e["width"],
+            "num_hidden_layers": e["depth"],
+            "num_attention_heads": e["heads"],
+            "intermediate_size": e["mlp_dim"],
+            "layer_norm_eps": e["ln_eps"],
+        },
+        "predictor": {
+            "num_frames": p["history"],
+            "input_dim": p["latent_dim"],
+            "hidden_dim": p["hidden_dim"],
+            "output_dim": p["latent_dim"],
+            "depth": p["depth"],
+            "heads": p["heads"],
+            "mlp_dim": p["mlp_dim"],
+            "dim_head": p["dim_head"],
+            "dropout": p["dropout"],
+            "emb_dropout": 0.0,
+        },
+        "action_encoder": {
+            "input_dim": p["action_dim"],
+            "smoothed_dim": p["action_smoothed_dim"],
+            "emb_dim": p["latent_dim"],
+            "mlp_scale": p["action_mlp_scale"],
+        },
         "projector": {"input_dim": e["width"], "hidden_dim": e["projector_hidden"], "output_dim": e["latent_dim"]},
-        "pred_proj": {"input_dim": p["latent_dim"], "hidden_dim": p["out_projector_hidden"],
-                      "output_dim": p["latent_dim"]},
+        "pred_proj": {
+            "input_dim": p["latent_dim"],
+            "hidden_dim": p["out_projector_hidden"],
+            "output_dim": p["latent_dim"],
+        },
         "frameskip": model.frameskip,
     }
     torch.save(lewm_state_dict(model), path / WEIGHTS)

@@ -5,7 +5,7 @@ Logistic regression on the elementwise squared difference of the two latents
 
     p(loop | z_i, z_j) = sigmoid(b + sum_d w_d (z_i,d - z_j,d)^2 + w_0 ||z_i - z_j||)
 
-trained on pairs labelled from the recorded state (`jlaw_gtsam.data.pusht.find_revisits`
+trained on pairs labelled from the recorded state (`jlaw_gtsam.data.revisits.find_state_revisits`
 on the train split only): positives are state-derived revisits, negatives random pairs
 at least ``min_gap`` apart that are not. The decision threshold is chosen on
 validation pairs (best F1). The parameters are plain lists (``to_dict`` /
@@ -18,13 +18,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 
 def pair_features(zi, zj) -> np.ndarray:
     zi, zj = np.atleast_2d(np.asarray(zi, float)), np.atleast_2d(np.asarray(zj, float))
     d = zi - zj
-    return np.concatenate([d ** 2, np.linalg.norm(d, axis=1, keepdims=True)], axis=1)
+    return np.concatenate([d**2, np.linalg.norm(d, axis=1, keepdims=True)], axis=1)
 
 
 def _sigmoid(x):
@@ -33,9 +33,9 @@ def _sigmoid(x):
 
 @dataclass
 class LoopModel:
-    weights: np.ndarray       # (D + 1,)
+    weights: np.ndarray  # (D + 1,)
     bias: float
-    mean: np.ndarray          # feature standardisation
+    mean: np.ndarray  # feature standardisation
     std: np.ndarray
     threshold: float = 0.5
 
@@ -48,17 +48,28 @@ class LoopModel:
         return _sigmoid(f @ self.weights + self.bias)
 
     def to_dict(self) -> dict:
-        return {"weights": self.weights.tolist(), "bias": float(self.bias), "mean": self.mean.tolist(),
-                "std": self.std.tolist(), "threshold": float(self.threshold)}
+        return {
+            "weights": self.weights.tolist(),
+            "bias": float(self.bias),
+            "mean": self.mean.tolist(),
+            "std": self.std.tolist(),
+            "threshold": float(self.threshold),
+        }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "LoopModel":
-        return cls(np.asarray(d["weights"], float), float(d["bias"]), np.asarray(d["mean"], float),
-                   np.asarray(d["std"], float), float(d.get("threshold", 0.5)))
+    def from_dict(cls, d: dict) -> LoopModel:
+        return cls(
+            np.asarray(d["weights"], float),
+            float(d["bias"]),
+            np.asarray(d["mean"], float),
+            np.asarray(d["std"], float),
+            float(d.get("threshold", 0.5)),
+        )
 
 
-def fit_loop_model(zi, zj, labels, *, l2: float = 1e-3, steps: int = 500, lr: float = 0.5,
-                   balance: bool = True) -> LoopModel:
+def fit_loop_model(
+    zi, zj, labels, *, l2: float = 1e-3, steps: int = 500, lr: float = 0.5, balance: bool = True
+) -> LoopModel:
     """Fit by full-batch gradient descent on the (class-balanced) logistic loss."""
     y = np.asarray(labels, float).reshape(-1)
     X = pair_features(zi, zj)
@@ -82,8 +93,8 @@ def fit_loop_model(zi, zj, labels, *, l2: float = 1e-3, steps: int = 500, lr: fl
         g = sw * (p - y)
         grad = np.r_[Xs.T @ g + l2 * w, g.sum()]
         m = 0.9 * m + 0.1 * grad
-        v = 0.999 * v + 0.001 * grad ** 2
-        step = lr * 0.1 * (m / (1 - 0.9 ** t)) / (np.sqrt(v / (1 - 0.999 ** t)) + 1e-8)
+        v = 0.999 * v + 0.001 * grad**2
+        step = lr * 0.1 * (m / (1 - 0.9**t)) / (np.sqrt(v / (1 - 0.999**t)) + 1e-8)
         w, b = w - step[:-1], b - step[-1]
     return LoopModel(w, float(b), mean, std)
 
@@ -93,7 +104,7 @@ def choose_threshold(model: LoopModel, zi, zj, labels, grid=None) -> float:
     y = np.asarray(labels, bool)
     p = model.prob(zi, zj)
     best, best_f1 = 0.5, -1.0
-    for thr in (np.linspace(0.05, 0.99, 48) if grid is None else grid):
+    for thr in np.linspace(0.05, 0.99, 48) if grid is None else grid:
         pred = p >= thr
         tp = np.sum(pred & y)
         f1 = 2 * tp / max(1, pred.sum() + y.sum())
@@ -123,11 +134,16 @@ def propose_loops(model: LoopModel, latents, usable=None, min_gap: int = 4) -> l
 
 def precision_recall(predicted, truth) -> dict:
     """Precision and recall of predicted pairs against true pairs (unordered pairs, duplicates ignored)."""
-    norm = (lambda pairs: {(min(int(a), int(b)), max(int(a), int(b))) for a, b in pairs})
+    norm = lambda pairs: {(min(int(a), int(b)), max(int(a), int(b))) for a, b in pairs}
     P, T = norm(predicted), norm(truth)
     tp = len(P & T)
-    return {"tp": tp, "fp": len(P - T), "fn": len(T - P),
-            "precision": tp / len(P) if P else float("nan"), "recall": tp / len(T) if T else float("nan")}
+    return {
+        "tp": tp,
+        "fp": len(P - T),
+        "fn": len(T - P),
+        "precision": tp / len(P) if P else float("nan"),
+        "recall": tp / len(T) if T else float("nan"),
+    }
 
 
 __all__ = ["LoopModel", "fit_loop_model", "choose_threshold", "propose_loops", "precision_recall", "pair_features"]

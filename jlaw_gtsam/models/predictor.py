@@ -43,8 +43,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from jlaw_gtsam.errors import JlawError
-from jlaw_gtsam.models.encoder import ProjectorMLP, construct as _construct
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.models.encoder import ProjectorMLP, construct
+from jlaw_gtsam.models.networks import MeasurementDecoder, PoseDecoder, ResidualMLPPredictor
 
 # ---------------------------------------------------------------------------
 # Standardisation of raw inputs (actions, measurements)
@@ -84,7 +85,7 @@ class _Standardize(nn.Module):
     def stats(self) -> dict[str, list[float]]:
         return {f"{self.what}_mean": self.mean.double().tolist(), f"{self.what}_std": self.std.double().tolist()}
 
-    def forward(self, x):
+    def forward(self, x) -> torch.Tensor:
         return (x - self.mean.to(x.dtype)) / self.std.to(x.dtype)
 
 
@@ -103,8 +104,9 @@ class MLPPredictor(nn.Module):
     kind = "mlp"
     history = 1
 
-    def __init__(self, latent_dim: int, action_dim: int, hidden: int = 256, depth: int = 2,
-                 action_mean=None, action_std=None):
+    def __init__(
+        self, latent_dim: int, action_dim: int, hidden: int = 256, depth: int = 2, action_mean=None, action_std=None
+    ):
         super().__init__()
         if depth < 1:
             raise JlawError(f"MLPPredictor depth must be >= 1, got {depth}")
@@ -123,7 +125,7 @@ class MLPPredictor(nn.Module):
     def config(self) -> dict[str, Any]:
         return {"kind": self.kind, **self._cfg, **self.action_norm.stats()}
 
-    def set_action_stats(self, mean, std):
+    def set_action_stats(self, mean, std) -> None:
         self.action_norm.set(mean, std)
 
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
@@ -151,7 +153,7 @@ class ActionEncoder(nn.Module):
         self.fc1 = nn.Linear(smoothed_dim, mlp_scale * emb_dim)
         self.fc2 = nn.Linear(mlp_scale * emb_dim, emb_dim)
 
-    def forward(self, a):
+    def forward(self, a) -> torch.Tensor:
         return self.fc2(F.silu(self.fc1(self.smooth(a))))
 
 
@@ -166,7 +168,7 @@ class CausalSelfAttention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * inner, bias=False)
         self.out = nn.Linear(inner, dim)
 
-    def forward(self, x):
+    def forward(self, x) -> torch.Tensor:
         B, T, _ = x.shape
         q, k, v = self.qkv(self.norm(x)).chunk(3, dim=-1)
 
@@ -174,7 +176,7 @@ class CausalSelfAttention(nn.Module):
             return t.reshape(B, T, self.heads, self.dim_head).transpose(1, 2)  # (B, h, T, dh)
 
         q, k, v = split(q), split(k), split(v)
-        scores = (q @ k.transpose(-1, -2)) * (self.dim_head ** -0.5)
+        scores = (q @ k.transpose(-1, -2)) * (self.dim_head**-0.5)
         mask = torch.ones(T, T, dtype=torch.bool, device=x.device).triu(1)
         scores = scores.masked_fill(mask, float("-inf"))
         attn = scores.softmax(dim=-1)
@@ -192,7 +194,7 @@ class FeedForward(nn.Module):
         self.fc2 = nn.Linear(hidden, dim)
         self.dropout = float(dropout)
 
-    def forward(self, x):
+    def forward(self, x) -> torch.Tensor:
         h = F.dropout(F.gelu(self.fc1(self.norm(x))), self.dropout, self.training)
         return F.dropout(self.fc2(h), self.dropout, self.training)
 
@@ -210,7 +212,7 @@ class AdaLNBlock(nn.Module):
         nn.init.zeros_(self.modulation.weight)
         nn.init.zeros_(self.modulation.bias)
 
-    def forward(self, x, c):
+    def forward(self, x, c) -> torch.Tensor:
         # chunk order: shift, scale, gate for attention, then shift, scale, gate for the MLP
         s1, m1, g1, s2, m2, g2 = self.modulation(F.silu(c)).chunk(6, dim=-1)
         x = x + g1 * self.attn(self.norm1(x) * (1 + m1) + s1)
@@ -222,29 +224,53 @@ class TransformerPredictor(nn.Module):
 
     kind = "transformer"
 
-    def __init__(self, latent_dim: int, action_dim: int, history: int = 3, depth: int = 6, heads: int = 16,
-                 dim_head: int = 64, mlp_dim: int = 2048, hidden_dim: int | None = None,
-                 action_smoothed_dim: int | None = None, action_mlp_scale: int = 4, dropout: float = 0.0,
-                 out_projector_hidden: int = 2048, action_mean=None, action_std=None):
+    def __init__(
+        self,
+        latent_dim: int,
+        action_dim: int,
+        history: int = 3,
+        depth: int = 6,
+        heads: int = 16,
+        dim_head: int = 64,
+        mlp_dim: int = 2048,
+        hidden_dim: int | None = None,
+        action_smoothed_dim: int | None = None,
+        action_mlp_scale: int = 4,
+        dropout: float = 0.0,
+        out_projector_hidden: int = 2048,
+        action_mean=None,
+        action_std=None,
+    ):
         super().__init__()
         if history < 1 or depth < 1 or heads < 1:
-            raise JlawError(f"TransformerPredictor needs history, depth and heads >= 1 "
-                            f"(got {history}, {depth}, {heads})")
+            raise JlawError(
+                f"TransformerPredictor needs history, depth and heads >= 1 (got {history}, {depth}, {heads})"
+            )
         D = int(latent_dim)
         H = int(hidden_dim or D)
         self.latent_dim, self.action_dim, self.history = D, int(action_dim), int(history)
-        self._cfg = dict(latent_dim=D, action_dim=int(action_dim), history=int(history), depth=int(depth),
-                         heads=int(heads), dim_head=int(dim_head), mlp_dim=int(mlp_dim), hidden_dim=H,
-                         action_smoothed_dim=int(action_smoothed_dim or action_dim),
-                         action_mlp_scale=int(action_mlp_scale), dropout=float(dropout),
-                         out_projector_hidden=int(out_projector_hidden))
+        self._cfg = dict(
+            latent_dim=D,
+            action_dim=int(action_dim),
+            history=int(history),
+            depth=int(depth),
+            heads=int(heads),
+            dim_head=int(dim_head),
+            mlp_dim=int(mlp_dim),
+            hidden_dim=H,
+            action_smoothed_dim=int(action_smoothed_dim or action_dim),
+            action_mlp_scale=int(action_mlp_scale),
+            dropout=float(dropout),
+            out_projector_hidden=int(out_projector_hidden),
+        )
         self.action_norm = _Standardize(action_dim, action_mean, action_std, "action")
         self.action_encoder = ActionEncoder(int(action_dim), D, action_smoothed_dim, int(action_mlp_scale))
         self.pos_embed = nn.Parameter(torch.randn(1, int(history), D))
         self.input_proj = nn.Linear(D, H) if H != D else nn.Identity()
         self.cond_proj = nn.Linear(D, H) if H != D else nn.Identity()
-        self.blocks = nn.ModuleList([AdaLNBlock(H, int(heads), int(dim_head), int(mlp_dim), float(dropout))
-                                     for _ in range(int(depth))])
+        self.blocks = nn.ModuleList(
+            [AdaLNBlock(H, int(heads), int(dim_head), int(mlp_dim), float(dropout)) for _ in range(int(depth))]
+        )
         self.norm = nn.LayerNorm(H)
         self.output_proj = nn.Linear(H, D) if H != D else nn.Identity()
         if out_projector_hidden and out_projector_hidden > 0:
@@ -255,13 +281,15 @@ class TransformerPredictor(nn.Module):
     def config(self) -> dict[str, Any]:
         return {"kind": self.kind, **self._cfg, **self.action_norm.stats()}
 
-    def set_action_stats(self, mean, std):
+    def set_action_stats(self, mean, std) -> None:
         self.action_norm.set(mean, std)
 
     def forward(self, z_seq: torch.Tensor, a_seq: torch.Tensor) -> torch.Tensor:
         if z_seq.ndim != 3 or a_seq.ndim != 3 or a_seq.shape[:2] != z_seq.shape[:2]:
-            raise JlawError(f"TransformerPredictor takes z (B, T, D) and a (B, T, A), got {tuple(z_seq.shape)} "
-                            f"and {tuple(a_seq.shape)}; use SingleStepPredictor for P(z, a) on (B, D)")
+            raise JlawError(
+                f"TransformerPredictor takes z (B, T, D) and a (B, T, A), got {tuple(z_seq.shape)} "
+                f"and {tuple(a_seq.shape)}; use SingleStepPredictor for P(z, a) on (B, D)"
+            )
         T = z_seq.shape[1]
         if not 1 <= T <= self.history:
             raise JlawError(f"history of {T} frames given, the predictor handles 1 to {self.history}")
@@ -278,10 +306,10 @@ class TransformerPredictor(nn.Module):
         T = z_seq.shape[1]
         if T <= self.history:
             return self(z_seq, a_seq)
-        outs = [self(z_seq[:, :self.history], a_seq[:, :self.history])]
+        outs = [self(z_seq[:, : self.history], a_seq[:, : self.history])]
         for t in range(self.history, T):
             lo = t - self.history + 1
-            outs.append(self(z_seq[:, lo:t + 1], a_seq[:, lo:t + 1])[:, -1:])
+            outs.append(self(z_seq[:, lo : t + 1], a_seq[:, lo : t + 1])[:, -1:])
         return torch.cat(outs, dim=1)
 
 
@@ -313,8 +341,9 @@ class MLPDecoder(nn.Module):
 
     kind = "mlp_decoder"
 
-    def __init__(self, input_dim: int, latent_dim: int, hidden: int = 128, depth: int = 2,
-                 input_mean=None, input_std=None):
+    def __init__(
+        self, input_dim: int, latent_dim: int, hidden: int = 128, depth: int = 2, input_mean=None, input_std=None
+    ):
         super().__init__()
         self.input_dim, self.latent_dim = int(input_dim), int(latent_dim)
         self._cfg = dict(input_dim=self.input_dim, latent_dim=self.latent_dim, hidden=int(hidden), depth=int(depth))
@@ -329,7 +358,7 @@ class MLPDecoder(nn.Module):
     def config(self) -> dict[str, Any]:
         return {"kind": self.kind, **self._cfg, **self.input_norm.stats()}
 
-    def set_input_stats(self, mean, std):
+    def set_input_stats(self, mean, std) -> None:
         self.input_norm.set(mean, std)
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
@@ -340,14 +369,24 @@ class MLPDecoder(nn.Module):
 # ---------------------------------------------------------------------------
 # Construction from config dicts
 
-PREDICTORS = {"mlp": MLPPredictor, "transformer": TransformerPredictor}
-DECODERS = {"mlp_decoder": MLPDecoder}
+PREDICTORS = {"mlp": MLPPredictor, "transformer": TransformerPredictor, ResidualMLPPredictor.kind: ResidualMLPPredictor}
+DECODERS = {"mlp_decoder": MLPDecoder, PoseDecoder.kind: PoseDecoder, MeasurementDecoder.kind: MeasurementDecoder}
 
 
 def lewm_predictor_config(action_dim: int = 10, latent_dim: int = 192) -> dict[str, Any]:
     """The LeWM predictor: history 3, 6 blocks, 16 heads of 64, MLP 2048, projector 2048, 10 action inputs."""
-    return dict(kind="transformer", latent_dim=latent_dim, action_dim=action_dim, history=3, depth=6, heads=16,
-                dim_head=64, mlp_dim=2048, out_projector_hidden=2048, dropout=0.1)
+    return dict(
+        kind="transformer",
+        latent_dim=latent_dim,
+        action_dim=action_dim,
+        history=3,
+        depth=6,
+        heads=16,
+        dim_head=64,
+        mlp_dim=2048,
+        out_projector_hidden=2048,
+        dropout=0.1,
+    )
 
 
 def build_predictor(config: dict[str, Any] | None = None, **overrides) -> nn.Module:
@@ -357,7 +396,7 @@ def build_predictor(config: dict[str, Any] | None = None, **overrides) -> nn.Mod
     kind = cfg.pop("kind", "mlp")
     if kind not in PREDICTORS:
         raise JlawError(f"unknown predictor kind {kind!r}; expected one of {sorted(PREDICTORS)}")
-    return _construct(PREDICTORS[kind], cfg, f"{kind} predictor")
+    return construct(PREDICTORS[kind], cfg, f"{kind} predictor")
 
 
 def build_decoder(config: dict[str, Any] | None = None, **overrides) -> nn.Module:
@@ -367,8 +406,18 @@ def build_decoder(config: dict[str, Any] | None = None, **overrides) -> nn.Modul
     kind = cfg.pop("kind", "mlp_decoder")
     if kind not in DECODERS:
         raise JlawError(f"unknown decoder kind {kind!r}; expected one of {sorted(DECODERS)}")
-    return _construct(DECODERS[kind], cfg, f"{kind} decoder")
+    return construct(DECODERS[kind], cfg, f"{kind} decoder")
 
 
-__all__ = ["MLPPredictor", "TransformerPredictor", "SingleStepPredictor", "MLPDecoder", "ActionEncoder",
-           "AdaLNBlock", "transition_network", "build_predictor", "build_decoder", "lewm_predictor_config"]
+__all__ = [
+    "MLPPredictor",
+    "TransformerPredictor",
+    "SingleStepPredictor",
+    "MLPDecoder",
+    "ActionEncoder",
+    "AdaLNBlock",
+    "transition_network",
+    "build_predictor",
+    "build_decoder",
+    "lewm_predictor_config",
+]

@@ -25,10 +25,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from jlaw_gtsam.errors import JlawError
+from jlaw_gtsam.core.errors import JlawError
 
 
-def quadrature(knots: int = 17, t_max: float = 3.0, dtype=torch.float32, device=None):
+def quadrature(
+    knots: int = 17, t_max: float = 3.0, dtype=torch.float32, device=None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Knots t (K,), the Gaussian target phi(t) = exp(-t^2/2), and weights (K,) = trapezoid x 2 (symmetry) x w(t)."""
     if knots < 2 or t_max <= 0:
         raise JlawError(f"SIGReg needs knots >= 2 and t_max > 0, got {knots} and {t_max}")
@@ -41,8 +43,9 @@ def quadrature(knots: int = 17, t_max: float = 3.0, dtype=torch.float32, device=
     return t, target, weights
 
 
-def random_directions(dim: int, num: int, generator: torch.Generator | None = None, dtype=torch.float32,
-                      device=None) -> torch.Tensor:
+def random_directions(
+    dim: int, num: int, generator: torch.Generator | None = None, dtype=torch.float32, device=None
+) -> torch.Tensor:
     """(dim, num) matrix of unit-norm columns, uniformly distributed on the sphere."""
     where = "cpu" if generator is not None else device  # a CPU generator draws on the CPU
     g = torch.randn(dim, num, generator=generator, dtype=torch.float32, device=where)
@@ -62,8 +65,14 @@ def epps_pulley(projections: torch.Tensor, knots: int = 17, t_max: float = 3.0) 
     return (re * re + im * im) @ weights * n
 
 
-def sigreg(z: torch.Tensor, num_projections: int = 1024, knots: int = 17, t_max: float = 3.0,
-           generator: torch.Generator | None = None, directions: torch.Tensor | None = None) -> torch.Tensor:
+def sigreg(
+    z: torch.Tensor,
+    num_projections: int = 1024,
+    knots: int = 17,
+    t_max: float = 3.0,
+    generator: torch.Generator | None = None,
+    directions: torch.Tensor | None = None,
+) -> torch.Tensor:
     """SIGReg of embeddings z (..., N, D): mean Epps–Pulley statistic of M random unit projections.
 
     Fresh directions are drawn on every call (from ``generator`` if given);

@@ -13,88 +13,68 @@ coupling factor is reweighted each round by ``c_t = 1 / (1 + (r_t/delta)^2)``,
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import gtsam
 import numpy as np
 
-from jlaw_gtsam.errors import JlawError
-from jlaw_gtsam.factors.learned import (CouplingFactor, CouplingRecord, ProprioCouplingFactor, decode_poses,
-                                        record_of)
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.keys import POSE_CHAR, key_char
+from jlaw_gtsam.core.values import subset
+from jlaw_gtsam.factors.coupling import CouplingRecord
+from jlaw_gtsam.factors.graph import Graph, records_and_terms
 from jlaw_gtsam.factors.noise import scaled
-from jlaw_gtsam.keys import POSE_CHAR, key_char
-from jlaw_gtsam.linearize import BatchLinearizer
+from jlaw_gtsam.factors.proprio import latent_target_factor
+from jlaw_gtsam.linear.linearizer import BatchLinearizer
+from jlaw_gtsam.solvers.incremental import IncrementalSmoother
 from jlaw_gtsam.solvers.lm import LMParams, optimize
 from jlaw_gtsam.solvers.report import SolveReport
-from jlaw_gtsam.values import subset
 
 BLOCK_SOLVERS = ("lm", "isam2")
 
 
 class BlockSplit:
-    """The factors of a coupled graph sorted into pose-only, latent-only and coupling."""
+    """The factors of a coupled graph sorted into pose-only, latent-only and coupling (with their terms)."""
 
     def __init__(self, graph: gtsam.NonlinearFactorGraph):
-        self.pose = gtsam.NonlinearFactorGraph()
-        self.latent = gtsam.NonlinearFactorGraph()
+        self.pose = Graph()
+        self.latent = Graph()
         self.couplings: list[CouplingRecord] = []
-        for i in range(graph.size()):
-            f = graph.at(i)
-            if f is None:
-                continue
+        for i, f, rec, term in records_and_terms(graph):
             chars = {key_char(k) for k in f.keys()}
             if chars == {POSE_CHAR}:
-                self.pose.add(f)
+                self.pose.add(f, term)
             elif POSE_CHAR not in chars:
-                self.latent.add(f)
-            else:
-                rec = record_of(f)
-                if not isinstance(rec, CouplingRecord) or rec.key_z is None:
-                    raise JlawError(f"factor {i} ({type(f).__name__}) joins poses and latents but is not a "
-                                    "CouplingFactor; alternating cannot split it into blocks")
+                self.latent.add(f, term)
+            elif getattr(rec, "joins_blocks", False):
                 self.couplings.append(rec)
+            else:
+                raise JlawError(
+                    f"factor {i} ({type(f).__name__}) joins poses and latents but is not a "
+                    "CouplingFactor; alternating cannot split it into blocks"
+                )
         if not self.couplings:
             raise JlawError("the graph has no CouplingFactor: there is nothing to alternate over")
 
+    def decoded(self, values: gtsam.Values) -> np.ndarray:
+        """h(x_t) (C, D) of every coupling factor."""
+        return CouplingRecord.decode(self.couplings, values)
+
     def residuals(self, values: gtsam.Values) -> np.ndarray:
         """||h(x_t) - z_t|| per coupling factor (unwhitened, as the paper's IRLS uses)."""
-        out = np.empty(len(self.couplings))
-        for idx, (dec, recs) in self._by_decoder():
-            T = np.stack([values.atPose3(r.key_pose).matrix() for r in recs])
-            h, _ = decode_poses(dec, T, recs[0].dim, False)
-            z = np.stack([values.atVector(r.key_z) for r in recs])
-            out[idx] = np.linalg.norm(h - z, axis=1)
-        return out
+        z = np.stack([values.atVector(r.key_z) for r in self.couplings])
+        return np.linalg.norm(self.decoded(values) - z, axis=1)
 
-    def decoded(self, values: gtsam.Values) -> list[np.ndarray]:
-        out: list = [None] * len(self.couplings)
-        for idx, (dec, recs) in self._by_decoder():
-            T = np.stack([values.atPose3(r.key_pose).matrix() for r in recs])
-            h, _ = decode_poses(dec, T, recs[0].dim, False)
-            for i, row in zip(idx, h):
-                out[i] = row
-        return out
-
-    def _by_decoder(self):
-        groups: dict[int, list[int]] = {}
-        for i, r in enumerate(self.couplings):
-            groups.setdefault(id(r.network), []).append(i)
-        for idx in groups.values():
-            yield np.array(idx), (self.couplings[idx[0]].network, [self.couplings[i] for i in idx])
-
-    def pose_block(self, values: gtsam.Values, weights: np.ndarray) -> gtsam.NonlinearFactorGraph:
-        g = gtsam.NonlinearFactorGraph()
-        g.push_back(self.pose)
+    def pose_block(self, values: gtsam.Values, weights: np.ndarray) -> Graph:
+        g = Graph(self.pose)
         for r, c in zip(self.couplings, weights):
-            g.add(CouplingFactor(r.network, r.key_pose, None, _weighted(r.noise_model, c),
-                                 target=values.atVector(r.key_z)))
+            g.add(r.pose_block_factor(values, _weighted(r.noise_model, c)), "couple")
         return g
 
-    def latent_block(self, values: gtsam.Values, weights: np.ndarray) -> gtsam.NonlinearFactorGraph:
-        g = gtsam.NonlinearFactorGraph()
-        g.push_back(self.latent)
+    def latent_block(self, values: gtsam.Values, weights: np.ndarray) -> Graph:
+        g = Graph(self.latent)
         for r, c, h in zip(self.couplings, weights, self.decoded(values)):
-            g.add(ProprioCouplingFactor(None, r.key_z, None, _weighted(r.noise_model, c), target=h))
+            g.add(latent_target_factor(r.key_z, h, _weighted(r.noise_model, c)), "couple")
         return g
 
 
@@ -110,34 +90,42 @@ def irls_weights(residuals: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + (residuals / delta) ** 2)
 
 
-def solve_block(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, block_solver: str,
-                lm_params: LMParams | None, isam2_updates: int = 10) -> tuple[gtsam.Values, int]:
+def solve_block(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    block_solver: str,
+    lm_params: LMParams | None,
+    isam2_updates: int = 10,
+) -> tuple[gtsam.Values, int]:
     """Solve one block; return the full Values with the block's variables updated, and iterations."""
     if block_solver == "lm":
         est, rep = optimize(graph, values, lm_params, allow_unused=True)
         return est, rep.iterations
     keys = sorted({k for i in range(graph.size()) for k in graph.at(i).keys()})
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(0.0)
-    params.relinearizeSkip = 1
-    isam = gtsam.ISAM2(params)
-    isam.update(graph, subset(values, keys))
-    last = graph.error(isam.calculateEstimate())
+    smoother = IncrementalSmoother(relinearize_threshold=0.0)
+    smoother.step(graph, subset(values, keys), estimate="none")
+    last = graph.error(smoother.estimate())
     n = 1
     for n in range(2, isam2_updates + 1):
-        isam.update()
-        err = graph.error(isam.calculateEstimate())
+        smoother.update()
+        err = graph.error(smoother.estimate())
         if abs(last - err) <= 1e-9 * max(1.0, last):
             break
         last = err
     est = gtsam.Values(values)
-    est.update(isam.calculateEstimate())
+    est.update(smoother.estimate())
     return est, n
 
 
-def alternating(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, rounds: int = 6, irls: bool = False,
-                block_solver: str = "lm", lm_params: LMParams | None = None,
-                progress: Callable[[int, float], None] | None = None) -> tuple[gtsam.Values, SolveReport]:
+def alternating(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    rounds: int = 6,
+    irls: bool = False,
+    block_solver: str = "lm",
+    lm_params: LMParams | None = None,
+    progress: Callable[[int, float], None] | None = None,
+) -> tuple[gtsam.Values, SolveReport]:
     """Pose block then latent block, ``rounds`` times; returns (estimate, report).
 
     ``report.history`` holds the full objective (unit coupling weights) after
@@ -165,9 +153,15 @@ def alternating(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, rounds
         history.append(full.error(values))
         if progress is not None:
             progress(k + 1, history[-1])
-    report = SolveReport(method="alternating" + ("+irls" if irls else ""), iterations=int(rounds),
-                         initial_error=initial_error, final_error=history[-1],
-                         seconds=time.perf_counter() - t0, converged=True, terms=full.term_errors(values),
-                         history=history, details={"weights": weights, "block_iterations": block_iterations,
-                                                   "block_solver": block_solver})
+    report = SolveReport(
+        method="alternating" + ("+irls" if irls else ""),
+        iterations=int(rounds),
+        initial_error=initial_error,
+        final_error=history[-1],
+        seconds=time.perf_counter() - t0,
+        converged=True,
+        terms=full.term_errors(values),
+        history=history,
+        details={"weights": weights, "block_iterations": block_iterations, "block_solver": block_solver},
+    )
     return values, report

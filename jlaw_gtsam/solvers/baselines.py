@@ -16,16 +16,17 @@ import gtsam
 import numpy as np
 import torch
 
-from jlaw_gtsam.errors import JlawError
-from jlaw_gtsam.factors.learned import _check_vector, predict_latents
-from jlaw_gtsam.keys import POSE_CHAR, key_char
-from jlaw_gtsam.linearize import BatchLinearizer
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.keys import POSE_CHAR, key_char
+from jlaw_gtsam.core.validation import check_vector
+from jlaw_gtsam.factors.evaluation import predict_latents
+from jlaw_gtsam.linear.linearizer import BatchLinearizer
 from jlaw_gtsam.solvers.alternating import BlockSplit
 from jlaw_gtsam.solvers.lm import LMParams, optimize
 from jlaw_gtsam.solvers.report import SolveReport
 
 
-def joint(graph, initial, params: LMParams | None = None, **kwargs):
+def joint(graph, initial, params: LMParams | None = None, **kwargs) -> tuple[gtsam.Values, SolveReport]:
     """Direct joint optimization of poses and latents (plain LM on the whole graph)."""
     est, rep = optimize(graph, initial, params, **kwargs)
     rep.method = "joint"
@@ -34,7 +35,7 @@ def joint(graph, initial, params: LMParams | None = None, **kwargs):
 
 def open_loop(predictor, z0, actions) -> np.ndarray:
     """Roll the predictor forward from z0: returns (T, D) with row 0 = z0 and T = len(actions) + 1."""
-    z = _check_vector(z0, "z0")
+    z = check_vector(z0, "z0")
     A = np.asarray(actions, dtype=np.float64)
     if A.ndim != 2:
         raise JlawError(f"actions must have shape (T-1, A), got {A.shape}")
@@ -49,7 +50,7 @@ def open_loop(predictor, z0, actions) -> np.ndarray:
     return np.stack(out)
 
 
-def pose_only(graph, initial, params: LMParams | None = None):
+def pose_only(graph, initial, params: LMParams | None = None) -> tuple[gtsam.Values, SolveReport]:
     """Optimize the pose factors alone, then set each coupled latent to h(x_t)."""
     split = BlockSplit(graph)
     est, rep = optimize(split.pose, initial, params, allow_unused=True)
@@ -59,8 +60,15 @@ def pose_only(graph, initial, params: LMParams | None = None):
     return est, rep
 
 
-def lbfgs(graph, initial, max_iterations: int = 200, history_size: int = 20, tolerance_grad: float = 1e-9,
-          tolerance_change: float = 1e-12, target_error: float | None = None):
+def lbfgs(
+    graph,
+    initial,
+    max_iterations: int = 200,
+    history_size: int = 20,
+    tolerance_grad: float = 1e-9,
+    tolerance_change: float = 1e-12,
+    target_error: float | None = None,
+) -> tuple[gtsam.Values, SolveReport]:
     """torch L-BFGS (strong Wolfe) on graph.error over the tangent space at ``initial``.
 
     Variables are ``initial.retract(delta)``; the gradient at a point is
@@ -80,7 +88,7 @@ def lbfgs(graph, initial, max_iterations: int = 200, history_size: int = 20, tol
     def values_at(d: np.ndarray) -> gtsam.Values:
         vv = gtsam.VectorValues()
         for i, k in enumerate(keys):
-            vv.insert(k, d[offsets[i]:offsets[i + 1]])
+            vv.insert(k, d[offsets[i] : offsets[i + 1]])
         for k in extra:
             vv.insert(k, np.zeros(dims[k]))
         return initial.retract(vv)
@@ -103,9 +111,15 @@ def lbfgs(graph, initial, max_iterations: int = 200, history_size: int = 20, tol
         return torch.tensor(err, dtype=torch.float64)
 
     initial_error = lin.error(initial)
-    opt = torch.optim.LBFGS([delta], lr=1.0, max_iter=int(max_iterations), history_size=int(history_size),
-                            tolerance_grad=tolerance_grad, tolerance_change=tolerance_change,
-                            line_search_fn="strong_wolfe")
+    opt = torch.optim.LBFGS(
+        [delta],
+        lr=1.0,
+        max_iter=int(max_iterations),
+        history_size=int(history_size),
+        tolerance_grad=tolerance_grad,
+        tolerance_change=tolerance_change,
+        line_search_fn="strong_wolfe",
+    )
     if target_error is None:
         opt.step(closure)
     else:  # one iteration at a time so the run can stop at a target objective
@@ -117,7 +131,14 @@ def lbfgs(graph, initial, max_iterations: int = 200, history_size: int = 20, tol
     best_err, best_d = state["best"]
     est = values_at(best_d if best_d is not None else np.zeros(int(offsets[-1])))
     n_iter = opt.state[opt._params[0]].get("n_iter", 0)
-    rep = SolveReport(method="lbfgs", iterations=int(n_iter), initial_error=initial_error, final_error=best_err,
-                      seconds=time.perf_counter() - t0, converged=True, terms=lin.term_errors(est),
-                      details={"evaluations": state["evals"]})
+    rep = SolveReport(
+        method="lbfgs",
+        iterations=int(n_iter),
+        initial_error=initial_error,
+        final_error=best_err,
+        seconds=time.perf_counter() - t0,
+        converged=True,
+        terms=lin.term_errors(est),
+        details={"evaluations": state["evals"]},
+    )
     return est, rep

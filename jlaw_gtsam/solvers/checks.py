@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import gtsam
 
-from jlaw_gtsam.errors import JlawError
-from jlaw_gtsam.keys import key_name
+from jlaw_gtsam.core.components import UnionFind
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.keys import key_name
 
 _RELATIVE = (gtsam.BetweenFactorVector, gtsam.BetweenFactorPose3)
 
@@ -28,31 +29,22 @@ def unused_variables(graph_keys: set[int], values: gtsam.Values) -> list[int]:
 
 
 def free_components(graph: gtsam.NonlinearFactorGraph) -> list[set[int]]:
-    """Connected groups of variables with no factor other than relative ones (union-find)."""
-    parent: dict[int, int] = {}
-
-    def find(k):
-        while parent.setdefault(k, k) != k:
-            parent[k] = parent[parent[k]]
-            k = parent[k]
-        return k
-
-    anchored_roots: list[int] = []
+    """Connected groups of variables with no factor other than relative ones."""
+    uf = UnionFind()
+    anchored_keys: list[int] = []
     for i in range(graph.size()):
         f = graph.at(i)
         if f is None:
             continue
         keys = list(f.keys())
-        for k in keys[1:]:
-            ra, rb = find(keys[0]), find(k)
-            if ra != rb:
-                parent[ra] = rb
+        for k in keys:
+            uf.union(keys[0], k)
         if not isinstance(f, _RELATIVE):
-            anchored_roots.append(keys[0])
-    anchored = {find(k) for k in anchored_roots}
+            anchored_keys.append(keys[0])
+    anchored = {uf.find(k) for k in anchored_keys}
     groups: dict[int, set[int]] = {}
-    for k in list(parent):
-        root = find(k)
+    for k in uf.items():
+        root = uf.find(k)
         if root not in anchored:
             groups.setdefault(root, set()).add(k)
     return list(groups.values())
@@ -62,14 +54,18 @@ def check_constrained(graph: gtsam.NonlinearFactorGraph) -> None:
     free = free_components(graph)
     if free:
         keys = set().union(*free)
-        raise JlawError(f"under-constrained graph: variables {_names(keys)} are tied only by relative factors "
-                        "(loops, landmarks, between) with nothing absolute (an observation, prior, transition "
-                        "or coupling); add a prior or a weak prior on them")
+        raise JlawError(
+            f"under-constrained graph: variables {_names(keys)} are tied only by relative factors "
+            "(loops, landmarks, between) with nothing absolute (an observation, prior, transition "
+            "or coupling); add a prior or a weak prior on them"
+        )
 
 
 def check_unused(graph_keys: set[int], values: gtsam.Values) -> None:
     unused = unused_variables(graph_keys, values)
     if unused:
-        raise JlawError(f"variables {_names(unused)} have initial values but no factor constrains them "
-                        "(e.g. a masked latent with no observation, transition or coupling); remove them, add a "
-                        "weak prior, or pass allow_unused=True to keep them unchanged")
+        raise JlawError(
+            f"variables {_names(unused)} have initial values but no factor constrains them "
+            "(e.g. a masked latent with no observation, transition or coupling); remove them, add a "
+            "weak prior, or pass allow_unused=True to keep them unchanged"
+        )

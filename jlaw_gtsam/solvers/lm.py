@@ -16,14 +16,15 @@ same steps to rounding and solves dense latent blocks 2-3x faster;
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import gtsam
 import numpy as np
 
-from jlaw_gtsam.errors import JlawError
-from jlaw_gtsam.linearize import BatchLinearizer, ChainSystem
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.linear.chain import ChainSystem
+from jlaw_gtsam.linear.linearizer import BatchLinearizer
 from jlaw_gtsam.solvers.checks import check_constrained, check_unused
 from jlaw_gtsam.solvers.report import SolveReport
 
@@ -45,7 +46,7 @@ class LMParams:
     #: or "auto" (chain when the graph is one and its steps hold >= AUTO_CHAIN_MIN_BLOCK dims, else GTSAM)
     linear_solver: str = "gtsam"
 
-    def validate(self) -> "LMParams":
+    def validate(self) -> LMParams:
         if int(self.max_iterations) < 0:
             raise JlawError(f"max_iterations must be >= 0, got {self.max_iterations}")
         for name in ("relative_tolerance", "absolute_tolerance", "lambda_initial", "lambda_upper_bound"):
@@ -67,7 +68,7 @@ def _check_initial(initial):
         raise JlawError(f"initial must be a gtsam.Values, got {type(initial).__name__}")
 
 
-def _damping(keys_dims: list[tuple[int, int]], lam: float) -> gtsam.GaussianFactorGraph:
+def damping_graph(keys_dims: list[tuple[int, int]], lam: float) -> gtsam.GaussianFactorGraph:
     damp = gtsam.GaussianFactorGraph()
     s = np.sqrt(lam)
     units: dict[int, gtsam.noiseModel.Base] = {}
@@ -95,7 +96,7 @@ class _GtsamSteps:
         """(delta, predicted decrease) for damping lam."""
         damp = self._damping.get(lam)
         if damp is None:
-            damp = self._damping[lam] = _damping(self.keys_dims, lam)
+            damp = self._damping[lam] = damping_graph(self.keys_dims, lam)
         damped = gtsam.GaussianFactorGraph()
         damped.push_back(self.linear)
         damped.push_back(damp)
@@ -141,11 +142,16 @@ def _stepper(lin, values, keys_dims, solver):
     return _GtsamSteps(lin, keys_dims)
 
 
-
-def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, params: LMParams | None = None,
-             terms: list[str] | None = None, progress: Progress | None = None,
-             linearizer: BatchLinearizer | None = None, allow_unused: bool = False,
-             check: bool = True) -> tuple[gtsam.Values, SolveReport]:
+def optimize(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    params: LMParams | None = None,
+    terms: list[str] | None = None,
+    progress: Progress | None = None,
+    linearizer: BatchLinearizer | None = None,
+    allow_unused: bool = False,
+    check: bool = True,
+) -> tuple[gtsam.Values, SolveReport]:
     """Levenberg-Marquardt on ``graph`` from ``initial``; returns (estimate, report).
 
     Variables in ``initial`` that no factor touches are an error (they would
@@ -210,13 +216,24 @@ def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, params: L
             converged = True  # no step decreases the error any more (GTSAM stops here too)
             break
         values = candidate
-        converged = bool(gtsam.checkConvergence(params.relative_tolerance, params.absolute_tolerance,
-                                                params.error_tolerance, error, new_error))
+        converged = bool(
+            gtsam.checkConvergence(
+                params.relative_tolerance, params.absolute_tolerance, params.error_tolerance, error, new_error
+            )
+        )
         error = new_error
         history.append(error)
         if progress is not None:
             progress(iterations, error, lam)
-    report = SolveReport(method="lm", iterations=iterations, initial_error=initial_error, final_error=error,
-                         seconds=time.perf_counter() - t0, converged=converged, terms=lin.term_errors(values),
-                         history=history, details={"lambda": lam, "linear_solver": steps.name})
+    report = SolveReport(
+        method="lm",
+        iterations=iterations,
+        initial_error=initial_error,
+        final_error=error,
+        seconds=time.perf_counter() - t0,
+        converged=converged,
+        terms=lin.term_errors(values),
+        history=history,
+        details={"lambda": lam, "linear_solver": steps.name},
+    )
     return values, report

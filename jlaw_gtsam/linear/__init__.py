@@ -1,0 +1,2 @@
+"""Linearization: learned factors evaluated in batch (``linearizer``), and the block-tridiagonal solve of chain
+graphs (``chain``)."""

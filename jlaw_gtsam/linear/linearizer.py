@@ -1,0 +1,189 @@
+"""Linearize a graph with one batched torch call per network.
+
+GTSAM's own optimizers call a Python factor once per linearization with a
+copy of the whole Values, which makes graphs of Python factors quadratic in
+size. Here the learned factors of a graph are grouped by network, evaluated
+together, whitened with numpy and handed to GTSAM as ready ``JacobianFactor``s;
+the native factors are linearized by GTSAM itself. The result is the same
+Gaussian factor graph that ``graph.linearize(values)`` would give.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+import torch
+
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.keys import key_name
+from jlaw_gtsam.factors.base import LearnedRecord, evaluate_records
+from jlaw_gtsam.factors.graph import records_and_terms
+from jlaw_gtsam.factors.noise import base_gaussian
+
+
+class NoiseBatch:
+    """Whitening and robust reweighting of a stack of residuals, as GTSAM's NoiseModelFactor does it."""
+
+    def __init__(self, models: list):
+        bases = [base_gaussian(m) for m in models]
+        self.robust = [m.robust() if isinstance(m, gtsam.noiseModel.Robust) else None for m in models]
+        self.any_robust = any(r is not None for r in self.robust)
+        if all(isinstance(b, gtsam.noiseModel.Diagonal) for b in bases):
+            self.inv_sigma = np.stack([1.0 / np.asarray(b.sigmas()) for b in bases])  # (B, D)
+            self.R = None
+        else:
+            self.inv_sigma = None
+            self.R = np.stack([np.asarray(b.R()) for b in bases])  # (B, D, D)
+
+    def __getitem__(self, sl: slice) -> NoiseBatch:
+        """The models of rows ``sl`` (a slice), sharing this batch's arrays."""
+        out = object.__new__(NoiseBatch)
+        out.robust = self.robust[sl]
+        out.any_robust = any(r is not None for r in out.robust)
+        out.inv_sigma = None if self.inv_sigma is None else self.inv_sigma[sl]
+        out.R = None if self.R is None else self.R[sl]
+        return out
+
+    def whiten(self, r: np.ndarray) -> np.ndarray:
+        if self.R is None:
+            return r * self.inv_sigma
+        return np.einsum("bij,bj->bi", self.R, r)
+
+    def whiten_jacobian(self, J: np.ndarray) -> np.ndarray:
+        if self.R is None:
+            # the same products as J * inv_sigma[:, :, None], written C-contiguous in one pass: torch
+            # Jacobians arrive as strided views, and numpy's broadcasting over those is several times slower
+            out = torch.empty(J.shape, dtype=torch.float64)
+            torch.mul(as_tensor(J), torch.from_numpy(self.inv_sigma)[:, :, None], out=out)
+            return out.numpy()
+        return np.einsum("bij,bjk->bik", self.R, J)
+
+    def sqrt_weights(self, wr: np.ndarray) -> np.ndarray | None:
+        if not self.any_robust:
+            return None
+        norms = np.linalg.norm(wr, axis=1)
+        return np.sqrt([1.0 if est is None else est.weight(float(n)) for est, n in zip(self.robust, norms)])
+
+    def losses(self, wr: np.ndarray) -> np.ndarray:
+        sq = np.einsum("bi,bi->b", wr, wr)
+        if not self.any_robust:
+            return 0.5 * sq
+        return np.array([0.5 * s if est is None else est.loss(float(np.sqrt(s))) for est, s in zip(self.robust, sq)])
+
+
+def chunk_size(dim: int) -> int:
+    """Records per batched Jacobian call: forward-mode tangents of ~dim x chunk x width stay in cache.
+
+    Measured here (MLP 66-128-64, 2,047 factors): chunks of 128 took 0.36 s against 0.95 s for
+    one batch of 2,047 at D=64, and 3.5 s against 10.3 s at D=192, with bitwise equal Jacobians.
+    """
+    return int(min(1024, max(64, 2**19 // max(dim * dim, 1))))
+
+
+def jacobian_chunks(group: _Group, values) -> Iterator[tuple]:
+    """(records, noise, residuals, Jacobians) for consecutive chunks of a group's records."""
+    c = chunk_size(group.records[0].dim)
+    for lo in range(0, len(group.records), c):
+        sl = slice(lo, lo + c)
+        records = group.records[sl]
+        res, jac = evaluate_records(records, values, True)
+        yield records, group.noise[sl], res, jac
+
+
+@dataclass
+class _Group:
+    records: list[LearnedRecord]
+    term: str
+    noise: NoiseBatch
+    unit: gtsam.noiseModel.Base
+
+
+class BatchLinearizer:
+    """The learned factors of ``graph`` grouped by network, plus a graph of its native factors."""
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, terms: list[str] | None = None):
+        if not isinstance(graph, gtsam.NonlinearFactorGraph):
+            raise JlawError(f"expected a gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
+        self.native = gtsam.NonlinearFactorGraph()
+        self.native_terms: list[str] = []
+        grouped: dict[tuple, list[LearnedRecord]] = defaultdict(list)
+        self.keys: set[int] = set()
+        for _, factor, record, term in records_and_terms(graph, terms):
+            self.keys.update(factor.keys())
+            if record is None:
+                self.native.add(factor)
+                self.native_terms.append(term)
+            else:
+                grouped[(record.group_key(), term)].append(record)
+        self.groups = [
+            _Group(recs, term, NoiseBatch([r.noise_model for r in recs]), gtsam.noiseModel.Unit.Create(recs[0].dim))
+            for (_, term), recs in grouped.items()
+        ]
+        self._native_by_term: dict[str, gtsam.NonlinearFactorGraph] | None = None
+
+    @property
+    def num_learned(self) -> int:
+        return sum(len(g.records) for g in self.groups)
+
+    def check_values(self, values: gtsam.Values) -> None:
+        missing = [k for k in self.keys if not values.exists(k)]
+        if missing:
+            names = ", ".join(key_name(k) for k in sorted(missing)[:8])
+            more = f" and {len(missing) - 8} more" if len(missing) > 8 else ""
+            raise JlawError(f"the graph uses variables with no initial value: {names}{more}")
+
+    def _whitened(self, group: _Group, values, jacobians: bool):
+        res, jac = evaluate_records(group.records, values, jacobians)
+        wr = group.noise.whiten(res)
+        wj = None if jac is None else [group.noise.whiten_jacobian(J) for J in jac]
+        return wr, wj
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        gfg = self.native.linearize(values)
+        for group in self.groups:
+            for records, noise, res, jac in jacobian_chunks(group, values):
+                wr = noise.whiten(res)
+                wj = [noise.whiten_jacobian(J) for J in jac]
+                sw = noise.sqrt_weights(wr)
+                if sw is not None:
+                    wr = wr * sw[:, None]
+                    wj = [J * sw[:, None, None] for J in wj]
+                b = -wr
+                unit = group.unit
+                for i, rec in enumerate(records):
+                    keys = rec.keys
+                    if len(keys) == 1:
+                        gfg.add(gtsam.JacobianFactor(keys[0], wj[0][i], b[i], unit))
+                    else:
+                        gfg.add(gtsam.JacobianFactor(keys[0], wj[0][i], keys[1], wj[1][i], b[i], unit))
+        return gfg
+
+    def learned_losses(self, values: gtsam.Values) -> list[tuple[str, np.ndarray]]:
+        out = []
+        for group in self.groups:
+            wr, _ = self._whitened(group, values, False)
+            out.append((group.term, group.noise.losses(wr)))
+        return out
+
+    def error(self, values: gtsam.Values) -> float:
+        """The objective, equal to ``graph.error(values)``."""
+        return float(self.native.error(values) + sum(l.sum() for _, l in self.learned_losses(values)))
+
+    def term_errors(self, values: gtsam.Values) -> dict[str, float]:
+        out: dict[str, float] = defaultdict(float)
+        for i in range(self.native.size()):
+            out[self.native_terms[i]] += self.native.at(i).error(values)
+        for term, losses in self.learned_losses(values):
+            out[term] += float(losses.sum())
+        return dict(out)
+
+
+def as_tensor(a: np.ndarray) -> torch.Tensor:
+    """A torch view of a float64 array (a copy only for broadcast, negatively strided or read-only arrays)."""
+    if (a.strides and min(a.strides) <= 0) or not a.flags.writeable:
+        a = np.array(a)
+    return torch.from_numpy(a)

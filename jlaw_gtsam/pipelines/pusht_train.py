@@ -1,0 +1,125 @@
+"""`jlaw train pusht`: Phase 1 (JEPA + SIGReg) and Phase 2 (proprio decoder) on a recording's train episodes."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.data.recording import Recording
+from jlaw_gtsam.data.windows import split_episodes
+from jlaw_gtsam.models.checkpoint import save_checkpoint
+from jlaw_gtsam.models.encoder import encode, resize_frames
+from jlaw_gtsam.models.world_model import build_world_model
+from jlaw_gtsam.training.decoder import train_decoder
+from jlaw_gtsam.training.jepa import TrainConfig, evaluate_jepa, train_jepa
+
+
+def train_pusht(
+    recording,
+    out,
+    *,
+    steps: int = 1500,
+    decoder_steps: int = 1500,
+    batch_size: int = 64,
+    frameskip: int = 5,
+    image_size: int = 64,
+    latent_dim: int = 64,
+    seed: int = 0,
+    split_seed: int = 0,
+    threads: int = 1,
+    device: str = "auto",
+    progress: bool = True,
+    say: Callable[[str], None] | None = None,
+) -> dict:
+    """Phase 1 (JEPA + SIGReg) and Phase 2 (proprio decoder) on the train episodes; writes a checkpoint dir."""
+    say = say or (lambda m: None)
+    torch.set_num_threads(int(threads))
+    with Recording.open(recording, require=("pixels", "action", "proprio")) as rec:
+        if rec.num_episodes < 3:
+            raise JlawError(
+                f"{recording}: need at least 3 episodes for the train/val/test split, got {rec.num_episodes}"
+            )
+        split = split_episodes(rec, seed=split_seed)
+        eps = np.concatenate([split.train, split.val])
+        parts = [rec.episode(int(e), ["pixels", "action", "proprio"]) for e in eps]
+        n_train = len(split.train)
+    ep_len = np.array([len(p["action"]) for p in parts])
+    pixels = np.concatenate([p["pixels"] for p in parts])
+    actions = np.concatenate([p["action"] for p in parts]).astype(np.float32)
+    proprio = np.concatenate([p["proprio"] for p in parts]).astype(np.float32)
+    actions = np.where(np.isfinite(actions), actions, 0.0)  # a NaN final action is never used as an input
+    pixels = resize_frames(pixels, image_size)
+    tr_rows = int(ep_len[:n_train].sum())
+    say(f"phase 1: {n_train} train episodes ({tr_rows} steps), frameskip {frameskip}, {steps} steps")
+    model = build_world_model(
+        action_dim=actions.shape[1],
+        encoder={"image_size": image_size, "latent_dim": latent_dim},
+        frameskip=frameskip,
+        seed=seed,
+    )
+    cfg = TrainConfig(
+        steps=steps,
+        batch_size=batch_size,
+        device=device,
+        num_threads=threads,
+        seed=seed,
+        progress=progress,
+        val_fraction=0.0,
+        eval_every=10**9,
+    )
+    t0 = time.perf_counter()
+    res = train_jepa(model, pixels[:tr_rows], actions[:tr_rows], ep_len[:n_train], config=cfg)
+    t1 = time.perf_counter()
+    model = res.model.to("cpu").eval()
+    val = evaluate_jepa(model, pixels[tr_rows:], actions[tr_rows:], ep_len[n_train:])
+    say(f"phase 1 done in {t1 - t0:.0f} s: val pred MSE {val['pred_mse']:.4f}, identity {val['identity_mse']:.4f}")
+    z = encode(model.encoder, pixels)
+    dec = (
+        train_decoder(
+            None,
+            proprio[:tr_rows],
+            targets=z[:tr_rows],
+            steps=decoder_steps,
+            device=device,
+            seed=seed,
+            progress=progress,
+        )
+        .model.to("cpu")
+        .eval()
+    )
+    with torch.no_grad():
+        dval = float(((dec(torch.from_numpy(proprio[tr_rows:])).double().numpy() - z[tr_rows:]) ** 2).mean())
+    t2 = time.perf_counter()
+    say(f"phase 2 done in {t2 - t1:.0f} s: val MSE {dval:.4f} (latent variance {z.var(axis=0).mean():.4f})")
+    info = {
+        "recording": Path(recording).name,
+        "train_episodes": split.train.tolist(),
+        "val_episodes": split.val.tolist(),
+        "test_episodes": split.test.tolist(),
+        "split_seed": split_seed,
+        "seed": seed,
+        "steps": steps,
+        "decoder_steps": decoder_steps,
+        "batch_size": batch_size,
+        "image_size": image_size,
+        "latent_dim": latent_dim,
+        "frameskip": frameskip,
+        "phase1_seconds": t1 - t0,
+        "phase2_seconds": t2 - t1,
+        "val_pred_mse": val["pred_mse"],
+        "val_identity_mse": val["identity_mse"],
+        "val_transition_mse": val["transition_mse"],
+        "decoder_val_mse": dval,
+        "decoder_input": "proprio (agent xy, agent velocity)",
+    }
+    save_checkpoint(
+        out,
+        {"encoder": model.encoder, "predictor": model.predictor, "decoder": dec},
+        meta={"frameskip": frameskip, "train": info},
+    )
+    return info

@@ -1,0 +1,14 @@
+"""Shared test setup: torch on one thread (the machines are small and shared) and the helper modules in tests/."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
