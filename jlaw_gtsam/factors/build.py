@@ -4,6 +4,12 @@ Every input is optional: give latent targets and a predictor for the latent
 chain, odometry and a prior pose for the pose chain, a decoder to couple
 them, and loop / landmark lists for revisits. The weight of each term is a
 sigma (see `jlaw_gtsam.factors.noise` for the lambda <-> sigma mapping).
+
+Robust observation and latent-loop terms follow ``TermWeights.kernel``
+(`jlaw_gtsam.factors.noise.robust_term`): by default the paper's
+``λ ρ_c(‖r‖²)``, the weight λ = (obs_sigma / sigma)² outside the Cauchy kernel
+and its scale c on the raw latent residual; ``"inside"`` is the earlier
+parameterisation (c on the whitened norm, λ inside the kernel).
 """
 
 from __future__ import annotations
@@ -22,22 +28,36 @@ from jlaw_gtsam.factors.coupling import CouplingFactor
 from jlaw_gtsam.factors.evaluation import predict_latents
 from jlaw_gtsam.factors.graph import Graph
 from jlaw_gtsam.factors.latent import landmark_factor, latent_loop_factor, latent_prior, observation_factor
-from jlaw_gtsam.factors.noise import gaussian, maybe_robust, weight_to_sigma
+from jlaw_gtsam.factors.noise import (
+    DEFAULT_CAUCHY,
+    DEFAULT_KERNEL,
+    KERNELS,
+    gaussian,
+    maybe_robust,
+    robust_term,
+    weight_to_sigma,
+)
 from jlaw_gtsam.factors.pose import motion_factor, pose_loop_factor, pose_prior
 from jlaw_gtsam.factors.transition import TransitionFactor
 
 
 @dataclass
 class TermWeights:
-    """Sigmas of every term; a Cauchy scale of None means a plain Gaussian term."""
+    """Sigmas of every term; a Cauchy scale of None means a plain Gaussian term.
+
+    ``kernel`` says where the weight and the Cauchy scale of the robust latent terms (observations, latent
+    loops) sit: ``"paper"`` (λ outside the kernel, c on the raw residual), ``"outside"`` (λ outside, c on the
+    residual whitened by ``obs_sigma``) or ``"inside"`` (GTSAM's: c on the term-whitened norm). A term's λ is
+    ``(obs_sigma / sigma)²``. Pose loops keep GTSAM's convention (their sigmas mix radians and metres).
+    """
 
     obs_sigma: float = 0.1
-    obs_cauchy: float | None = 2.0
+    obs_cauchy: float | None = DEFAULT_CAUCHY
     pred_sigma: float = 0.05
     mot_sigmas: tuple = (0.005, 0.005, 0.005, 0.01, 0.01, 0.01)
     couple_sigma: float = 0.1
     loop_sigma: float = 0.1
-    loop_cauchy: float | None = 1.0
+    loop_cauchy: float | None = DEFAULT_CAUCHY
     loop_x_sigmas: tuple = (0.02, 0.02, 0.02, 0.05, 0.05, 0.05)
     loop_x_cauchy: float | None = None
     lmk_sigma: float = 0.1
@@ -47,6 +67,15 @@ class TermWeights:
     #: a weak prior (at the initial guess) on latents that have no observation; None = no prior, and a latent
     #: left without any factor is reported by the solver instead of silently keeping its initial value
     weak_prior_sigma: float | None = None
+    kernel: str = DEFAULT_KERNEL
+
+    def __post_init__(self):
+        if self.kernel not in KERNELS:
+            raise JlawError(f"kernel must be one of {KERNELS}, got {self.kernel!r}")
+
+    def robust_latent(self, dim: int, sigma, scale):
+        """The noise model of a robust latent term of sigma ``sigma`` under this ``kernel``."""
+        return robust_term(dim, sigma, scale, self.kernel, base_sigma=self.obs_sigma)
 
     @classmethod
     def from_weights(
@@ -59,7 +88,7 @@ class TermWeights:
         lmk_sigma: float = 0.3,
         lmk_prior_sigma: float = 0.3,
         couple_weight: float = 1.0,
-        obs_cauchy: float | None = None,
+        obs_cauchy: float | None = DEFAULT_CAUCHY,
         **others,
     ) -> TermWeights:
         """Sigmas from the paper's weights: a term of weight w is as strong as w observations
@@ -151,7 +180,7 @@ def build_graph(
             tg = check_array(np.where(obs[:, None], raw, 0.0), "targets", 2, T)  # unobserved rows may hold NaN
         D = (tg if targets is not None else np.asarray(initial_latents)).shape[1]
         if targets is not None:
-            obs_model = maybe_robust(D, w.obs_sigma, w.obs_cauchy)
+            obs_model = w.robust_latent(D, w.obs_sigma, w.obs_cauchy)
             for t in np.nonzero(obs)[0]:
                 add(observation_factor(Z(int(t)), tg[t], noise_model=obs_model), "obs")
         if predictor is not None:
@@ -159,7 +188,7 @@ def build_graph(
             pred_model = gaussian(D, w.pred_sigma)
             for t in range(T - 1):
                 add(TransitionFactor(predictor, Z(t), Z(t + 1), A[t], pred_model), "pred")
-        loop_model = maybe_robust(D, w.loop_sigma, w.loop_cauchy)
+        loop_model = w.robust_latent(D, w.loop_sigma, w.loop_cauchy)
         for i, j in latent_loops:
             _check_step(i, T, "latent loop"), _check_step(j, T, "latent loop")
             add(latent_loop_factor(Z(int(i)), Z(int(j)), D, noise_model=loop_model), "loop")

@@ -6,6 +6,21 @@ term of weight ``lambda`` on a residual with base standard deviation ``s`` is
 the noise model with ``sigma = s / sqrt(lambda)`` (a constant factor of 0.5 on
 every term does not move the optimum). `weight_to_sigma` and
 `sigma_to_weight` do that conversion and nothing else.
+
+Robust terms (`robust_term`) come in three parameterisations of the Cauchy
+kernel, derived in docs/equations.md ("Robust terms: where λ and c sit"):
+
+- ``"paper"``: ``λ ρ_c(‖r‖²)``, the weight outside the kernel and the scale
+  ``c`` on the *raw* residual (the paper's Φ_obs and Φ_loop);
+- ``"outside"``: ``λ ρ_c(‖r / base‖²)``, the weight outside, ``c`` on the
+  residual whitened by the base sigma (the observation sigma);
+- ``"inside"``: ``ρ_c(λ ‖r / base‖²)``, GTSAM's own convention with the weight
+  inside the kernel and ``c`` on the term-whitened norm (this package's
+  parameterisation before issue 15).
+
+All three are GTSAM's ``Robust(Cauchy(k), Isotropic(sigma))`` with the same
+``sigma = base / sqrt(λ)``; only ``k`` differs (``c / sigma``, ``c sqrt(λ)``,
+``c``), so the Gaussian limit (c -> inf) is the same term.
 """
 
 from __future__ import annotations
@@ -17,6 +32,12 @@ import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.validation import check_positive
+
+#: the one default Cauchy scale of the package (observation and latent-loop terms)
+DEFAULT_CAUCHY = 1.0
+#: where the weight and the Cauchy scale of a robust term sit (see the module docstring)
+KERNELS = ("paper", "outside", "inside")
+DEFAULT_KERNEL = "paper"
 
 
 def weight_to_sigma(weight: float, base_sigma: float = 1.0) -> float:
@@ -52,6 +73,45 @@ def cauchy(dim: int, sigma, scale: float) -> gtsam.noiseModel.Base:
 def maybe_robust(dim: int, sigma, scale: float | None) -> gtsam.noiseModel.Base:
     """Cauchy-robust if ``scale`` is given, plain Gaussian if it is None."""
     return gaussian(dim, sigma) if scale is None else cauchy(dim, sigma, scale)
+
+
+def kernel_scale(sigma, scale: float, kernel: str = DEFAULT_KERNEL, base_sigma: float | None = None) -> float:
+    """The scale ``k`` of GTSAM's Cauchy (on the whitened norm ``‖r / sigma‖``) that gives ``kernel``'s term.
+
+    ``sigma`` is the term's sigma (``base_sigma / sqrt(λ)``); ``base_sigma`` (default ``sigma``, i.e. λ = 1)
+    the sigma a weight is relative to. ``"paper"`` needs an isotropic (scalar) sigma.
+    """
+    c = check_positive(scale, "Cauchy scale")
+    if kernel not in KERNELS:
+        raise JlawError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    if kernel == "inside":
+        return c
+    s = np.asarray(sigma, dtype=float)
+    if s.ndim != 0:
+        if kernel == "paper" or base_sigma is None:
+            raise JlawError(f"the {kernel!r} Cauchy kernel needs a scalar sigma, got shape {s.shape}")
+    if kernel == "paper":
+        return c / check_positive(float(s), "sigma")
+    base = float(s) if base_sigma is None else check_positive(base_sigma, "base_sigma")
+    ratio = base / s  # sqrt(λ) per axis; the outside form needs one λ for the term
+    if np.ndim(ratio) and not np.allclose(ratio, ratio.flat[0]):
+        raise JlawError("the 'outside' Cauchy kernel needs sigmas proportional to the base sigma")
+    return c * float(np.ravel(ratio)[0])
+
+
+def robust_term(
+    dim: int, sigma, scale: float | None, kernel: str = DEFAULT_KERNEL, base_sigma: float | None = None
+) -> gtsam.noiseModel.Base:
+    """The noise model of a term of sigma ``sigma`` with a Cauchy kernel of scale ``scale`` placed as ``kernel``
+    says (plain Gaussian when ``scale`` is None). GTSAM error of a residual r (isotropic sigma)::
+
+        paper:    λ/base² · c²/2 · log(1 + ‖r‖²/c²)
+        outside:  λ       · c²/2 · log(1 + ‖r/base‖²/c²)
+        inside:            c²/2 · log(1 + λ‖r/base‖²/c²)      with λ = (base/sigma)²
+    """
+    if scale is None:
+        return gaussian(dim, sigma)
+    return cauchy(dim, sigma, kernel_scale(sigma, scale, kernel, base_sigma))
 
 
 def check_noise_model(model, dim: int | None, what: str) -> gtsam.noiseModel.Base:

@@ -281,15 +281,63 @@ def test_irls_weights_formula():
 
 @pytest.mark.parametrize("irls", [False, True])
 def test_one_alternating_round_equals_hand_built_blocks(irls):
+    # the paper's IRLS schedule: weights are computed after each outer iteration, so round 1 is unweighted
     p = coupled_problem(seed=3, outlier_step=5)
     est, rep = alternating(p.graph, p.initial, rounds=1, irls=irls, lm_params=TIGHT)
-    w = hand_irls(hand_residuals(p, p.initial)) if irls else np.ones(p.T)
-    np.testing.assert_allclose(rep.details["weights"], w, rtol=1e-10)
-    ref = hand_round(p, p.initial, w)
+    np.testing.assert_array_equal(rep.details["weights"], np.ones(p.T))
+    ref = hand_round(p, p.initial, np.ones(p.T))
     d = max_change(ref, est)
     print(f"\nirls={irls}: one round vs hand-built blocks {d:.2e}")
     assert d < 1e-6
     assert rep.method == ("alternating+irls" if irls else "alternating")
+    want_next = hand_irls(hand_residuals(p, est)) if irls else np.ones(p.T)
+    np.testing.assert_allclose(rep.details["next_weights"], want_next, rtol=1e-8)
+
+
+def test_two_irls_rounds_equal_hand_built_blocks_with_weights_from_round_one():
+    p = coupled_problem(seed=3, outlier_step=5)
+    est, rep = alternating(p.graph, p.initial, rounds=2, irls=True, lm_params=TIGHT)
+    one = hand_round(p, p.initial, np.ones(p.T))
+    w = hand_irls(hand_residuals(p, one))
+    np.testing.assert_allclose(rep.details["weights"], w, rtol=1e-6)
+    ref = hand_round(p, one, w)
+    assert max_change(ref, est) < 1e-5
+
+
+def test_alternating_converged_flag_is_measured():
+    p = coupled_problem(seed=0)
+    _, short = alternating(p.graph, p.initial, rounds=1, lm_params=TIGHT)
+    assert short.converged is False  # one round moves the objective a lot
+    _, long = alternating(p.graph, p.initial, rounds=40, lm_params=TIGHT)
+    assert long.converged is True
+    assert long.details["last_relative_change"] <= 1e-5
+    assert all(long.details["block_converged"][-1])
+    # a block solver stopped at its iteration cap is not converged, whatever the objective does
+    _, capped = alternating(p.graph, p.initial, rounds=3, block_solver="lbfgs", lbfgs_params={"max_iterations": 1})
+    assert capped.converged is False and not any(capped.details["block_converged"][-1])
+
+
+def test_alternating_lbfgs_blocks_reach_the_lm_blocks_fixed_point():
+    p = coupled_problem(seed=2)
+    est_lm, rep_lm = alternating(p.graph, p.initial, rounds=6, lm_params=TIGHT)
+    est_lb, rep_lb = alternating(
+        p.graph, p.initial, rounds=6, block_solver="lbfgs", lbfgs_params={"max_iterations": 500}
+    )
+    assert rep_lb.method == "alternating-lbfgs" and rep_lb.details["block_solver"] == "lbfgs"
+    print(f"\nlm blocks {rep_lm.final_error:.10g}, lbfgs blocks {rep_lb.final_error:.10g}")
+    assert rep_lb.final_error == pytest.approx(rep_lm.final_error, rel=1e-4)
+    h = np.array(rep_lb.history)
+    assert np.all(np.diff(h) <= 1e-7 * h[:-1]), h
+
+
+def test_joint_lbfgs_baseline_reaches_the_lm_optimum():
+    p = coupled_problem(seed=1)
+    est_lm, rep_lm = joint(p.graph, p.initial, TIGHT)
+    est_lb, rep_lb = joint(p.graph, p.initial, solver="lbfgs", max_iterations=2000)
+    assert rep_lb.method == "joint-lbfgs"
+    assert rep_lb.final_error == pytest.approx(rep_lm.final_error, rel=1e-5)
+    with pytest.raises(jl.JlawError, match="solver must be one of"):
+        joint(p.graph, p.initial, solver="gauss-newton")
 
 
 def test_irls_downweights_the_planted_bad_coupling():
