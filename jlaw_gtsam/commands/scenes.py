@@ -23,7 +23,8 @@ def register(sub) -> None:
         "generate",
         help="render a set of scenes into a directory",
         description="Renders scenes scene_00, scene_01, ... under DIR (the first half split "
-        "'train', the rest 'test') and DIR/index.json. Deterministic: the same seed gives "
+        "'train', the rest 'test') and DIR/index.json; by default all of one room (--layout shared-room). "
+        "Deterministic: the same seed gives "
         "identical pixels; scenes already there with the same parameters are kept.",
     )
     g.add_argument(
@@ -38,6 +39,13 @@ def register(sub) -> None:
         type=int,
         default=2,
         help="render at this many times the resolution and filter down (anti-aliasing; default 2)",
+    )
+    g.add_argument(
+        "--layout",
+        choices=("shared-room", "per-room"),
+        default="shared-room",
+        help="shared-room (default): one room, N sequences with their own camera paths, moving distractors "
+        "and lighting (as Wild-SLAM scene1); per-room: a different room for every sequence",
     )
     g.add_argument("--no-depth", action="store_true", help="skip depth images (no depth/ and depth.txt)")
     g.add_argument("--overwrite", action="store_true", help="replace scenes generated with other parameters")
@@ -72,6 +80,7 @@ def run_generate(args) -> int:
         overwrite=args.overwrite,
         progress=not args.quiet,
         say=say,
+        layout=args.layout,
     )
     if say:
         say(f"{len(paths)} scenes in {args.output} ({time.perf_counter() - t0:.1f} s)")

@@ -6,6 +6,14 @@ the same difficulties: a hand-held camera flying several varied laps around a
 room (revisits with similar views), and a few boxes moving on their own paths
 through its view (the scene is not static).
 
+**Layouts** (`LAYOUTS`): ``"shared-room"`` (the default, as Wild-SLAM's
+scene1, one room recorded several times) draws the room itself (walls,
+textures, posters, cabinets) once from ``(seed, 0)`` and, per sequence
+``index``, its own camera path (lap time, direction, path size, height,
+phases), its own moving distractors and its own lighting (light position,
+ambient and diffuse gains) from ``(seed, index)``; ``"per-room"`` (the earlier
+stand-in) draws a different room for every sequence.
+
 **Room** (`make_room`): a box room, 4.4-6.8 m by 4.4-6.8 m, 2.5-3.2 m high,
 z up, floor at z = 0, centred on the origin. Walls are cut into panels
 textured with tiled grey photographs (brick, gravel, grass, moon) in seeded
@@ -107,6 +115,11 @@ PHOTOS = (
     "text",
 )
 TEXTURES = SURFACES + PHOTOS
+#: scene-set layouts: one room seen by every sequence (as Wild-SLAM scene1), or a room per sequence
+LAYOUTS = ("shared-room", "per-room")
+DEFAULT_LAYOUT = "shared-room"
+#: lighting of the per-room layout (the renderer's defaults); shared-room sequences draw their own
+AMBIENT, DIFFUSE = 0.45, 0.75
 
 
 # ---------------------------------------------------------------- textures
@@ -284,6 +297,9 @@ class Room:
     light: tuple[float, float, float]
     camera: CameraPath
     info: dict = field(default_factory=dict)
+    ambient: float = AMBIENT
+    diffuse: float = DIFFUSE
+    layout: str = "per-room"
 
     # ---- camera
     def camera_pose(self, t: float) -> np.ndarray:
@@ -411,7 +427,10 @@ class Room:
                 }
                 for d in self.distractors
             ],
+            "layout": self.layout,
             "light": list(self.light),
+            "ambient": self.ambient,
+            "diffuse": self.diffuse,
             "camera": {
                 "lap_seconds": self.camera.lap_seconds,
                 "direction": self.camera.direction,
@@ -435,11 +454,21 @@ def _tint(rng, lo=0.55) -> tuple[float, float, float]:
     return tuple(float(v) for v in rng.uniform(lo, 1.0, 3))
 
 
-def make_room(seed: int, index: int = 0) -> Room:
-    """The room of scene ``index`` of a set drawn with ``seed`` (independent of frame count and image size)."""
+def make_room(seed: int, index: int = 0, layout: str = DEFAULT_LAYOUT) -> Room:
+    """The room of scene ``index`` of a set drawn with ``seed`` (independent of frame count and image size).
+
+    ``layout="shared-room"``: the room of ``(seed, 0)`` with the camera path, distractors and lighting of
+    ``(seed, index)``; ``"per-room"``: everything from ``(seed, index)`` (the draws of the earlier stand-in).
+    """
     if seed < 0 or index < 0:
         raise JlawError(f"seed and index must be non-negative, got seed={seed}, index={index}")
-    layout, dyn, cam = (np.random.default_rng(s) for s in np.random.SeedSequence([seed, index]).spawn(3))
+    if layout not in LAYOUTS:
+        raise JlawError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    shared = layout == "shared-room"
+    room_rng, dyn, cam = (np.random.default_rng(s) for s in np.random.SeedSequence([seed, index]).spawn(3))
+    if shared:
+        room_rng = np.random.default_rng(np.random.SeedSequence([seed, 0]).spawn(3)[0])
+    layout = room_rng  # the room's geometry and textures
     a, b = (float(v) for v in layout.uniform(2.2, 3.4, 2))
     h = float(layout.uniform(2.5, 3.2))
     tile = float(layout.uniform(1.0, 1.6))
@@ -505,16 +534,30 @@ def make_room(seed: int, index: int = 0) -> Room:
             )
         )
     light = (float(layout.uniform(-0.3, 0.3) * a), float(layout.uniform(-0.3, 0.3) * b), h - 0.3)
+    ambient, diffuse = AMBIENT, DIFFUSE
+    if shared:  # lighting of this sequence (the room's light fitting moved, brighter or dimmer)
+        lit = np.random.default_rng(np.random.SeedSequence([seed, index, 2]))
+        light = (
+            float(lit.uniform(-0.35, 0.35) * a),
+            float(lit.uniform(-0.35, 0.35) * b),
+            h - float(lit.uniform(0.2, 0.6)),
+        )
+        ambient, diffuse = float(lit.uniform(0.3, 0.6)), float(lit.uniform(0.5, 0.95))
     sway = tuple(
         (float(cam.uniform(0.004, 0.012)), float(cam.uniform(0.3, 1.5)), float(cam.uniform(0, 2 * np.pi)))
         for _ in range(6)
     )
+    lap = float(cam.uniform(9.0, 13.0))
+    direction = float(cam.choice([-1.0, 1.0]))
+    height = float(cam.uniform(1.2, 1.5))
+    phases = tuple(float(v) for v in cam.uniform(0, 2 * np.pi, 10))
+    frac = float(cam.uniform(0.56, 0.66)) if shared else 0.62  # shared room: paths of different sizes
     camera = CameraPath(
-        lap_seconds=float(cam.uniform(9.0, 13.0)),
-        direction=float(cam.choice([-1.0, 1.0])),
-        ellipse=(0.62 * a, 0.62 * b),
-        height=float(cam.uniform(1.2, 1.5)),
-        phases=tuple(float(v) for v in cam.uniform(0, 2 * np.pi, 10)),
+        lap_seconds=lap,
+        direction=direction,
+        ellipse=(frac * a, frac * b),
+        height=height,
+        phases=phases,
         sway=sway,
     )
     return Room(
@@ -530,6 +573,9 @@ def make_room(seed: int, index: int = 0) -> Room:
         distractors=distractors,
         light=light,
         camera=camera,
+        ambient=ambient,
+        diffuse=diffuse,
+        layout="shared-room" if shared else "per-room",
     )
 
 
@@ -549,6 +595,8 @@ class RoomRenderer:
             room.static_mesh(),
             room.moving_meshes(),
             light_pos=room.light,
+            ambient=room.ambient,
+            diffuse=room.diffuse,
             falloff=max(room.half) * 1.5,
             supersample=supersample,
             texture_size=TEXTURE_SIZE,
@@ -638,7 +686,7 @@ def split_of(index: int, scenes: int) -> str:
 
 def _identity(meta: dict) -> dict:
     keys = ("format", "seed", "index", "split", "frames", "fps", "intrinsics", "depth", "supersample")
-    return {k: meta.get(k) for k in keys}
+    return {**{k: meta.get(k) for k in keys}, "layout": meta.get("layout", "per-room")}  # older sets: per-room
 
 
 def generate_scene(
@@ -655,6 +703,7 @@ def generate_scene(
     odometry: OdometryModel = OdometryModel(),
     progress: Callable[[int], None] | None = None,
     context=None,
+    layout: str = DEFAULT_LAYOUT,
 ) -> Path:
     """Render scene ``index`` of ``seed`` into the directory ``out_dir`` (created; its parent must exist).
 
@@ -673,7 +722,7 @@ def generate_scene(
         raise JlawError(f"output directory {out.parent} does not exist")
     if out.exists():
         raise JlawError(f"{out} already exists")
-    room = make_room(seed, index)
+    room = make_room(seed, index, layout)
     intr = Intrinsics.for_size(size)
     rel_t = np.arange(frames) / fps
     stamps = TIME_ORIGIN + rel_t
@@ -690,7 +739,7 @@ def generate_scene(
     tmp = out.parent / f".{out.name}.partial"
     if tmp.exists():
         shutil.rmtree(tmp)
-    header = f"jlaw_gtsam stand-in scene: seed {seed}, index {index}, split {split}"
+    header = f"jlaw_gtsam stand-in scene: seed {seed}, index {index}, split {split}, layout {layout}"
     try:
         rr = RoomRenderer(room, intr, supersample=supersample, context=context)
         try:
@@ -715,6 +764,7 @@ def generate_scene(
             "seed": int(seed),
             "index": int(index),
             "split": split,
+            "layout": layout,
             "frames": int(frames),
             "fps": float(fps),
             "time_origin": TIME_ORIGIN,
@@ -753,8 +803,12 @@ def generate_scenes(
     overwrite: bool = False,
     progress: bool = True,
     say: Callable[[str], None] | None = None,
+    layout: str = DEFAULT_LAYOUT,
 ) -> list[Path]:
     """Generate ``scenes`` scenes ``scene_00 ...`` under ``out_dir`` (created if its parent exists).
+
+    ``layout``: ``"shared-room"`` (one room, a camera path, distractors and lighting per sequence) or
+    ``"per-room"`` (a room per sequence); see the module docstring.
 
     A scene already there with the same parameters is kept (the output is
     deterministic); one with other parameters is an error unless
@@ -769,6 +823,8 @@ def generate_scenes(
         raise JlawError(f"--size must be at least 8, got {size}")
     if seed < 0:
         raise JlawError(f"--seed must be non-negative, got {seed}")
+    if layout not in LAYOUTS:
+        raise JlawError(f"--layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     if root.exists() and not root.is_dir():
         raise JlawError(f"{root} exists and is not a directory")
     if not root.exists():
@@ -789,6 +845,7 @@ def generate_scenes(
             "intrinsics": asdict(Intrinsics.for_size(size)),
             "depth": depth,
             "supersample": supersample,
+            "layout": layout,
         }
         for i in range(scenes)
     ]
@@ -836,6 +893,7 @@ def generate_scenes(
                     supersample=supersample,
                     progress=tick,
                     context=ctx,
+                    layout=layout,
                 )
             except BaseException:
                 if old is not None and not d.exists():
@@ -858,6 +916,7 @@ def generate_scenes(
             "seed": seed,
             "frames": frames,
             "size": size,
+            "layout": layout,
             "scenes": [{"name": scene_name(i), "split": want[i]["split"]} for i in range(scenes)],
         },
     )

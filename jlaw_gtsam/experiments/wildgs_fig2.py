@@ -1,6 +1,7 @@
-"""Figure 2: latent RMSE and pose RMSE against H for joint LM, alternating (fixed coupling) and alternating+IRLS.
+"""Figure 2: latent RMSE and pose RMSE against H for joint, alternating (fixed coupling) and alternating+IRLS.
 
-Mean +- std over the test scenes. Pose RMSE is the translation RMSE against ground truth without alignment
+Each with the paper's solver (L-BFGS with strong Wolfe line search, per block for alternating) beside this
+package's LM. Mean +- std over the test scenes. Pose RMSE is the translation RMSE against ground truth without alignment
 (every estimate is anchored at the ground-truth first pose by the prior); pose-only (the classical pose graph)
 and the latent-only graph are drawn as references.
 """
@@ -12,7 +13,15 @@ from jlaw_gtsam.experiments.wildgs import run_sweep, save_fig, setup_line
 from jlaw_gtsam.pipelines.se3 import summarize
 
 TITLE = "WildGS-style latent and pose RMSE against H (Figure 2)"
-METHODS = ("joint", "alternating", "alternating+irls", "alternating/scene-h")
+METHODS = (
+    "joint",
+    "joint-lbfgs",
+    "alternating",
+    "alternating-lbfgs",
+    "alternating+irls",
+    "alternating+irls-lbfgs",
+    "alternating/scene-h-oracle",
+)
 REFERENCES = ("latent-fg+loops", "pose-only")
 
 
@@ -40,9 +49,12 @@ def plot(result: dict, path: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     styles = {
         "joint": "s-",
+        "joint-lbfgs": "s:",
         "alternating": "o-",
+        "alternating-lbfgs": "o:",
         "alternating+irls": "^-",
-        "alternating/scene-h": "d-",
+        "alternating+irls-lbfgs": "^:",
+        "alternating/scene-h-oracle": "d-",
         "latent-fg+loops": "k:",
         "pose-only": "k--",
     }

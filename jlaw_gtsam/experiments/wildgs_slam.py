@@ -4,8 +4,8 @@ Odometry only (dead reckoning), the classical pose graph (prior + odometry + loo
 revisits with noisy measured relative poses; this is also the pose-only row of Table IV), and J-LAW
 coupled (alternating, fixed and IRLS coupling, and joint LM) on the same graph plus the latent terms; the
 ``/heldout-sigma`` rows use the coupling sigma of h on a train scene left out of its fit (leave one
-scene out) instead of its train RMS; the ``/scene-h`` rows use h(x) fine-tuned on the window's observed frames
-(see `jlaw_gtsam.pipelines.se3`).
+scene out) instead of its train RMS; the ``/scene-h-oracle`` rows are **oracle** rows: h(x) fine-tuned on the
+window's observed frames with their ground-truth poses (see `jlaw_gtsam.pipelines.se3`).
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ METHODS = (
     "alternating/heldout-sigma",
     "alternating+irls/heldout-sigma",
     "joint/heldout-sigma",
-    "pose-only/scene-h",
-    "alternating/scene-h",
+    "pose-only/scene-h-oracle",
+    "alternating/scene-h-oracle",
 )
 LABELS = {
     "odometry": "odometry only",
@@ -36,8 +36,8 @@ LABELS = {
     "alternating/heldout-sigma": "J-LAW coupled (alternating), held-out coupling sigma",
     "alternating+irls/heldout-sigma": "J-LAW coupled (alt.+IRLS), held-out coupling sigma",
     "joint/heldout-sigma": "J-LAW coupled (joint LM), held-out coupling sigma",
-    "pose-only/scene-h": "pose graph, z = h_scene(x)",
-    "alternating/scene-h": "J-LAW coupled, h fit on the window's observed frames",
+    "pose-only/scene-h-oracle": "oracle: pose graph, z = h_scene(x), h fit on the window's GT poses",
+    "alternating/scene-h-oracle": "oracle: J-LAW coupled, h fit on the window's GT poses",
 }
 METRICS = ("ate", "rpe_trans", "rpe_rot_deg", "pose_rmse", "latent_rmse", "loops")
 

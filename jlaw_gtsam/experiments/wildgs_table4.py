@@ -7,7 +7,7 @@ from jlaw_gtsam.experiments.wildgs import per_horizon_mean, run_sweep, save_fig,
 from jlaw_gtsam.pipelines.se3 import summarize
 
 TITLE = "WildGS-style endpoint latent drift against trajectory length (Table IV)"
-METHODS = ("pose-only", "alternating", "open-loop", "alternating/heldout-sigma", "alternating/scene-h")
+METHODS = ("pose-only", "alternating", "open-loop", "alternating/heldout-sigma", "alternating/scene-h-oracle")
 
 
 def run(quick: bool = False, seed: int = 0, say=None, *, settings=None) -> dict:
@@ -35,9 +35,9 @@ def markdown(result: dict) -> str:
         r[s["method"]] = s["endpoint_error"]
     wide.append(r)
     return (
-        f"## {TITLE}\n\n{setup_line(result)}\n\nEndpoint error, mean over test scenes. alternating/scene-h: J-LAW "
-        "with h(x) fine-tuned on the window's observed frames (the train-scene h does not transfer to the unseen "
-        "test rooms); alternating/heldout-sigma: J-LAW with the coupling sigma of h measured on a train scene left "
+        f"## {TITLE}\n\n{setup_line(result)}\n\nEndpoint error, mean over test scenes. alternating/scene-h-oracle: "
+        "**oracle**, J-LAW with h(x) fine-tuned on the window's observed frames and their ground-truth poses; "
+        "alternating/heldout-sigma: J-LAW with the coupling sigma of h measured on a train scene left "
         "out of its fit.\n\n" + markdown_table(wide, ["H", *METHODS]) + "\n"
     )
 

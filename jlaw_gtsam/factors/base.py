@@ -18,7 +18,7 @@ the same Python object back from ``factor.noiseModel()``.
 from __future__ import annotations
 
 import weakref
-from collections.abc import Hashable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -64,6 +64,17 @@ class LearnedRecord:
         """Unwhitened residuals (B, D) and, when asked, one Jacobian stack (B, D, n_i) per key slot."""
         raise NotImplementedError
 
+    @classmethod
+    def evaluate_pullback(
+        cls, records: Sequence[LearnedRecord], values: gtsam.Values
+    ) -> tuple[np.ndarray, Callable[[np.ndarray], list[np.ndarray]]]:
+        """Residuals (B, D) and their pullback: a cotangent (B, D) -> one ``J_i^T c`` (B, n_i) per key slot.
+
+        What a gradient (first-order) solver needs. This default forms the Jacobians; records with a
+        network override it with one reverse-mode pass."""
+        res, jac = cls.evaluate(records, values, True)
+        return res, lambda c: [np.einsum("bdn,bd->bn", J, c) for J in jac]
+
     def describe(self) -> str:
         return f"{type(self).__name__}({', '.join(key_name(k) for k in self.keys)})"
 
@@ -78,6 +89,22 @@ def evaluate_records(
         for J in jac:
             check_finite(J, records, "Jacobian")
     return res, jac
+
+
+def evaluate_records_pullback(
+    records: Sequence[LearnedRecord], values: gtsam.Values
+) -> tuple[np.ndarray, Callable[[np.ndarray], list[np.ndarray]]]:
+    """Residuals and pullback of one group, finiteness checked (residuals now, gradients when pulled)."""
+    res, pull = type(records[0]).evaluate_pullback(records, values)
+    check_finite(res, records, "residual")
+
+    def checked(c: np.ndarray) -> list[np.ndarray]:
+        grads = pull(c)
+        for g in grads:
+            check_finite(g, records, "gradient")
+        return grads
+
+    return res, checked
 
 
 def describe_batch(records: Sequence[LearnedRecord], role: str) -> str:
@@ -159,4 +186,12 @@ class LearnedFactor(gtsam.CustomFactor):
         return self.record.describe()
 
 
-__all__ = ["LearnedRecord", "LearnedFactor", "record_of", "evaluate_records", "check_finite", "describe_batch"]
+__all__ = [
+    "LearnedRecord",
+    "LearnedFactor",
+    "record_of",
+    "evaluate_records",
+    "evaluate_records_pullback",
+    "check_finite",
+    "describe_batch",
+]

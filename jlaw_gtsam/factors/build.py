@@ -68,14 +68,17 @@ class TermWeights:
     #: left without any factor is reported by the solver instead of silently keeping its initial value
     weak_prior_sigma: float | None = None
     kernel: str = DEFAULT_KERNEL
+    #: the latent loops' kernel when it differs from the observations' (ablations); None = ``kernel``
+    loop_kernel: str | None = None
 
     def __post_init__(self):
-        if self.kernel not in KERNELS:
-            raise JlawError(f"kernel must be one of {KERNELS}, got {self.kernel!r}")
+        for k in (self.kernel, self.loop_kernel):
+            if k is not None and k not in KERNELS:
+                raise JlawError(f"kernel must be one of {KERNELS}, got {k!r}")
 
-    def robust_latent(self, dim: int, sigma, scale):
-        """The noise model of a robust latent term of sigma ``sigma`` under this ``kernel``."""
-        return robust_term(dim, sigma, scale, self.kernel, base_sigma=self.obs_sigma)
+    def robust_latent(self, dim: int, sigma, scale, kernel: str | None = None) -> gtsam.noiseModel.Base:
+        """The noise model of a robust latent term of sigma ``sigma`` under ``kernel`` (default ``self.kernel``)."""
+        return robust_term(dim, sigma, scale, kernel or self.kernel, base_sigma=self.obs_sigma)
 
     @classmethod
     def from_weights(
@@ -88,11 +91,11 @@ class TermWeights:
         lmk_sigma: float = 0.3,
         lmk_prior_sigma: float = 0.3,
         couple_weight: float = 1.0,
-        obs_cauchy: float | None = DEFAULT_CAUCHY,
+        obs_cauchy: float | None = None,
         **others,
     ) -> TermWeights:
         """Sigmas from the paper's weights: a term of weight w is as strong as w observations
-        (``sigma = weight_to_sigma(w, obs_sigma)``)."""
+        (``sigma = weight_to_sigma(w, obs_sigma)``). Observations are Gaussian unless ``obs_cauchy`` is given."""
         return cls(
             obs_sigma=obs_sigma,
             obs_cauchy=obs_cauchy,
@@ -188,7 +191,7 @@ def build_graph(
             pred_model = gaussian(D, w.pred_sigma)
             for t in range(T - 1):
                 add(TransitionFactor(predictor, Z(t), Z(t + 1), A[t], pred_model), "pred")
-        loop_model = w.robust_latent(D, w.loop_sigma, w.loop_cauchy)
+        loop_model = w.robust_latent(D, w.loop_sigma, w.loop_cauchy, w.loop_kernel)
         for i, j in latent_loops:
             _check_step(i, T, "latent loop"), _check_step(j, T, "latent loop")
             add(latent_loop_factor(Z(int(i)), Z(int(j)), D, noise_model=loop_model), "loop")

@@ -20,7 +20,14 @@ import torch
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.validation import check_key, check_vector
 from jlaw_gtsam.factors.base import LearnedFactor, LearnedRecord, describe_batch
-from jlaw_gtsam.factors.evaluation import check_network, decode_poses, eye_stack, read_pose_matrices, read_vectors
+from jlaw_gtsam.factors.evaluation import (
+    check_network,
+    decode_poses,
+    decode_poses_pullback,
+    eye_stack,
+    read_pose_matrices,
+    read_vectors,
+)
 from jlaw_gtsam.factors.noise import check_noise_model
 
 
@@ -61,6 +68,16 @@ class CouplingRecord(LearnedRecord):
             z = read_vectors(values, [r.key_z for r in records], dim)
             jac = None if J is None else [-J, eye_stack(len(records), dim)]
         return z - dec, jac
+
+    @classmethod
+    def evaluate_pullback(cls, records: Sequence[CouplingRecord], values: gtsam.Values):
+        first, dim = records[0], records[0].dim
+        T = read_pose_matrices(values, [r.key_pose for r in records])
+        dec, pull = decode_poses_pullback(first.network, T, dim, describe_batch(records, "decoder"))
+        if first.key_z is None:
+            return np.stack([r.target for r in records]) - dec, lambda c: [-pull(c)]
+        z = read_vectors(values, [r.key_z for r in records], dim)
+        return z - dec, lambda c: [-pull(c), np.asarray(c, float)]
 
     @staticmethod
     def decode(records: Sequence[CouplingRecord], values: gtsam.Values) -> np.ndarray:

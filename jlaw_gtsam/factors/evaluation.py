@@ -201,6 +201,50 @@ def decode_poses(
     return _to_numpy(out), (None if cols is None else _to_numpy(cols))
 
 
+def _pullback(fn, x: torch.Tensor, what: str, shapes: str):
+    """fn(x) and a function cotangent (like fn(x)) -> d<cot, fn(x)>/dx, by one reverse-mode pass."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        xr = x.detach().clone().requires_grad_(True)
+        with torch.enable_grad():
+            out = _call(fn, xr, what, shapes)
+
+    def pull(cot: np.ndarray) -> torch.Tensor:
+        c = torch.as_tensor(np.ascontiguousarray(cot), dtype=out.dtype, device=out.device)
+        (g,) = torch.autograd.grad(out, xr, grad_outputs=c, retain_graph=False, allow_unused=True)
+        return torch.zeros_like(xr) if g is None else g
+
+    return out, pull
+
+
+def predict_latents_pullback(
+    network, z: np.ndarray, a: np.ndarray, what: str = "predictor"
+) -> tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+    """P(z, a) for a batch, and the pullback ``c -> (dP/dz)^T c`` (B, D) of one reverse-mode pass.
+
+    For first-order solvers (L-BFGS): the gradient needs ``J^T c`` only, which costs about one forward pass,
+    where the full Jacobian costs D forward-mode passes."""
+    dtype, device = network_dtype(network), network_device(network)
+    zt = _as_tensor(z, dtype, device)
+    at = _as_tensor(a, dtype, device)
+    out, pull = _pullback(lambda zz: network(zz, at), zt, what, f"z {tuple(zt.shape)}, a {tuple(at.shape)}")
+    check_output(out, zt.shape[0], zt.shape[1], what)
+    return _to_numpy(out), lambda c: _to_numpy(pull(c))
+
+
+def decode_poses_pullback(
+    network, T: np.ndarray, dim: int, what: str = "decoder"
+) -> tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+    """h(T) for (B, 4, 4) poses, and the pullback ``c -> (dh/dxi)^T c`` (B, 6) in GTSAM's tangent convention:
+    ``(dh/dxi_k)^T c = <d<c, h>/dT, T G_k>`` with the generators G_k of `tangent_directions`."""
+    dtype, device = network_dtype(network), network_device(network)
+    Tt = _as_tensor(T, dtype, device)
+    out, pull = _pullback(network, Tt, what, f"T {tuple(Tt.shape)}")
+    check_output(out, Tt.shape[0], dim, what)
+    dirs = tangent_directions(Tt.detach())  # (6, B, 4, 4)
+    return _to_numpy(out), lambda c: _to_numpy(torch.einsum("bij,kbij->bk", pull(c), dirs))
+
+
 def decode_measurements(network, s: np.ndarray, dim: int, what: str = "decoder") -> np.ndarray:
     """h(s) for a batch of recorded measurements (no Jacobian: s is data)."""
     dtype, device = network_dtype(network), network_device(network)
@@ -227,7 +271,9 @@ __all__ = [
     "check_output",
     "jvp_columns",
     "predict_latents",
+    "predict_latents_pullback",
     "decode_poses",
+    "decode_poses_pullback",
     "decode_measurements",
     "eye_stack",
 ]

@@ -12,7 +12,13 @@ import torch
 
 from jlaw_gtsam.core.validation import check_key, check_vector
 from jlaw_gtsam.factors.base import LearnedFactor, LearnedRecord, describe_batch
-from jlaw_gtsam.factors.evaluation import check_network, eye_stack, predict_latents, read_vectors
+from jlaw_gtsam.factors.evaluation import (
+    check_network,
+    eye_stack,
+    predict_latents,
+    predict_latents_pullback,
+    read_vectors,
+)
 from jlaw_gtsam.factors.noise import check_noise_model
 
 
@@ -39,6 +45,15 @@ class TransitionRecord(LearnedRecord):
         a = np.stack([r.action for r in records])
         pred, J = predict_latents(first.network, z, a, jacobians, describe_batch(records, "predictor"))
         return zn - pred, (None if J is None else [-J, eye_stack(len(records), dim)])
+
+    @classmethod
+    def evaluate_pullback(cls, records: Sequence[TransitionRecord], values: gtsam.Values):
+        first, dim = records[0], records[0].dim
+        z = read_vectors(values, [r.key_z for r in records], dim)
+        zn = read_vectors(values, [r.key_z_next for r in records], dim)
+        a = np.stack([r.action for r in records])
+        pred, pull = predict_latents_pullback(first.network, z, a, describe_batch(records, "predictor"))
+        return zn - pred, lambda c: [-pull(c), np.asarray(c, float)]
 
 
 class TransitionFactor(LearnedFactor):

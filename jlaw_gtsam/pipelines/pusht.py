@@ -360,15 +360,34 @@ def select_obs_sigma(
     factors=(0.1, 0.25, 0.5, 1.0, 2.0),
     seed: int = 0,
     say: Say | None = None,
+    obs_cauchy: float | None = None,
+    kernel: str | None = None,
 ) -> tuple[float, list[dict]]:
-    """obs sigma (a multiple of pred sigma) of least masked RMSE on validation windows."""
+    """obs sigma (a multiple of pred sigma) of least masked RMSE on validation windows.
+
+    The grid grows (x / 2.5 per step, `jlaw_gtsam.pipelines.selection.select`) while the best multiple sits
+    at its edge; the returned table's rows say ``at_edge`` when it still does.
+    """
+    from jlaw_gtsam.pipelines.selection import Axis, select
+
     masks = random_mask((len(val), WINDOW_LENGTH), hide_prob, seed=seed + 7)
-    grid = []
-    for f in factors:
-        wts = pusht_weights(f * pred_sigma, pred_sigma)
-        errs = [latent_rmse(solve_window(model, w, m, wts)[0], w.targets, ~m) for w, m in zip(val, masks) if (~m).any()]
-        grid.append({"obs_sigma": f * pred_sigma, "val_masked_rmse": float(np.mean(errs))})
-        if say:
-            say(f"  val: obs sigma {f:g} x pred sigma -> masked RMSE {grid[-1]['val_masked_rmse']:.4f}")
-    best = min(grid, key=lambda r: r["val_masked_rmse"])
-    return best["obs_sigma"], grid
+    extra = {"obs_cauchy": obs_cauchy} | ({} if kernel is None else {"kernel": kernel})
+
+    def score(combos):
+        out = []
+        for c in combos:
+            wts = pusht_weights(c["factor"] * pred_sigma, pred_sigma, **extra)
+            errs = [
+                latent_rmse(solve_window(model, w, m, wts)[0], w.targets, ~m) for w, m in zip(val, masks) if (~m).any()
+            ]
+            out.append(float(np.mean(errs)))
+            if say:
+                say(f"  val: obs sigma {c['factor']:g} x pred sigma -> masked RMSE {out[-1]:.4f}")
+        return out
+
+    sel = select([Axis("factor", sorted(factors), step=2.5, high=100.0)], score)
+    grid = [
+        {"obs_sigma": r["factor"] * pred_sigma, "val_masked_rmse": r["score"], "at_edge": bool(sel.at_edge)}
+        for r in sel.table
+    ]
+    return sel.best["factor"] * pred_sigma, grid

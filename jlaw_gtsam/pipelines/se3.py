@@ -38,16 +38,20 @@ Methods on one window:
 - ``odometry``: dead-reckoned poses, latents h(x);
 - ``pose-only`` (= the classical pose graph): prior + odometry + pose loops, LM,
   latents z_t = h(x_t);
-- ``joint``: LM over X and Z of the coupled graph (obs + pred + latent loops +
-  prior + odometry + pose loops + coupling);
+- ``joint`` / ``joint-lbfgs``: LM, or the paper's L-BFGS (strong Wolfe), over X
+  and Z of the coupled graph (obs + pred + latent loops + prior + odometry +
+  pose loops + coupling);
 - ``alternating`` / ``alternating+irls``: J-LAW block coordinate descent on the
-  same coupled graph;
-- ``pose-only/scene-h`` and ``alternating/scene-h``: the same with h(x)
-  fine-tuned (from the train-scene decoder) on the window's *observed* frames
-  (their GT poses against their embeddings; hidden frames are not used), its
-  coupling sigma the fit's RMS residual. The test scenes are other rooms than
-  the train scenes, so the train-scene h(x) does not transfer; this variant
-  shows what coupling does with a decoder grounded in the scene itself.
+  same coupled graph, each block solved by LM; ``alternating-lbfgs`` /
+  ``alternating+irls-lbfgs``: the same with the paper's L-BFGS block solver;
+- ``pose-only/scene-h-oracle`` and ``alternating/scene-h-oracle``: **oracle
+  rows**: the same with h(x) fine-tuned (from the train-scene decoder) on the
+  window's observed frames *with their ground-truth poses* (hidden frames are
+  not used), its coupling sigma the fit's RMS residual. Ground-truth poses of
+  the test window are not available to a deployed method.
+
+Observations and latent loops are Cauchy-robust in the paper's form
+(`jlaw_gtsam.factors.noise.robust_term`, ``EvalConfig.kernel``).
 """
 
 from __future__ import annotations
@@ -74,6 +78,7 @@ from jlaw_gtsam.data.scenes import generate_scenes, load_scenes
 from jlaw_gtsam.eval.metrics import ate_rmse, endpoint_error, latent_rmse, translation_rmse
 from jlaw_gtsam.eval.rpe import rpe
 from jlaw_gtsam.factors.build import BuiltGraph, TermWeights, build_graph
+from jlaw_gtsam.factors.noise import DEFAULT_CAUCHY, DEFAULT_KERNEL
 from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
 from jlaw_gtsam.models.encoder import encode
 from jlaw_gtsam.models.networks import PoseFeatureDecoder, pose_features
@@ -93,11 +98,16 @@ METHODS = (
     "odometry",
     "pose-only",
     "joint",
+    "joint-lbfgs",
     "alternating",
     "alternating+irls",
-    "pose-only/scene-h",
-    "alternating/scene-h",
+    "alternating-lbfgs",
+    "alternating+irls-lbfgs",
+    "pose-only/scene-h-oracle",
+    "alternating/scene-h-oracle",
 )
+#: methods that use ground-truth information of the test window (reported, labelled as oracle)
+ORACLE_METHODS = ("pose-only/scene-h-oracle", "alternating/scene-h-oracle")
 
 
 # ---------------------------------------------------------------- configuration
@@ -131,8 +141,15 @@ class EvalConfig:
     methods: tuple = METHODS
     seed: int = 0
     #: coupling sigma of the train-scene h: "train" (its RMS on the train scenes) or "heldout" (its RMS on a
-    #: train scene left out of its fit, leave-one-scene-out over the train scenes: what h does in a new room)
+    #: train scene left out of its fit, leave-one-scene-out over the train scenes: h on an unseen sequence)
     couple_sigma_source: str = "train"
+    #: robust observation and latent-loop terms (`TermWeights.kernel`); Cauchy scales on the raw residual
+    kernel: str = DEFAULT_KERNEL
+    obs_cauchy: float | None = DEFAULT_CAUCHY
+    loop_cauchy: float | None = DEFAULT_CAUCHY
+    #: L-BFGS iterations per block solve (alternating-lbfgs) and for the joint L-BFGS baseline
+    lbfgs_block_iterations: int = 200
+    lbfgs_joint_iterations: int = 2000
 
     def __post_init__(self):
         if self.couple_sigma_source not in ("train", "heldout"):
@@ -142,10 +159,7 @@ class EvalConfig:
             raise JlawError(f"unknown method(s) {unknown}; known: {', '.join(METHODS)}")
 
     def key(self) -> str:
-        d = asdict(self)
-        if d["couple_sigma_source"] == "train":  # added later; at its default the earlier cache keys stay valid
-            del d["couple_sigma_source"]
-        return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:10]
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True, default=list).encode()).hexdigest()[:10]
 
 
 # ---------------------------------------------------------------- models
@@ -184,6 +198,7 @@ def _scene_identity(root: Path) -> dict:
         "frames": idx.get("frames"),
         "size": idx.get("size"),
         "scenes": idx.get("scenes"),
+        "layout": idx.get("layout", "per-room"),
     }
 
 
@@ -460,14 +475,24 @@ def _pose_only(p: WindowProblem):
     return _solved(g, *pose_only(g.graph, g.initial), report=False)
 
 
-def _joint(p: WindowProblem):
+def _joint(p: WindowProblem, solver: str = "lm"):
     g = p.coupled_graph()
+    if solver == "lbfgs":
+        return _solved(g, *joint(g.graph, g.initial, solver="lbfgs", max_iterations=p.ev.lbfgs_joint_iterations))
     return _solved(g, *joint(g.graph, g.initial))
 
 
-def _alternating(p: WindowProblem, irls: bool):
+def _alternating(p: WindowProblem, irls: bool, block_solver: str = "lm"):
     g = p.coupled_graph()
-    return _solved(g, *alternating(g.graph, g.initial, rounds=p.ev.rounds, irls=irls))
+    est, rep = alternating(
+        g.graph,
+        g.initial,
+        rounds=p.ev.rounds,
+        irls=irls,
+        block_solver=block_solver,
+        lbfgs_params={"max_iterations": p.ev.lbfgs_block_iterations},
+    )
+    return _solved(g, est, rep, extra={"converged": bool(rep.converged)})
 
 
 def _scene_h_graph(p: WindowProblem):
@@ -484,7 +509,10 @@ def _pose_only_scene_h(p: WindowProblem):
 def _alternating_scene_h(p: WindowProblem):
     g, rms, fit_s = _scene_h_graph(p)
     return _solved(
-        g, *alternating(g.graph, g.initial, rounds=p.ev.rounds), extra_seconds=fit_s, extra={"scene_h_rms": rms}
+        g,
+        *alternating(g.graph, g.initial, rounds=p.ev.rounds),
+        extra_seconds=fit_s,
+        extra={"scene_h_rms": rms, "oracle": True},
     )
 
 
@@ -495,10 +523,13 @@ METHOD_FUNCTIONS: dict[str, Method] = {
     "odometry": _odometry,
     "pose-only": _pose_only,
     "joint": _joint,
+    "joint-lbfgs": lambda p: _joint(p, "lbfgs"),
     "alternating": lambda p: _alternating(p, False),
     "alternating+irls": lambda p: _alternating(p, True),
-    "pose-only/scene-h": _pose_only_scene_h,
-    "alternating/scene-h": _alternating_scene_h,
+    "alternating-lbfgs": lambda p: _alternating(p, False, "lbfgs"),
+    "alternating+irls-lbfgs": lambda p: _alternating(p, True, "lbfgs"),
+    "pose-only/scene-h-oracle": _pose_only_scene_h,
+    "alternating/scene-h-oracle": _alternating_scene_h,
 }
 assert tuple(METHOD_FUNCTIONS) == METHODS
 
@@ -535,13 +566,14 @@ def evaluate_window(models: WildModels, d: SceneData, H: int, ev: EvalConfig) ->
     st = models.stats
     w = TermWeights(
         obs_sigma=ev.obs_sigma,
-        obs_cauchy=None,
+        obs_cauchy=ev.obs_cauchy,
         pred_sigma=st["pred_rms"],
         couple_sigma=st["heldout_decoder_rms"] if ev.couple_sigma_source == "heldout" else st["decoder_rms"],
         loop_sigma=st.get("loop_rms") or 0.5,
-        loop_cauchy=1.0,
+        loop_cauchy=ev.loop_cauchy,
         mot_sigmas=tuple(ev.mot_sigmas),
         loop_x_sigmas=tuple(ev.loop_noise),
+        kernel=ev.kernel,
     )
     problem = WindowProblem(models, ev, P, O, A, Zs, obs, pairs, pose_loops, w)
     out: dict = {}
@@ -629,15 +661,18 @@ def resolve_scene_root(quick: bool, cache_dir, scene_dir=None, say: Say | None =
         return root
 
     cache = Path(cache_dir)
-    root = cache / "scenes-8x600-64px"
+    root = cache / "shared-room-8x600-64px"
     if quick and not (root / "index.json").is_file():
-        root, frames = cache / "scenes-8x160-64px", 160  # enough for the quick horizons (H <= 96)
+        root, frames = cache / "shared-room-8x160-64px", 160  # enough for the quick horizons (H <= 96)
     else:
         frames = 600
     if not (root / "index.json").is_file():
         cache.mkdir(parents=True, exist_ok=True)
         if say:
-            say(f"generating 8 scenes x {frames} frames at 64 px into {root} (give --scenes DIR to use another set)")
+            say(
+                f"generating 8 sequences of one room x {frames} frames at 64 px into {root} "
+                "(give --scenes DIR to use another set)"
+            )
         generate_scenes(root, frames=frames, size=64, scenes=8, depth=False, progress=False, say=say)
     return root
 

@@ -13,9 +13,50 @@ import gtsam
 import numpy as np
 import torch
 
+from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.keys import POSE_CHAR, key_char
+from jlaw_gtsam.factors.base import evaluate_records_pullback
 from jlaw_gtsam.linear.linearizer import BatchLinearizer
 from jlaw_gtsam.solvers.report import SolveReport
+
+GRADIENTS = ("pullback", "linearize")
+
+
+class ObjectiveGradient:
+    """``graph.error`` and its gradient in the tangent space at given values, without forming Jacobians of the
+    learned factors: native factors through GTSAM's linearization (``-A^T b``), each group of learned factors
+    through one forward pass and one reverse-mode pullback of its network (``J^T c`` with the cotangent
+    ``c = w(e) W^T W r`` of the whitened, robustly weighted residual), which is what GTSAM's linearization
+    would give, at a fraction of the cost of D forward-mode Jacobian columns."""
+
+    def __init__(self, lin: BatchLinearizer):
+        self.lin = lin
+
+    def __call__(self, values: gtsam.Values, keys: list[int]) -> tuple[float, dict[int, np.ndarray]]:
+        lin = self.lin
+        err = float(lin.native.error(values))
+        grad: dict[int, np.ndarray] = {}
+        if lin.native.size():
+            vv = lin.native.linearize(values).gradientAtZero()
+            for k in keys:
+                if vv.exists(k):
+                    grad[k] = np.array(vv.at(k))
+        for group in lin.groups:
+            res, pull = evaluate_records_pullback(group.records, values)
+            noise = group.noise
+            wr = noise.whiten(res)
+            err += float(noise.losses(wr).sum())
+            sw = noise.sqrt_weights(wr)
+            u = wr if sw is None else wr * (sw**2)[:, None]
+            cot = u * noise.inv_sigma if noise.R is None else np.einsum("bji,bj->bi", noise.R, u)
+            for slot, g in enumerate(pull(cot)):
+                for rec, gi in zip(group.records, g):
+                    k = rec.keys[slot]
+                    if k in grad:
+                        grad[k] = grad[k] + gi
+                    else:
+                        grad[k] = np.array(gi, float)
+        return err, grad
 
 
 def lbfgs(
@@ -27,6 +68,7 @@ def lbfgs(
     tolerance_change: float = 1e-12,
     target_error: float | None = None,
     relative_tolerance: float | None = None,
+    gradient: str = "pullback",
 ) -> tuple[gtsam.Values, SolveReport]:
     """torch L-BFGS (strong Wolfe) on graph.error over the tangent space at ``initial``.
 
@@ -38,9 +80,14 @@ def lbfgs(
     step / objective change (``tolerance_change``) fire, at ``target_error``, or, with
     ``relative_tolerance``, when one iteration lowers the objective by less than that fraction.
     ``report.converged`` is True when it stopped on a tolerance or the target, False at the iteration cap.
+    ``gradient``: ``"pullback"`` (`ObjectiveGradient`, reverse mode through the networks) or ``"linearize"``
+    (the full batched linearization's ``-A^T b``; the same numbers, slower).
     """
+    if gradient not in GRADIENTS:
+        raise JlawError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
     t0 = time.perf_counter()
     lin = BatchLinearizer(graph)
+    objective = ObjectiveGradient(lin)
     lin.check_values(initial)
     keys = sorted(lin.keys)
     dims = initial.dims()
@@ -62,9 +109,13 @@ def lbfgs(
     def closure():
         d = delta.detach().numpy().copy()
         vals = values_at(d)
-        err = lin.error(vals)
-        grad_vv = lin.linearize(vals).gradientAtZero()
-        g = np.concatenate([grad_vv.at(k) for k in keys])
+        if gradient == "pullback":
+            err, grad = objective(vals, keys)
+            g = np.concatenate([grad[k] if k in grad else np.zeros(dims[k]) for k in keys])
+        else:
+            err = lin.error(vals)
+            grad_vv = lin.linearize(vals).gradientAtZero()
+            g = np.concatenate([grad_vv.at(k) for k in keys])
         for i, k in pose_slots:
             sl = slice(offsets[i], offsets[i + 1])
             g[sl] = gtsam.Pose3.ExpmapDerivative(d[sl]).T @ g[sl]

@@ -195,9 +195,30 @@ def test_rooms_depend_on_seed_only():
     assert [split_of(i, 8) for i in range(8)] == ["train"] * 4 + ["test"] * 4
 
 
+def test_shared_room_layout_is_one_room_with_its_own_paths_distractors_and_light():
+    rooms = [make_room(0, i) for i in range(8)]
+    per = [make_room(0, i, "per-room") for i in range(8)]
+    assert all(r.layout == "shared-room" for r in rooms) and per[3].layout == "per-room"
+    fixed = ("size", "walls", "floor", "ceiling", "posters", "cabinets")
+    for r in rooms[1:]:
+        a, b = rooms[0].describe(), r.describe()
+        assert {k: a[k] for k in fixed} == {k: b[k] for k in fixed}  # the same room
+        assert a["camera"] != b["camera"] and a["light"] != b["light"]  # its own path and lighting
+        assert (a["ambient"], a["diffuse"]) != (b["ambient"], b["diffuse"])
+    assert len({json.dumps(r.describe()["distractors"]) for r in rooms}) == 8
+    assert len({tuple(r.describe()["walls"][0]) + (r.half,) for r in per}) == 8  # per-room: 8 rooms
+    # sequence 0 of both layouts is the same room with the same distractors (the per-room draws are the earlier ones)
+    a, b = per[0].describe(), rooms[0].describe()
+    assert {k: a[k] for k in fixed + ("distractors",)} == {k: b[k] for k in fixed + ("distractors",)}
+    assert per[2].camera.ellipse == (0.62 * per[2].half[0], 0.62 * per[2].half[1])
+    with pytest.raises(JlawError, match="layout must be one of"):
+        make_room(0, 0, "one-room")
+
+
+@pytest.mark.parametrize("layout", ["shared-room", "per-room"])
 @pytest.mark.parametrize("index", range(8))
-def test_camera_keeps_clear_and_is_rigid_and_smooth(index):
-    room = make_room(0, index)
+def test_camera_keeps_clear_and_is_rigid_and_smooth(index, layout):
+    room = make_room(0, index, layout)
     t = np.arange(600) / 30
     P = room.camera_poses(t)
     assert min(room.clearance(P[k, :3, 3], t[k]) for k in range(0, 600, 3)) >= MIN_CLEARANCE
@@ -314,6 +335,8 @@ def test_cli_generate_keep_conflict_and_info(tmp_path, capsys):
     assert main(args) == 0
     index = json.loads((out / "index.json").read_text())
     assert [s["split"] for s in index["scenes"]] == ["train", "test"]
+    assert index["layout"] == "shared-room"  # the default
+    assert json.loads((out / "scene_01" / "scene.json").read_text())["room"]["layout"] == "shared-room"
     first = (out / "scene_01" / "rgb.txt").stat().st_mtime_ns
     assert main(args) == 0  # same parameters: kept, not re-rendered
     assert (out / "scene_01" / "rgb.txt").stat().st_mtime_ns == first
@@ -323,6 +346,30 @@ def test_cli_generate_keep_conflict_and_info(tmp_path, capsys):
     assert len(load_scene(out / "scene_00")) == 5
     assert main(["scenes", "generate", "-o", str(out), "--frames", "0"]) == 2
     assert "--frames must be positive" in capsys.readouterr().err
+    assert main(args + ["--layout", "per-room"]) == 2  # another layout is another scene set
+    assert "exists with other parameters" in capsys.readouterr().err
+    per = tmp_path / "per"
+    assert (
+        main(
+            [
+                "scenes",
+                "generate",
+                "-o",
+                str(per),
+                "--frames",
+                "4",
+                "--size",
+                "16",
+                "--scenes",
+                "2",
+                "--quiet",
+                "--layout",
+                "per-room",
+            ]
+        )
+        == 0
+    )
+    assert json.loads((per / "index.json").read_text())["layout"] == "per-room"
     capsys.readouterr()
     assert main(["scenes", "info", str(out)]) == 0
     text = capsys.readouterr().out

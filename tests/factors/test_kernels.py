@@ -114,7 +114,7 @@ def test_one_default_cauchy_scale_and_the_paper_form_by_default():
     w = TermWeights()
     assert w.obs_cauchy == w.loop_cauchy == DEFAULT_CAUCHY == 1.0
     assert w.kernel == "paper"
-    assert TermWeights.from_weights(0.1, 0.2).obs_cauchy == DEFAULT_CAUCHY
+    assert TermWeights.from_weights(0.1, 0.2, obs_cauchy=DEFAULT_CAUCHY).obs_cauchy == DEFAULT_CAUCHY
     with pytest.raises(jl.JlawError, match="kernel must be one of"):
         TermWeights(kernel="whitened")
     with pytest.raises(jl.JlawError, match="scalar sigma"):

@@ -135,7 +135,7 @@ def test_loop_closures_beat_odometry_on_a_drifting_scene():
     from jlaw_gtsam.data.scenes import OdometryModel, make_room, simulate_odometry
     from jlaw_gtsam.models.predictor import build_decoder, build_predictor
 
-    room = make_room(0, 4)
+    room = make_room(0, 4, "per-room")  # the drifting path this test was written for
     t = np.arange(600) / 30.0
     poses = room.camera_poses(t)
     odo, _ = simulate_odometry(poses, t, OdometryModel(), np.random.default_rng(1), yaw_bias=0.006, scale_bias=0.025)
@@ -166,3 +166,4 @@ def test_eval_config_is_validated_and_keys_separate_settings():
     assert base.key() == sp.EvalConfig().key()
     assert base.key() != sp.EvalConfig(couple_sigma_source="heldout").key()
     assert base.key() != sp.EvalConfig(rounds=3).key()
+    assert base.key() != sp.EvalConfig(kernel="inside").key()

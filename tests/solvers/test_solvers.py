@@ -947,3 +947,25 @@ def test_build_graph_wrong_length_targets_or_mask(recording, what):
     except jl.JlawError:
         return  # the intended behaviour
     raise AssertionError("no error at all")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_lbfgs_pullback_gradient_equals_the_linearization_gradient(seed):
+    """The reverse-mode path (one pullback per network) gives GTSAM's -A^T b on every factor kind: robust and
+    full-covariance learned factors, pose-block couplings, proprio targets, native robust factors."""
+    from jlaw_gtsam.linear.linearizer import BatchLinearizer
+    from jlaw_gtsam.solvers.lbfgs import ObjectiveGradient
+
+    g, v, _ = nets.mixed_graph(seed=seed, T=5)
+    lin = BatchLinearizer(g)
+    keys = sorted(lin.keys)
+    err, grad = ObjectiveGradient(lin)(v, keys)
+    assert err == pytest.approx(g.error(v), rel=1e-12)
+    ref = lin.linearize(v).gradientAtZero()
+    for k in keys:
+        np.testing.assert_allclose(grad[k], ref.at(k), rtol=1e-9, atol=1e-10)
+    with pytest.raises(jl.JlawError, match="gradient must be one of"):
+        lbfgs(g, v, gradient="adjoint")
+    a, ra = lbfgs(g, v, max_iterations=15)
+    b, rb = lbfgs(g, v, max_iterations=15, gradient="linearize")
+    assert ra.final_error == pytest.approx(rb.final_error, rel=1e-8)
