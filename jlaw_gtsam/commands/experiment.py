@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from pathlib import Path
 
 from jlaw_gtsam.commands.common import add_settings_arguments, logger, settings_from
@@ -27,6 +28,18 @@ def register(sub) -> None:
         metavar="DIR",
         help="directory for the JSON, markdown and PNG files (default ./results, created if missing)",
     )
+    p.add_argument(
+        "--recording",
+        metavar="REC.h5",
+        help="pusht-table1 / pusht-table3: run on this recording (stable-worldmodel HDF5 layout with pixels, "
+        "action, proprio and state); its episodes are split 40/20/40 %% into train / validation / test "
+        "(1/3 each below 10 episodes) with --seed. Default: the evaluation recording made once under the cache",
+    )
+    p.add_argument(
+        "--checkpoint",
+        metavar="DIR",
+        help="pusht-table1 / pusht-table3: a checkpoint written by `jlaw train pusht` (default: the shipped one)",
+    )
     p.add_argument("--no-plot", action="store_true", help="skip the PNG figure")
     p.add_argument("--quiet", action="store_true", help="print only the table")
     add_settings_arguments(p, scenes=True)
@@ -44,7 +57,20 @@ def run(args) -> int:
         raise JlawError(f"--output {out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     say = logger(args.quiet)
-    result = module.run(quick=args.quick, seed=args.seed, say=say, settings=settings)
+    extra = {}
+    params = inspect.signature(module.run).parameters
+    for name in ("recording", "checkpoint"):
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        if name not in params:
+            raise JlawError(f"experiment {args.name} takes no --{name}")
+        if name == "recording" and not Path(value).is_file():
+            raise JlawError(f"--recording {value}: no such file")
+        if name == "checkpoint" and not Path(value).is_dir():
+            raise JlawError(f"--checkpoint {value}: no such directory")
+        extra[name] = value
+    result = module.run(quick=args.quick, seed=args.seed, say=say, settings=settings, **extra)
     table = module.markdown(result)
     write_json_atomic(out / f"{args.name}.json", result)
     with atomic_path(out / f"{args.name}.md") as tmp:

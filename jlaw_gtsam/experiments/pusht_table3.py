@@ -25,8 +25,15 @@ proprio predictor z_t = h(s_t) on the outage frames; paired coupling
 permuted coupling control (h of the proprio of a window from another test
 episode). w_couple is chosen on validation windows by the paired advantage
 over the permuted control (as the paper). Metric: latent RMSE over the outage
-frames, with bootstrap (over windows) 95 % intervals of paired differences.
-All weights are chosen on validation windows; test windows are only reported.
+frames.
+
+Robust terms use the paper's form (`jlaw_gtsam.factors.noise.robust_term`: weight outside the Cauchy
+kernel, c on the raw latent distance; robust observations with c = 1). The masked rows are repeated for
+the kernel ablation (c on the sigma_obs-whitened residual, and the earlier lambda-inside form), each with
+its own (w, c) chosen on validation. Every weight is chosen on validation windows (validation episodes
+only) over grids that grow while the choice sits at their edge (`jlaw_gtsam.pipelines.selection`);
+test windows are only reported. 95 % intervals of paired differences come from a bootstrap over test
+*episodes* (a cluster bootstrap: the overlapping windows of one episode are one unit).
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ from jlaw_gtsam.core.settings import Settings
 from jlaw_gtsam.data.windows import outage_mask, random_mask
 from jlaw_gtsam.eval.metrics import latent_rmse
 from jlaw_gtsam.experiments import markdown_table
+from jlaw_gtsam.factors.noise import DEFAULT_CAUCHY, KERNELS
 from jlaw_gtsam.models.loops import LoopModel, choose_threshold, fit_loop_model, precision_recall, propose_loops
 from jlaw_gtsam.pipelines.places import LOOP_GAP, loop_pairs
 from jlaw_gtsam.pipelines.pusht import (
@@ -54,14 +62,33 @@ from jlaw_gtsam.pipelines.pusht import (
     solve_window,
     transition_residual_sigma,
 )
-from jlaw_gtsam.pipelines.stats import bootstrap_ci
+from jlaw_gtsam.pipelines.selection import Axis, select
+from jlaw_gtsam.pipelines.stats import bootstrap_ci, unit_count
 
 TITLE = "PushT Table III: masked-latent state estimation and visual-outage imputation"
 HIDE_PROB = 0.5
 OUTAGE = 6
-COUPLE_WEIGHTS = (0.03, 0.1, 0.3, 1.0, 3.0)
-MASKED = ["No loop", "Learned loops", "Learned loops + landmarks", "GT-state loops + landmarks"]
+OBS_CAUCHY = DEFAULT_CAUCHY
+#: validation grids (they grow while the choice sits at an edge): loop weight and Cauchy scale (raw), landmark
+#: sigma as a multiple of sigma_obs, coupling weight
+LOOP_WEIGHTS, LOOP_CAUCHY = (0.1, 1.0, 10.0, 100.0), (0.1, 0.5, 2.5)
+LMK_FACTORS = (1.0, 3.0, 10.0, 30.0)
+COUPLE_WEIGHTS = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
+MASKED = ["No loop", "Learned loops", "Learned loops + landmarks", "GT-state loops + landmarks (oracle)"]
+ABLATION_KERNELS = ("outside", "inside")
+ABLATION = [f"ablation ({k}): {m}" for k in ABLATION_KERNELS for m in ("Learned loops", "Learned loops + landmarks")]
 OUTAGE_METHODS = ["No coupling", "Direct proprio predictor", "Paired coupling", "Permuted coupling control"]
+#: the paper's Table III (latent RMSE)
+PAPER = {
+    ("Masked", "No loop"): 1.411,
+    ("Masked", "Learned loops"): 1.407,
+    ("Masked", "Learned loops + landmarks"): 1.395,
+    ("Masked", "GT-state loops + landmarks (oracle)"): 1.363,
+    ("Outage", "No coupling"): 1.551,
+    ("Outage", "Direct proprio predictor"): 0.945,
+    ("Outage", "Paired coupling"): 0.951,
+    ("Outage", "Permuted coupling control"): 0.965,
+}
 
 
 # --------------------------------------------------------------------------- per-window workers
@@ -166,67 +193,108 @@ def run(
     ckpt = d.model.path
     val = d.val
     pred_sigma = transition_residual_sigma(d.model, d.train)
-    obs_sigma, grid = select_obs_sigma(d.model, val, pred_sigma, hide_prob=HIDE_PROB, seed=seed, say=say)
-    wd = {"obs_sigma": obs_sigma, "pred_sigma": pred_sigma}
+    obs_sigma, grid = select_obs_sigma(
+        d.model, val, pred_sigma, hide_prob=HIDE_PROB, seed=seed, say=say, obs_cauchy=OBS_CAUCHY
+    )
+    wd = {"obs_sigma": obs_sigma, "pred_sigma": pred_sigma, "obs_cauchy": OBS_CAUCHY}
 
-    # loop model (train pairs) and its threshold (val pairs); place map (train states)
+    # loop model (train pairs) and its threshold (val pairs)
     lm = fit_loop_model(*loop_pairs(d.train, seed=seed))
     vzi, vzj, vy = loop_pairs(d.val, seed=seed + 1)
     lm.threshold = choose_threshold(lm, vzi, vzj, vy)
-    pmap = None
+    lmd = lm.to_dict()
     say(f"loop model: threshold {lm.threshold:.2f} (val F1)")
 
-    # masked: choose loop setting and landmark sigma on validation
+    # masked: loop (w, c) and landmark sigma chosen on validation, per kernel form
     vmask = random_mask((len(val), d.config["window_length"]), HIDE_PROB, seed=seed + 11)
-    loop_opts = [(20.0, 0.5), (0.1, 0.1), (1.0, 0.5)]
-    lmk_opts = [1.0, 3.0, 10.0]
-    specs = [(f"loops@{lw},{c}", "learned", None, {"loop_weight": lw, "loop_cauchy": c}) for lw, c in loop_opts]
-    specs += [
-        (f"lmk@{s}", "learned", "learned", {"loop_weight": 20.0, "loop_cauchy": 0.5, "lmk_sigma": s * obs_sigma})
-        for s in lmk_opts
-    ]
-    vper = map_items(masked_window, [(ckpt, w, wd, m, lm.to_dict(), pmap, specs) for w, m in zip(val, vmask)])
-    vmean = {s[0]: float(np.mean([p[s[0]] for p in vper])) for s in specs}
-    say("  val masked RMSE: " + ", ".join(f"{k} {v:.4f}" for k, v in vmean.items()))
-    lw, lc = min(loop_opts, key=lambda o: vmean[f"loops@{o[0]},{o[1]}"])
-    ls = min(lmk_opts, key=lambda s: vmean[f"lmk@{s}"])
-    loop_over = {"loop_weight": lw, "loop_cauchy": lc}
-    lmk_over = {"lmk_sigma": ls * obs_sigma}
+
+    def masked_val(specs) -> list[float]:
+        vper = map_items(masked_window, [(ckpt, w, wd, m, lmd, None, specs) for w, m in zip(val, vmask)])
+        return [float(np.nanmean([p[sp[0]] for p in vper])) for sp in specs]
+
+    chosen, selections = {}, {}
+    for kernel in KERNELS:
+        loop_sel = select(
+            [Axis("loop_weight", LOOP_WEIGHTS, step=10.0, high=1e5), Axis("loop_cauchy", LOOP_CAUCHY, step=5.0)],
+            lambda cs, k=kernel: masked_val(
+                [(f"l{i}", "learned", None, {**c, "loop_kernel": k}) for i, c in enumerate(cs)]
+            ),
+            say=say,
+        )
+        loop_over = {**loop_sel.best, "loop_kernel": kernel}
+        lmk_sel = select(
+            [Axis("lmk_factor", LMK_FACTORS, step=3.0, high=1e5)],
+            lambda cs, lo=loop_over: masked_val(
+                [
+                    (f"m{i}", "learned", "learned", {**lo, "lmk_sigma": c["lmk_factor"] * obs_sigma})
+                    for i, c in enumerate(cs)
+                ]
+            ),
+            say=say,
+        )
+        chosen[kernel] = (loop_over, {"lmk_sigma": lmk_sel.best["lmk_factor"] * obs_sigma})
+        selections[kernel] = {"loops": loop_sel.as_dict(), "landmarks": lmk_sel.as_dict()}
+        say(
+            f"  val ({kernel}): loops w={loop_sel.best['loop_weight']:g} c={loop_sel.best['loop_cauchy']:g} "
+            f"(RMSE {loop_sel.score:.4f}), landmark sigma {lmk_sel.best['lmk_factor']:g} x obs sigma "
+            f"(RMSE {lmk_sel.score:.4f}); at edge: {loop_sel.at_edge + lmk_sel.at_edge or 'none'}"
+        )
+    loop_over, lmk_over = chosen["paper"]
     test_specs = [
         ("No loop", "none", None, {}),
         ("Learned loops", "learned", None, loop_over),
         ("Learned loops + landmarks", "learned", "learned", {**loop_over, **lmk_over}),
-        ("GT-state loops + landmarks", "state", "state", {**loop_over, **lmk_over}),
+        ("GT-state loops + landmarks (oracle)", "state", "state", {**loop_over, **lmk_over}),
     ]
+    for k in ABLATION_KERNELS:
+        lo, mo = chosen[k]
+        test_specs += [
+            (f"ablation ({k}): Learned loops", "learned", None, lo),
+            (f"ablation ({k}): Learned loops + landmarks", "learned", "learned", {**lo, **mo}),
+        ]
     tmask = random_mask((len(d.test), d.config["window_length"]), HIDE_PROB, seed=seed + 23)
     say(f"masked: {len(d.test)} test windows")
-    per = map_items(masked_window, [(ckpt, w, wd, m, lm.to_dict(), pmap, test_specs) for w, m in zip(d.test, tmask)])
+    per = map_items(masked_window, [(ckpt, w, wd, m, lmd, None, test_specs) for w, m in zip(d.test, tmask)])
+    units = np.array([w.episode for w in d.test])
     rows = []
-    for name in MASKED:
+    for name in MASKED + ABLATION:
         v = np.array([p[name] for p in per])
         rows.append(
             {
                 "setting": "Masked",
                 "method": name,
                 "latent_rmse": float(np.nanmean(v)),
+                "paper": PAPER.get(("Masked", name)),
                 "windows": int(np.isfinite(v).sum()),
+                "episodes": unit_count(units),
             }
         )
     tp = sum(p["_loops"]["tp"] for p in per)
     fp = sum(p["_loops"]["fp"] for p in per)
     fn = sum(p["_loops"]["fn"] for p in per)
     loop_stats = {"precision": tp / max(1, tp + fp), "recall": tp / max(1, tp + fn), "tp": tp, "fp": fp, "fn": fn}
-    diffs_m = {}
+    diffs = {}
     nol = np.array([p["No loop"] for p in per])
-    for name in MASKED[1:]:
-        diffs_m[f"{name} - No loop"] = bootstrap_ci(np.array([p[name] for p in per]) - nol, seed=seed)
+    for name in MASKED[1:] + ABLATION:
+        diffs[f"{name} - No loop"] = bootstrap_ci(np.array([p[name] for p in per]) - nol, seed=seed, units=units)
+    lll = np.array([p["Learned loops + landmarks"] for p in per])
+    diffs["Learned loops + landmarks - Learned loops"] = bootstrap_ci(
+        lll - np.array([p["Learned loops"] for p in per]), seed=seed, units=units
+    )
 
-    # outage: choose w_couple on validation by the paired advantage over the permuted control
+    # outage: w_couple chosen on validation by the paired advantage over the permuted control (the paper's)
     vpart = permuted_partner(val)
-    vout = map_items(outage_window, [(ckpt, w, wd, OUTAGE, val[j].proprio, COUPLE_WEIGHTS) for w, j in zip(val, vpart)])
-    adv = {cw: float(np.mean([p[f"permuted@{cw}"] - p[f"paired@{cw}"] for p in vout])) for cw in COUPLE_WEIGHTS}
-    cw = max(COUPLE_WEIGHTS, key=lambda c: adv[c])
-    say("  val paired advantage over permuted: " + ", ".join(f"w={c:g}: {a:.4f}" for c, a in adv.items()))
+
+    def outage_val(cs) -> list[float]:
+        ws = tuple(c["couple_weight"] for c in cs)
+        vout = map_items(outage_window, [(ckpt, w, wd, OUTAGE, val[j].proprio, ws) for w, j in zip(val, vpart)])
+        return [float(np.mean([p[f"permuted@{cw}"] - p[f"paired@{cw}"] for p in vout])) for cw in ws]
+
+    couple_sel = select(
+        [Axis("couple_weight", COUPLE_WEIGHTS, step=3.0, high=1e5)], outage_val, minimize=False, say=say
+    )
+    cw = couple_sel.best["couple_weight"]
+    say(f"  val paired advantage over permuted: best w={cw:g} ({couple_sel.score:.4f}); at edge: {couple_sel.at_edge}")
     tpart = permuted_partner(d.test)
     say(f"outage: {len(d.test)} test windows, w_couple {cw:g}")
     out = map_items(outage_window, [(ckpt, w, wd, OUTAGE, d.test[j].proprio, (cw,)) for w, j in zip(d.test, tpart)])
@@ -237,26 +305,42 @@ def run(
         "Permuted coupling control": np.array([p[f"permuted@{cw}"] for p in out]),
     }
     for name in OUTAGE_METHODS:
-        rows.append({"setting": "Outage", "method": name, "latent_rmse": float(vals[name].mean()), "windows": len(out)})
-    diffs_o = {}
+        rows.append(
+            {
+                "setting": "Outage",
+                "method": name,
+                "latent_rmse": float(vals[name].mean()),
+                "paper": PAPER.get(("Outage", name)),
+                "windows": len(out),
+                "episodes": unit_count(units),
+            }
+        )
     for other in ("No coupling", "Permuted coupling control", "Direct proprio predictor"):
-        diffs_o[f"Paired coupling - {other}"] = bootstrap_ci(vals["Paired coupling"] - vals[other], seed=seed)
+        diffs[f"Paired coupling - {other}"] = bootstrap_ci(
+            vals["Paired coupling"] - vals[other], seed=seed, units=units
+        )
     cfg = dict(d.config)
     cfg.update(
         {
             "pred_sigma": pred_sigma,
             "obs_sigma": obs_sigma,
+            "obs_cauchy": OBS_CAUCHY,
             "obs_sigma_grid": grid,
             "hide_prob": HIDE_PROB,
             "outage": OUTAGE,
             "loop_model": {"threshold": lm.threshold, "test": loop_stats},
-            "val_masked": vmean,
-            "selected": {"loop_weight": lw, "loop_cauchy": lc, "lmk_sigma": ls * obs_sigma, "couple_weight": cw},
-            "val_paired_advantage": {str(k): v for k, v in adv.items()},
-            "paired_differences": {
-                k: {"mean": m, "ci95": [lo, hi]} for k, (m, lo, hi) in {**diffs_m, **diffs_o}.items()
+            "selections": {**selections, "couple_weight": couple_sel.as_dict()},
+            "selected": {
+                "loop_weight": loop_over["loop_weight"],
+                "loop_cauchy": loop_over["loop_cauchy"],
+                "lmk_sigma": lmk_over["lmk_sigma"],
+                "couple_weight": cw,
+                "ablation": {k: {**chosen[k][0], **chosen[k][1]} for k in ABLATION_KERNELS},
             },
+            "paired_differences": {k: {"mean": m, "ci95": [lo, hi]} for k, (m, lo, hi) in diffs.items()},
+            "intervals": "95 % percentile bootstrap over test episodes (cluster bootstrap), 2000 draws",
             "seconds": time.perf_counter() - t0,
+            "paper": {f"{a} / {b}": v for (a, b), v in PAPER.items()},
         }
     )
     return {"rows": rows, "config": cfg}
@@ -264,20 +348,38 @@ def run(
 
 def markdown(result: dict) -> str:
     c = result["config"]
-    lines = [f"## {TITLE}\n", markdown_table(result["rows"], ["setting", "method", "latent_rmse", "windows"]), ""]
-    lines.append("Paired differences (test, mean and bootstrap 95 % interval over windows; negative = lower RMSE):\n")
+    lines = [
+        f"## {TITLE}\n",
+        markdown_table(result["rows"], ["setting", "method", "latent_rmse", "paper", "windows"]),
+        "",
+    ]
+    lines.append(
+        "Paired differences (test, mean and 95 % interval from a bootstrap over test episodes; negative = lower "
+        "RMSE):\n"
+    )
     lines.append("| difference | mean | 95 % CI |\n|---|---|---|")
     for k, v in c["paired_differences"].items():
         lines.append(f"| {k} | {v['mean']:.4f} | [{v['ci95'][0]:.4f}, {v['ci95'][1]:.4f}] |")
     t = c["loop_model"]["test"]
     s = c["selected"]
+    edges = {
+        f"{k}/{part}": sel["at_edge"]
+        for k, v in c["selections"].items()
+        if k != "couple_weight"
+        for part, sel in v.items()
+        if sel["at_edge"]
+    }
+    if c["selections"]["couple_weight"]["at_edge"]:
+        edges["couple_weight"] = c["selections"]["couple_weight"]["at_edge"]
     lines.append(
         "\nLearned loops on test (all frame pairs, hidden frames by their no-loop estimate, vs state-derived "
         f"revisits): precision "
         f"{t['precision']:.3f}, recall {t['recall']:.3f} (tp {t['tp']}, fp {t['fp']}, fn {t['fn']}; "
         f"threshold {c['loop_model']['threshold']:.2f}). Selected on validation: loop w={s['loop_weight']:g}, "
-        f"c={s['loop_cauchy']:g}, landmark sigma {s['lmk_sigma']:.4f}, w_couple={s['couple_weight']:g}. "
-        f"{c['windows']['test']} test windows from {c['recording']}; "
-        f"hide prob {c['hide_prob']}, outage {c['outage']} of {c['window_length']} frames.\n"
+        f"c={s['loop_cauchy']:g} (paper form, raw), landmark sigma {s['lmk_sigma']:.4f}, "
+        f"w_couple={s['couple_weight']:g}; choices still at a grid edge after growing it: "
+        f"{edges or 'none'}. {c['windows']['test']} test windows from {result['rows'][0]['episodes']} test "
+        f"episodes of {c['recording']}; hide prob {c['hide_prob']}, outage {c['outage']} of "
+        f"{c['window_length']} frames. paper: the paper's Table III.\n"
     )
     return "\n".join(lines)

@@ -7,6 +7,11 @@ that claim to be the same place (latent loop ``z_i = z_j``; pose loop with an
 identity relative pose). Latent loops are solved in the latent-only graph
 (observations + transitions + loops), pose loops in the pose graph (prior +
 odometry + loops). Metrics: latent RMSE and ATE (Umeyama-aligned).
+
+Kernels: ``cauchy``, the latent loops in the paper's form (weight outside the kernel, Cauchy scale c on the
+raw latent distance; `jlaw_gtsam.factors.noise.robust_term`); ``cauchy-inside``, the earlier form (c on the
+whitened norm, weight inside); ``gaussian``, no kernel. Pose loops use GTSAM's Cauchy on the whitened norm
+for both Cauchy rows (their sigmas mix radians and metres).
 """
 
 from __future__ import annotations
@@ -25,6 +30,9 @@ from jlaw_gtsam.solvers.lm import optimize
 
 TITLE = "Robustness to false loop closures (Cauchy vs Gaussian)"
 RATIOS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+#: (row name, robust?, latent-loop kernel form)
+KERNEL_ROWS = (("cauchy", True, "paper"), ("cauchy-inside", True, "inside"), ("gaussian", False, "paper"))
+KERNEL_NAMES = tuple(k for k, _, _ in KERNEL_ROWS)
 
 
 def _false_pairs(poses, count, min_distance, rng):
@@ -37,6 +45,13 @@ def _false_pairs(poses, count, min_distance, rng):
         if j - i > 5 and np.linalg.norm(pos[i] - pos[j]) > min_distance:
             pairs.add((int(i), int(j)))
     return sorted(pairs)
+
+
+def _mean_distance(latents, pairs) -> float:
+    if not pairs:
+        return float("nan")
+    i, j = np.array(pairs).T
+    return float(np.linalg.norm(latents[i] - latents[j], axis=1).mean())
 
 
 def run(
@@ -65,8 +80,8 @@ def run(
         for r in ratios:
             n_false = int(round(r / (1 - r) * len(true))) if r < 1 else 0
             false = _false_pairs(rec.poses, n_false, min_false_distance, rng)
-            for kernel in ("cauchy", "gaussian"):
-                c = cauchy_scale if kernel == "cauchy" else None
+            for kernel, robust, form in KERNEL_ROWS:
+                c = cauchy_scale if robust else None
                 w = TermWeights(
                     obs_sigma=0.05,
                     pred_sigma=pred_rms,
@@ -75,6 +90,7 @@ def run(
                     loop_x_sigmas=(0.01,) * 3 + (0.03,) * 3,
                     loop_x_cauchy=c,
                     mot_sigmas=(0.006,) * 3 + (0.01,) * 3,
+                    loop_kernel=form,
                 )
                 lat = build_graph(
                     steps=rec.length,
@@ -102,13 +118,16 @@ def run(
                         "true_loops": len(true),
                         "latent_rmse": z_rmse,
                         "ate": ate,
+                        # raw latent distance ||z*_i - z*_j|| of the pairs: where they sit against the Cauchy scale
+                        "true_pair_distance": _mean_distance(rec.latents, true),
+                        "false_pair_distance": _mean_distance(rec.latents, false),
                     }
                 )
             if say:
-                last = rows[-2:]
+                last = rows[-len(KERNEL_ROWS) :]
                 say(
-                    f"seed {s} false {r:.0%}: latent RMSE cauchy {last[0]['latent_rmse']:.4f} gaussian "
-                    f"{last[1]['latent_rmse']:.4f}; ATE cauchy {last[0]['ate']:.4f} gaussian {last[1]['ate']:.4f}"
+                    f"seed {s} false {r:.0%}: "
+                    + "; ".join(f"{x['method']} latent RMSE {x['latent_rmse']:.4f} ATE {x['ate']:.4f}" for x in last)
                 )
     return {
         "rows": rows,
@@ -119,6 +138,7 @@ def run(
             "ratios": list(ratios),
             "steps": steps,
             "cauchy_scale": cauchy_scale,
+            "kernels": {k: {"robust": rb, "latent_loop_form": f} for k, rb, f in KERNEL_ROWS},
             "min_false_distance": min_false_distance,
             "true_loop_stride": true_loop_stride,
         },
@@ -129,10 +149,13 @@ def summarize(rows: list[dict]) -> list[dict]:
     """Mean and standard deviation over seeds per (ratio, kernel)."""
     out = []
     for r in sorted({row["false_ratio"] for row in rows}):
-        for kernel in ("cauchy", "gaussian"):
+        for kernel in KERNEL_NAMES:
             sel = [row for row in rows if row["false_ratio"] == r and row["method"] == kernel]
+            if not sel:
+                continue
             z = np.array([row["latent_rmse"] for row in sel])
             a = np.array([row["ate"] for row in sel])
+            fd = np.array([row["false_pair_distance"] for row in sel])
             out.append(
                 {
                     "setting": f"{r:.0%} false",
@@ -142,6 +165,8 @@ def summarize(rows: list[dict]) -> list[dict]:
                     "latent_rmse_std": float(z.std()),
                     "ate": float(a.mean()),
                     "ate_std": float(a.std()),
+                    "true_pair_distance": float(np.mean([row["true_pair_distance"] for row in sel])),
+                    "false_pair_distance": float(np.nanmean(fd)) if np.isfinite(fd).any() else float("nan"),
                     "runs": len(sel),
                 }
             )
@@ -160,7 +185,7 @@ def plot(result: dict, path: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for kernel, style in (("cauchy", "o-"), ("gaussian", "s--")):
+    for kernel, style in (("cauchy", "o-"), ("cauchy-inside", "^:"), ("gaussian", "s--")):
         sel = [r for r in result["summary"] if r["method"] == kernel]
         x = [100 * r["false_ratio"] for r in sel]
         for ax, key, label in ((axes[0], "latent_rmse", "latent RMSE"), (axes[1], "ate", "ATE [m]")):

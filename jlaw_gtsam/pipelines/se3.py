@@ -492,7 +492,7 @@ def _alternating(p: WindowProblem, irls: bool, block_solver: str = "lm"):
         block_solver=block_solver,
         lbfgs_params={"max_iterations": p.ev.lbfgs_block_iterations},
     )
-    return _solved(g, est, rep, extra={"converged": bool(rep.converged)})
+    return _solved(g, est, rep)
 
 
 def _scene_h_graph(p: WindowProblem):
@@ -547,6 +547,7 @@ def _metrics(P, Zs, hidden, Z=None, X=None, seconds=0.0, report=None) -> dict:
         r["rpe_trans"], r["rpe_rot_deg"] = e["trans_rmse"], e["rot_rmse_deg"]
     if report is not None:
         r["initial_error"], r["final_error"] = float(report.initial_error), float(report.final_error)
+        r["converged"], r["iterations"] = bool(report.converged), int(report.iterations)
         if report.history:
             r["history"] = [float(h) for h in report.history]
     return r

@@ -10,6 +10,10 @@ from jlaw_gtsam.cli import main
     [
         (["posegraph", "/nonexistent/graph.g2o"], "no such file"),
         (["experiment", "no-such-experiment"], "unknown experiment"),
+        (["experiment", "robustness", "--quick", "--recording", __file__], "takes no --recording"),
+        (["experiment", "pusht-table1", "--recording", "/nonexistent/rec.h5"], "no such file"),
+        (["experiment", "pusht-table3", "--checkpoint", "/nonexistent/ckpt"], "no such directory"),
+        (["docs", "--root", "/nonexistent"], "no docs/ directory"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(argv, needle, capsys):

@@ -24,12 +24,21 @@ def test_table1_quick_rows_and_ordering(data):
     assert fg["latent_rmse"] < 0.5 * ol["latent_rmse"] and fg["endpoint_error"] < ol["endpoint_error"]
     assert rows["one-step prediction"]["latent_rmse"] < ol["latent_rmse"]
     assert "| open-loop rollout |" in pusht_table1.markdown(r)
+    # the kernel ablation: the same loops in the paper's form, with c on r/sigma_obs, and the earlier form
+    kernels = {x["kernel"] for x in r["rows"] if x["kernel"]}
+    assert kernels == {"paper", "outside", "inside"}
+    for x in r["rows"]:
+        if x["kernel"] and x["windows_with_revisits"]:
+            lo, hi = x["rel_reduction_ci95"]
+            assert lo <= x["rel_reduction"] <= hi  # an episode-bootstrap interval around the estimate
+    assert r["config"]["obs_cauchy"] == 1.0
 
 
 def test_table3_quick_rows(data):
     r = pusht_table3.run(True, 0, data=data)
     got = [(x["setting"], x["method"]) for x in r["rows"]]
-    assert got == [("Masked", m) for m in pusht_table3.MASKED] + [("Outage", m) for m in pusht_table3.OUTAGE_METHODS]
+    want = [("Masked", m) for m in pusht_table3.MASKED + pusht_table3.ABLATION]
+    assert got == want + [("Outage", m) for m in pusht_table3.OUTAGE_METHODS]
     assert all(np.isfinite(x["latent_rmse"]) for x in r["rows"])
     out = {x["method"]: x["latent_rmse"] for x in r["rows"] if x["setting"] == "Outage"}
     assert out["Direct proprio predictor"] != out["No coupling"]
@@ -40,6 +49,14 @@ def test_table3_quick_rows(data):
         "Paired coupling - Permuted coupling control",
     }
     assert "Paired differences" in pusht_table3.markdown(r)
+    sel = r["config"]["selections"]
+    assert set(sel) == {"paper", "outside", "inside", "couple_weight"}
+    for k in ("paper", "outside", "inside"):  # every loop / landmark choice comes from a validation grid
+        assert sel[k]["loops"]["best"]["loop_weight"] in sel[k]["loops"]["grid"]["loop_weight"]
+    assert (
+        r["config"]["paired_differences"]["Paired coupling - No coupling"]["ci95"][0]
+        <= (r["config"]["paired_differences"]["Paired coupling - No coupling"]["mean"])
+    )
 
 
 def test_precision_recall_hand_made():

@@ -1,0 +1,66 @@
+"""The tables in docs/*.md are generated from docs/results/*.json: every number in them matches its JSON."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from jlaw_gtsam.experiments import EXPERIMENTS
+from jlaw_gtsam.experiments.doctables import BLOCK, RENDERERS, blocks, update_docs, verdict
+
+ROOT = Path(__file__).resolve().parents[1]
+#: docs whose result tables must all be generated
+RESULT_DOCS = ("pusht.md", "wildgs.md", "robustness.md", "posegraph.md")
+
+
+def test_every_generated_table_matches_its_results_file():
+    assert update_docs(ROOT, check=True) == []
+
+
+def test_result_docs_have_no_hand_written_number_tables():
+    for name in RESULT_DOCS:
+        text = (ROOT / "docs" / name).read_text()
+        outside = BLOCK.sub("", text)
+        bad = [ln for ln in outside.splitlines() if ln.startswith("|") and re.search(r"\d", ln)]
+        assert not bad, f"docs/{name}: table rows with numbers outside a generated block: {bad[:3]}"
+        assert blocks(text), f"docs/{name} has no generated table"
+
+
+def test_every_experiment_has_committed_results_and_a_table():
+    keys = {k for name in RESULT_DOCS for k in blocks((ROOT / "docs" / name).read_text())}
+    for name in EXPERIMENTS:
+        for ext in ("json", "md"):
+            assert (ROOT / "docs" / "results" / f"{name}.{ext}").is_file(), f"docs/results/{name}.{ext} missing"
+        assert any(k.startswith(name + ":") for k in keys), f"no docs table from {name}"
+    assert keys <= set(RENDERERS)
+
+
+def test_a_changed_number_is_detected(tmp_path):
+    import shutil
+
+    shutil.copytree(ROOT / "docs", tmp_path / "docs")
+    doc = tmp_path / "docs" / "robustness.md"
+    text = doc.read_text()
+    m = next(BLOCK.finditer(text))
+    body = m.group("body")
+    digit = re.search(r"\d\.\d{3}", body)
+    tampered = body[: digit.start()] + ("1" if body[digit.start()] != "1" else "2") + body[digit.start() + 1 :]
+    doc.write_text(text.replace(body, tampered))
+    assert update_docs(tmp_path, check=True) == ["docs/robustness.md: " + m.group("key")]
+    assert update_docs(tmp_path) == ["docs/robustness.md: " + m.group("key")]
+    assert update_docs(tmp_path, check=True) == []
+
+
+@pytest.mark.parametrize(
+    "sign, mean, lo, hi, want",
+    [
+        (-1, -0.2, -0.3, -0.1, "reproduces"),
+        (-1, -0.2, -0.3, 0.1, "same sign, interval includes 0 (not resolved)"),
+        (-1, 0.2, 0.1, 0.3, "does not reproduce (opposite sign, interval excludes 0)"),
+        (+1, 0.2, None, None, "reproduces (means)"),
+    ],
+)
+def test_verdict(sign, mean, lo, hi, want):
+    assert verdict(sign, mean, lo, hi) == want
