@@ -60,7 +60,8 @@ def test_a_changed_number_is_detected(tmp_path):
         (-1, -0.2, -0.3, 0.1, "same sign, interval includes 0 (not resolved)"),
         (-1, 0.2, 0.1, 0.3, "does not reproduce (opposite sign, interval excludes 0)"),
         (+1, 0.2, None, None, "reproduces (means)"),
+        (+1, 0.001, 0.0005, 0.002, "no material difference (|mean| < 1 % of the values)"),
     ],
 )
 def test_verdict(sign, mean, lo, hi, want):
-    assert verdict(sign, mean, lo, hi) == want
+    assert verdict(sign, mean, lo, hi, scale=1.0) == want

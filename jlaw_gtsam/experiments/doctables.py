@@ -63,10 +63,14 @@ def table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def verdict(paper_sign: float, mean: float, lo: float | None = None, hi: float | None = None) -> str:
-    """Whether a paired difference has the paper's sign: with an interval, 'reproduces' needs it to exclude 0."""
+def verdict(paper_sign: float, mean: float, lo: float | None = None, hi: float | None = None, scale=None) -> str:
+    """Whether a paired difference has the paper's sign: with an interval, 'reproduces' needs it to exclude 0.
+
+    ``scale`` (the size of the compared values): a mean difference below 1 % of it is no material difference."""
     if mean is None or not math.isfinite(mean):
         return "not measured"
+    if scale is not None and math.isfinite(scale) and abs(mean) < 0.01 * abs(scale):
+        return "no material difference (|mean| < 1 % of the values)"
     same = np.sign(mean) == np.sign(paper_sign)
     if lo is None or hi is None or not (math.isfinite(lo) and math.isfinite(hi)):
         return "reproduces (means)" if same else "does not reproduce (means)"
@@ -191,12 +195,13 @@ def pusht_table1_orderings(res: dict) -> str:
                 "reproduces" if lo == lo and lo > 0.5 else "does not reproduce",
             ]
         )
+        p_rmse = {"(w=20, c=0.5)": 0.031, "(w=0.1, c=0.1)": 0.032}[name[len("FG, GT-state revisits ") :]]
         out.append(
             [
-                f"{name[len('FG, GT-state revisits ') :]}: pointwise error kept (RMSE within 10 % of no-loop)",
-                "0.031 / 0.032 vs 0.033",
-                f"{r['latent_rmse']:.4f} vs {fg['latent_rmse']:.4f}",
-                "reproduces" if r["latent_rmse"] <= 1.1 * fg["latent_rmse"] else "does not reproduce",
+                f"{name[len('FG, GT-state revisits ') :]}: pointwise error kept (latent RMSE − no-loop's ≤ 0)",
+                f"{p_rmse - 0.033:+.3f} ({p_rmse} vs 0.033)",
+                f"{r['rmse_minus_fg']:+.4f} {ci(*r['rmse_minus_fg_ci95'])}",
+                verdict(-1, r["rmse_minus_fg"], *r["rmse_minus_fg_ci95"], scale=fg["latent_rmse"]),
             ]
         )
     return table(["paper's claim", "paper", "ours", "here"], out)
@@ -227,6 +232,11 @@ def _paper_diff(paper: dict, a: str, b: str) -> float | None:
     return None if pa is None or pb is None else pa - pb
 
 
+def _scale(res: dict, method: str) -> float | None:
+    vals = [r["latent_rmse"] for r in res["rows"] if r["method"] == method]
+    return vals[0] if vals else None
+
+
 def pusht_table3_differences(res: dict) -> str:
     c = res["config"]
     paper = c.get("paper", {})
@@ -242,7 +252,7 @@ def pusht_table3_differences(res: dict) -> str:
                 "-" if pd is None else f"{pd:+.3f}",
                 f"{v['mean']:+.4f}",
                 ci(*v["ci95"]),
-                "-" if pd is None else verdict(pd, v["mean"], *v["ci95"]),
+                "-" if pd is None else verdict(pd, v["mean"], *v["ci95"], scale=_scale(res, b)),
             ]
         )
     return (
@@ -296,15 +306,15 @@ def _per_window(res: dict, method: str, key: str) -> dict:
     return {(r["scene"], r["H"]): r[key] for r in res["rows"] if r["method"] == method and key in r}
 
 
-def _paired(res: dict, a: str, b: str, key: str, seed: int = 0) -> tuple[float, float, float, int, int]:
-    """mean of a - b over (scene, H) windows, its bootstrap interval over scenes, wins of a, windows."""
+def _paired(res: dict, a: str, b: str, key: str, seed: int = 0) -> tuple[float, float, float, int, int, float]:
+    """mean of a - b over (scene, H) windows, its bootstrap interval over scenes, wins of a, windows, mean of b."""
     ra, rb = _per_window(res, a, key), _per_window(res, b, key)
     common = sorted(set(ra) & set(rb))
     if not common:
-        return float("nan"), float("nan"), float("nan"), 0, 0
+        return float("nan"), float("nan"), float("nan"), 0, 0, float("nan")
     d = np.array([ra[k] - rb[k] for k in common])
     m, lo, hi = bootstrap_ci(d, seed=seed, units=[k[0] for k in common])
-    return m, lo, hi, int((d < 0).sum()), len(d)
+    return m, lo, hi, int((d < 0).sum()), len(d), float(np.mean([rb[k] for k in common]))
 
 
 def wildgs_table2_main(res: dict) -> str:
@@ -413,13 +423,13 @@ def wildgs_table4_orderings(res: dict) -> str:
         ]
     )
     for other in ("pose-only", "open-loop"):
-        m, lo, hi, wins, n = _paired(res, "alternating", other, "endpoint_error")
+        m, lo, hi, wins, n, sc = _paired(res, "alternating", other, "endpoint_error")
         out.append(
             [
                 f"J-LAW alt. − {other}, endpoint error per window",
                 "negative on average",
                 f"{m:+.3f} {ci(lo, hi, 3)}; lower in {wins} of {n} windows",
-                verdict(-1, m, lo, hi),
+                verdict(-1, m, lo, hi, scale=sc),
             ]
         )
     return (
@@ -492,16 +502,16 @@ def wildgs_fig2_orderings(res: dict) -> str:
         ("joint LM latent RMSE worse than alternating (LM blocks)", "joint", "alternating", "latent_rmse", +1),
     )
     for text, a, b, key, sign in claims:
-        m, lo, hi, wins, n = _paired(res, a, b, key)
+        m, lo, hi, wins, n, sc = _paired(res, a, b, key)
         out.append(
             [
                 text,
                 "yes" if sign < 0 else "yes (Sec. III-C)",
                 f"{m:+.3f} {ci(lo, hi, 3)}; {a} lower in {wins} of {n} windows",
-                verdict(sign, m, lo, hi),
+                verdict(sign, m, lo, hi, scale=sc),
             ]
         )
-    m, lo, hi, wins, n = _paired(res, "alternating+irls", "alternating", "latent_rmse")
+    m, lo, hi, wins, n, _ = _paired(res, "alternating+irls", "alternating", "latent_rmse")
     out.append(
         [
             "IRLS does not consistently improve latent RMSE",
@@ -524,6 +534,7 @@ SLAM = (
     ("alternating", "J-LAW (alternating, LM blocks)"),
     ("alternating-lbfgs", "J-LAW (alternating, L-BFGS blocks)"),
     ("alternating+irls", "J-LAW (alt. + IRLS)"),
+    ("alternating+irls-lbfgs", "J-LAW (alt. + IRLS, L-BFGS blocks)"),
     ("alternating/heldout-sigma", "J-LAW (alternating), held-out sigma"),
     ("alternating+irls/heldout-sigma", "J-LAW (alt. + IRLS), held-out sigma"),
     ("joint/heldout-sigma", "J-LAW (joint LM), held-out sigma"),

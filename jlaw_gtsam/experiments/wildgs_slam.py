@@ -21,6 +21,9 @@ METHODS = (
     "alternating",
     "alternating+irls",
     "joint",
+    "joint-lbfgs",
+    "alternating-lbfgs",
+    "alternating+irls-lbfgs",
     "alternating/heldout-sigma",
     "alternating+irls/heldout-sigma",
     "joint/heldout-sigma",
@@ -33,6 +36,9 @@ LABELS = {
     "alternating": "J-LAW coupled (alternating)",
     "alternating+irls": "J-LAW coupled (alt.+IRLS)",
     "joint": "J-LAW coupled (joint LM)",
+    "joint-lbfgs": "J-LAW coupled (joint L-BFGS)",
+    "alternating-lbfgs": "J-LAW coupled (alternating, L-BFGS blocks)",
+    "alternating+irls-lbfgs": "J-LAW coupled (alt.+IRLS, L-BFGS blocks)",
     "alternating/heldout-sigma": "J-LAW coupled (alternating), held-out coupling sigma",
     "alternating+irls/heldout-sigma": "J-LAW coupled (alt.+IRLS), held-out coupling sigma",
     "joint/heldout-sigma": "J-LAW coupled (joint LM), held-out coupling sigma",
@@ -68,7 +74,8 @@ def plot(result: dict, path: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for m, style in zip(METHODS, ("k:", "k--", "o-", "^-", "s-", "o:", "^:", "s:", "c--", "d-")):
+    styles = ("k:", "k--", "o-", "^-", "s-", "s-.", "o-.", "^-.", "o:", "^:", "s:", "c--", "d-")
+    for m, style in zip(METHODS, styles):
         sel = [s for s in result["summary"] if s["method"] == m]
         for ax, key, label in ((axes[0], "ate", "ATE [m]"), (axes[1], "latent_rmse", "latent RMSE (hidden)")):
             ax.errorbar(

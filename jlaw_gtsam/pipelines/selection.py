@@ -3,7 +3,9 @@
 A value chosen at the edge of its grid says only "at least this much": the optimum may lie beyond. `select`
 evaluates every combination of a grid, and while the best one sits at the edge of an axis it adds the next
 value on that side (the axis' own geometric step) and evaluates the new combinations, up to
-``max_extensions`` per side. What it returns says which axes still ended at an edge, so a table can report it.
+``max_extensions`` per side. Scores within ``tolerance`` (relative) of the best are ties, and the first of
+them in grid order is chosen, so a flat plateau does not push the grid outwards for nothing. What it
+returns says which axes still ended at an edge, so a table can report it.
 """
 
 from __future__ import annotations
@@ -59,12 +61,14 @@ def select(
     *,
     minimize: bool = True,
     max_extensions: int = 4,
+    tolerance: float = 1e-3,
     say: Callable[[str], None] | None = None,
 ) -> Selection:
     """The combination of best ``score`` (lower is better unless ``minimize=False``).
 
     ``score(list of param dicts) -> list of floats`` is called with the combinations not yet evaluated (so it
-    can solve them in parallel). Ties go to the first combination in grid order.
+    can solve them in parallel). Scores within ``tolerance * |best|`` of the best are ties; the first of them
+    in grid order (lowest values first) is chosen.
     """
     grid = {a.name: list(a.values) for a in axes}
     done: dict[tuple, float] = {}
@@ -84,7 +88,7 @@ def select(
             for c, s in zip(todo, score(todo)):
                 done[key(c)] = float(s)
         ordered = combos()
-        best = min(ordered, key=lambda c: sign * done[key(c)] if math.isfinite(done[key(c)]) else math.inf)
+        best = _choose(ordered, [done[key(c)] for c in ordered], sign, tolerance)
         changed = False
         for a in axes:
             vals = grid[a.name]
@@ -104,6 +108,7 @@ def select(
                 break
         if not changed:
             break
+    best = _choose(combos(), [done[key(c)] for c in combos()], sign, tolerance)
     at_edge = []
     for a in axes:
         vals = grid[a.name]
@@ -113,6 +118,15 @@ def select(
             at_edge.append(f"{a.name}:high")
     table = [{**c, "score": done[key(c)]} for c in combos()]
     return Selection(dict(best), done[key(best)], table, at_edge, {k: list(v) for k, v in grid.items()})
+
+
+def _choose(ordered: list[dict], scores: list[float], sign: float, tolerance: float) -> dict:
+    vals = [sign * s if math.isfinite(s) else math.inf for s in scores]
+    best = min(vals)
+    if not math.isfinite(best):
+        return ordered[0]
+    slack = abs(best) * tolerance
+    return next(c for c, v in zip(ordered, vals) if v <= best + slack)
 
 
 __all__ = ["Axis", "Selection", "select"]

@@ -50,3 +50,13 @@ def test_cluster_bootstrap_is_wider_than_the_window_bootstrap():
     assert bootstrap_ci(d3, units=u3)[0] == pytest.approx(1.75)
     with pytest.raises(ValueError, match="one label per value"):
         bootstrap_ci(d3, units=[0, 1])
+
+
+def test_a_plateau_is_a_tie_and_does_not_grow_the_grid():
+    # flat beyond 10: the first value on the plateau is taken and the grid stays as it was
+    sel = select([Axis("s", [1.0, 3.0, 10.0, 30.0], step=3)], lambda cs: [1.0 + 1.0 / c["s"] ** 6 for c in cs])
+    assert sel.best["s"] == 10.0 and sel.grid["s"] == [1.0, 3.0, 10.0, 30.0] and not sel.at_edge
+    sel = select(
+        [Axis("s", [1.0, 3.0, 10.0, 30.0], step=3)], lambda cs: [1.0 + 1.0 / c["s"] ** 6 for c in cs], tolerance=0
+    )
+    assert sel.best["s"] > 30.0
