@@ -40,7 +40,7 @@ def num(v, nd: int = 3) -> str:
     if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
         return str(int(v))
     v = float(v)
-    if abs(v) >= 1e4:
+    if abs(v) >= 1e3:
         return f"{v:.3g}"
     return f"{v:.{nd}f}"
 
@@ -54,6 +54,8 @@ def ci(lo, hi, nd: int = 4, as_pct: bool = False) -> str:
         return "-"
     if as_pct:
         return f"[{100 * lo:.1f}, {100 * hi:.1f}] %"
+    if max(abs(lo), abs(hi)) >= 1e4:
+        return f"[{lo:+.3g}, {hi:+.3g}]"
     return f"[{lo:+.{nd}f}, {hi:+.{nd}f}]"
 
 
@@ -91,7 +93,9 @@ def run_line(c: dict) -> str:
     if "scene_root" in c:
         bits.append(f"scenes `{Path(c['scene_root']).name}`")
     bits.append("quick run" if c.get("quick") else "full run")
-    if "seconds" in c:
+    if (
+        "seconds" in c and "scene_root" not in c
+    ):  # WildGS tables read a per-window cache: their seconds are not the run's
         bits.append(f"{c['seconds']:.0f} s")
     return "Source: " + ", ".join(bits) + "."
 
@@ -347,6 +351,36 @@ def wildgs_table2_main(res: dict) -> str:
     ]
     return (
         table(head, out) + "\n\nMean ± std over test scenes; latent RMSE over hidden frames. " + run_line(res["config"])
+    )
+
+
+def wildgs_table2_orderings(res: dict) -> str:
+    out = []
+    for key, label, paper in (
+        ("latent_rmse", "latent RMSE", "0.09 < 0.31"),
+        ("endpoint_error", "endpoint error", "0.95 < 2.52"),
+    ):
+        m, lo, hi, wins, n, sc = _paired(res, "latent-fg", "open-loop", key)
+        out.append(
+            [
+                f"latent-only FG below open-loop, {label}",
+                paper,
+                f"{num(m, 3)} {ci(lo, hi, 3)}; lower in {wins} of {n} windows",
+                verdict(-1, m, lo, hi, scale=sc),
+            ]
+        )
+    m, lo, hi, wins, n, sc = _paired(res, "latent-fg+loops", "latent-fg", "latent_rmse")
+    out.append(
+        [
+            "latent loops lower the latent-only FG's RMSE (windows with revisits only differ)",
+            "- (not in the paper's table)",
+            f"{num(m, 3)} {ci(lo, hi, 3)}; lower in {wins} of {n} windows",
+            verdict(-1, m, lo, hi, scale=sc),
+        ]
+    )
+    return (
+        table(["claim (Table II)", "paper", "ours: first − second [95 % CI over scenes]", "here"], out)
+        + "\n\nPer (scene, H) window differences; intervals from a bootstrap over the 4 test scenes."
     )
 
 
@@ -641,6 +675,7 @@ RENDERERS: dict[str, Callable[[dict], str]] = {
     "pusht-table3:differences": pusht_table3_differences,
     "pusht-table3:ablation": pusht_table3_ablation,
     "wildgs-table2:main": wildgs_table2_main,
+    "wildgs-table2:orderings": wildgs_table2_orderings,
     "wildgs-table4:main": wildgs_table4_main,
     "wildgs-table4:orderings": wildgs_table4_orderings,
     "wildgs-fig2:main": wildgs_fig2_main,

@@ -3,9 +3,11 @@
 A value chosen at the edge of its grid says only "at least this much": the optimum may lie beyond. `select`
 evaluates every combination of a grid, and while the best one sits at the edge of an axis it adds the next
 value on that side (the axis' own geometric step) and evaluates the new combinations, up to
-``max_extensions`` per side. Scores within ``tolerance`` (relative) of the best are ties, and the first of
-them in grid order is chosen, so a flat plateau does not push the grid outwards for nothing. What it
-returns says which axes still ended at an edge, so a table can report it.
+``max_extensions`` per side. Scores within ``tolerance`` (relative) of the best are ties, and of those the
+one nearest the centre of the starting grid (geometric mean per axis, distances on a log scale) is chosen:
+on a plateau (e.g. every observation sigma below some value fits validation equally well) the choice stays
+at the plateau's inner end instead of running to the end of the grid. What it returns says which axes
+still ended at an edge, so a table can report it.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
 
@@ -67,10 +71,12 @@ def select(
     """The combination of best ``score`` (lower is better unless ``minimize=False``).
 
     ``score(list of param dicts) -> list of floats`` is called with the combinations not yet evaluated (so it
-    can solve them in parallel). Scores within ``tolerance * |best|`` of the best are ties; the first of them
-    in grid order (lowest values first) is chosen.
+    can solve them in parallel). Scores within ``tolerance * |best|`` of the best are ties; of them, the one
+    nearest the centre of the starting grid (log scale for positive numeric axes) is chosen, then the first
+    in grid order.
     """
     grid = {a.name: list(a.values) for a in axes}
+    centre = {a.name: _centre(a.values) for a in axes}
     done: dict[tuple, float] = {}
     grown = {(a.name, side): 0 for a in axes for side in ("low", "high")}
     sign = 1.0 if minimize else -1.0
@@ -88,7 +94,7 @@ def select(
             for c, s in zip(todo, score(todo)):
                 done[key(c)] = float(s)
         ordered = combos()
-        best = _choose(ordered, [done[key(c)] for c in ordered], sign, tolerance)
+        best = _choose(ordered, [done[key(c)] for c in ordered], sign, tolerance, centre)
         changed = False
         for a in axes:
             vals = grid[a.name]
@@ -108,7 +114,7 @@ def select(
                 break
         if not changed:
             break
-    best = _choose(combos(), [done[key(c)] for c in combos()], sign, tolerance)
+    best = _choose(combos(), [done[key(c)] for c in combos()], sign, tolerance, centre)
     at_edge = []
     for a in axes:
         vals = grid[a.name]
@@ -120,13 +126,32 @@ def select(
     return Selection(dict(best), done[key(best)], table, at_edge, {k: list(v) for k, v in grid.items()})
 
 
-def _choose(ordered: list[dict], scores: list[float], sign: float, tolerance: float) -> dict:
+def _centre(values) -> float | None:
+    try:
+        v = [float(x) for x in values]
+    except (TypeError, ValueError):
+        return None
+    if all(x > 0 for x in v):
+        return float(np.exp(np.mean(np.log(v))))
+    return None
+
+
+def _distance(c: dict, centre: dict) -> float:
+    d = 0.0
+    for name, m in centre.items():
+        if m is not None:
+            d += abs(math.log(float(c[name]) / m))
+    return d
+
+
+def _choose(ordered: list[dict], scores: list[float], sign: float, tolerance: float, centre: dict) -> dict:
     vals = [sign * s if math.isfinite(s) else math.inf for s in scores]
     best = min(vals)
     if not math.isfinite(best):
         return ordered[0]
     slack = abs(best) * tolerance
-    return next(c for c, v in zip(ordered, vals) if v <= best + slack)
+    tied = [(i, c) for i, (c, v) in enumerate(zip(ordered, vals)) if v <= best + slack]
+    return min(tied, key=lambda ic: (_distance(ic[1], centre), ic[0]))[1]
 
 
 __all__ = ["Axis", "Selection", "select"]

@@ -60,3 +60,13 @@ def test_a_plateau_is_a_tie_and_does_not_grow_the_grid():
         [Axis("s", [1.0, 3.0, 10.0, 30.0], step=3)], lambda cs: [1.0 + 1.0 / c["s"] ** 6 for c in cs], tolerance=0
     )
     assert sel.best["s"] > 30.0
+
+
+def test_on_a_plateau_the_choice_is_the_tied_value_nearest_the_grid_centre():
+    # every sigma below 0.1 fits equally well (the validation RMSE is flat there): 0.1 is kept, not 0.0026
+    def score(cs):
+        return [0.1484 if c["f"] <= 0.1 else 0.1484 + (c["f"] - 0.1) for c in cs]
+
+    sel = select([Axis("f", [0.1, 0.25, 0.5, 1.0, 2.0], step=2.5)], score)
+    assert sel.best["f"] == 0.1 and not sel.at_edge
+    assert sel.grid["f"][0] == pytest.approx(0.04)  # one step tried below, tied, then no further
