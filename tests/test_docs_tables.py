@@ -65,3 +65,9 @@ def test_a_changed_number_is_detected(tmp_path):
 )
 def test_verdict(sign, mean, lo, hi, want):
     assert verdict(sign, mean, lo, hi, scale=1.0) == want
+
+
+def test_verdict_materiality_follows_the_papers_own_effect():
+    # the paper's effect is 0.6 % of its values: a 0.5 % effect of the opposite sign is not "immaterial"
+    assert verdict(+0.006, -0.004, -0.0045, -0.0036, scale=0.7, paper_rel=0.006 / 0.945).startswith("does not")
+    assert verdict(-0.012, -1e-7, -2e-7, -1e-8, scale=0.19, paper_rel=-0.012 / 1.407).startswith("no material")

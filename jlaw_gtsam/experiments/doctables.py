@@ -45,6 +45,18 @@ def num(v, nd: int = 3) -> str:
     return f"{v:.{nd}f}"
 
 
+def sgn(v, nd: int = 4) -> str:
+    """A signed difference: fixed point, or two significant digits when it would print as +0.0000."""
+    if v is None or not math.isfinite(float(v)):
+        return "-"
+    v = float(v)
+    if v != 0 and abs(v) < 0.5 * 10**-nd:
+        return f"{v:+.1e}"
+    if abs(v) >= 1e4:
+        return f"{v:+.3g}"
+    return f"{v:+.{nd}f}"
+
+
 def pct(v, nd: int = 1) -> str:
     return "-" if v is None or not math.isfinite(float(v)) else f"{100 * float(v):.{nd}f} %"
 
@@ -54,9 +66,7 @@ def ci(lo, hi, nd: int = 4, as_pct: bool = False) -> str:
         return "-"
     if as_pct:
         return f"[{100 * lo:.1f}, {100 * hi:.1f}] %"
-    if max(abs(lo), abs(hi)) >= 1e4:
-        return f"[{lo:+.3g}, {hi:+.3g}]"
-    return f"[{lo:+.{nd}f}, {hi:+.{nd}f}]"
+    return f"[{sgn(lo, nd)}, {sgn(hi, nd)}]"
 
 
 def table(header: list[str], rows: list[list[str]]) -> str:
@@ -65,14 +75,22 @@ def table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def verdict(paper_sign: float, mean: float, lo: float | None = None, hi: float | None = None, scale=None) -> str:
+def verdict(
+    paper_sign: float, mean: float, lo: float | None = None, hi: float | None = None, scale=None, paper_rel=None
+) -> str:
     """Whether a paired difference has the paper's sign: with an interval, 'reproduces' needs it to exclude 0.
 
-    ``scale`` (the size of the compared values): a mean difference below 1 % of it is no material difference."""
+    ``scale`` (the size of the compared values) makes tiny differences "no material difference": below a
+    tenth of the paper's own relative effect ``paper_rel`` (difference / value) when it is given, else below
+    1 % of the values."""
     if mean is None or not math.isfinite(mean):
         return "not measured"
-    if scale is not None and math.isfinite(scale) and abs(mean) < 0.01 * abs(scale):
-        return "no material difference (|mean| < 1 % of the values)"
+    if scale is not None and math.isfinite(scale) and scale != 0:
+        if paper_rel is not None and math.isfinite(paper_rel) and paper_rel != 0:
+            if abs(mean / scale) < 0.1 * abs(paper_rel):
+                return "no material difference (< 1/10 of the paper's relative effect)"
+        elif abs(mean) < 0.01 * abs(scale):
+            return "no material difference (|mean| < 1 % of the values)"
     same = np.sign(mean) == np.sign(paper_sign)
     if lo is None or hi is None or not (math.isfinite(lo) and math.isfinite(hi)):
         return "reproduces (means)" if same else "does not reproduce (means)"
@@ -166,7 +184,7 @@ def pusht_table1_ablation(res: dict) -> str:
                 f"{pct(r['rel_reduction'])} {ci(*r['rel_reduction_ci95'], as_pct=True)}",
                 f"{pct(r['rel_reduction_vs_fg'])} {ci(*r['rel_reduction_vs_fg_ci95'], as_pct=True)}",
                 num(r["latent_rmse"], 4),
-                f"{r['rmse_minus_fg']:+.4f} {ci(*r['rmse_minus_fg_ci95'])}",
+                f"{sgn(r['rmse_minus_fg'])} {ci(*r['rmse_minus_fg_ci95'])}",
             ]
         )
     out.sort(key=lambda x: (x[0], x[1]))
@@ -204,8 +222,14 @@ def pusht_table1_orderings(res: dict) -> str:
             [
                 f"{name[len('FG, GT-state revisits ') :]}: pointwise error kept (latent RMSE − no-loop's ≤ 0)",
                 f"{p_rmse - 0.033:+.3f} ({p_rmse} vs 0.033)",
-                f"{r['rmse_minus_fg']:+.4f} {ci(*r['rmse_minus_fg_ci95'])}",
-                verdict(-1, r["rmse_minus_fg"], *r["rmse_minus_fg_ci95"], scale=fg["latent_rmse"]),
+                f"{sgn(r['rmse_minus_fg'])} {ci(*r['rmse_minus_fg_ci95'])}",
+                verdict(
+                    -1,
+                    r["rmse_minus_fg"],
+                    *r["rmse_minus_fg_ci95"],
+                    scale=fg["latent_rmse"],
+                    paper_rel=(p_rmse - 0.033) / 0.033,
+                ),
             ]
         )
     return table(["paper's claim", "paper", "ours", "here"], out)
@@ -230,10 +254,10 @@ def pusht_table3_main(res: dict) -> str:
     )
 
 
-def _paper_diff(paper: dict, a: str, b: str) -> float | None:
+def _paper_values(paper: dict, a: str, b: str) -> tuple[float | None, float | None]:
     pa = paper.get(f"Masked / {a}", paper.get(f"Outage / {a}"))
     pb = paper.get(f"Masked / {b}", paper.get(f"Outage / {b}"))
-    return None if pa is None or pb is None else pa - pb
+    return pa, pb
 
 
 def _scale(res: dict, method: str) -> float | None:
@@ -249,14 +273,15 @@ def pusht_table3_differences(res: dict) -> str:
         if k.startswith("ablation"):
             continue
         a, b = k.split(" - ", 1)
-        pd = _paper_diff(paper, a, b)
+        pa, pb = _paper_values(paper, a, b)
+        pd = None if pa is None or pb is None else pa - pb
         out.append(
             [
                 k,
                 "-" if pd is None else f"{pd:+.3f}",
-                f"{v['mean']:+.4f}",
+                sgn(v["mean"]),
                 ci(*v["ci95"]),
-                "-" if pd is None else verdict(pd, v["mean"], *v["ci95"], scale=_scale(res, b)),
+                "-" if pd is None else verdict(pd, v["mean"], *v["ci95"], scale=_scale(res, b), paper_rel=pd / pb),
             ]
         )
     return (
@@ -286,7 +311,7 @@ def pusht_table3_ablation(res: dict) -> str:
                     m,
                     f"w={chosen['loop_weight']:g}, c={chosen['loop_cauchy']:g}",
                     num(rows[prefix + m]["latent_rmse"], 4),
-                    f"{d['mean']:+.4f} {ci(*d['ci95'])}",
+                    f"{sgn(d['mean'])} {ci(*d['ci95'])}",
                 ]
             )
     return table(["kernel form", "method", "selected (val)", "latent RMSE", "minus No loop [95 % CI]"], out)
@@ -365,7 +390,7 @@ def wildgs_table2_orderings(res: dict) -> str:
             [
                 f"latent-only FG below open-loop, {label}",
                 paper,
-                f"{num(m, 3)} {ci(lo, hi, 3)}; lower in {wins} of {n} windows",
+                f"{sgn(m, 3)} {ci(lo, hi, 3)}; lower in {wins} of {n} windows",
                 verdict(-1, m, lo, hi, scale=sc),
             ]
         )
@@ -462,7 +487,7 @@ def wildgs_table4_orderings(res: dict) -> str:
             [
                 f"J-LAW alt. − {other}, endpoint error per window",
                 "negative on average",
-                f"{m:+.3f} {ci(lo, hi, 3)}; lower in {wins} of {n} windows",
+                f"{sgn(m, 3)} {ci(lo, hi, 3)}; lower in {wins} of {n} windows",
                 verdict(-1, m, lo, hi, scale=sc),
             ]
         )
@@ -541,7 +566,7 @@ def wildgs_fig2_orderings(res: dict) -> str:
             [
                 text,
                 "yes" if sign < 0 else "yes (Sec. III-C)",
-                f"{m:+.3f} {ci(lo, hi, 3)}; {a} lower in {wins} of {n} windows",
+                f"{sgn(m, 3)} {ci(lo, hi, 3)}; {a} lower in {wins} of {n} windows",
                 verdict(sign, m, lo, hi, scale=sc),
             ]
         )
@@ -550,7 +575,7 @@ def wildgs_fig2_orderings(res: dict) -> str:
         [
             "IRLS does not consistently improve latent RMSE",
             "yes",
-            f"{m:+.3f} {ci(lo, hi, 3)}; lower in {wins} of {n} windows",
+            f"{sgn(m, 3)} {ci(lo, hi, 3)}; lower in {wins} of {n} windows",
             "reproduces" if not (hi < 0) else "does not reproduce (IRLS lowers latent RMSE)",
         ]
     )
