@@ -1,0 +1,181 @@
+"""Whole-trajectory smoothing of TUM-layout sequences (`jlaw_gtsam.pipelines.sequence`), on tiny rendered ones."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import gtsam
+import h5py
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from sequences import copy_without_groundtruth, make_sequence, tiny_train_config  # noqa: E402
+
+from jlaw_gtsam.core.errors import JlawError  # noqa: E402
+from jlaw_gtsam.core.keys import X, Z  # noqa: E402
+from jlaw_gtsam.data.sequence import load_sequence  # noqa: E402
+from jlaw_gtsam.data.tum import read_trajectory  # noqa: E402
+from jlaw_gtsam.pipelines import sequence as sq  # noqa: E402
+from jlaw_gtsam.pipelines.sequence_train import train_tum  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("seq")
+    for i in range(3):
+        make_sequence(root / f"s{i}", index=i)
+    meta = train_tum([root / "s1", root / "s2"], root / "ckpt", tiny_train_config(), progress=False)
+    return root, meta
+
+
+def _prepared(root, **opts):
+    seq = load_sequence(root / "s0")
+    model = sq.load_sequence_model(root / "ckpt")
+    o = sq.SequenceOptions(**opts).validate()
+    return seq, model, o, sq.prepare(seq, model, o)
+
+
+def test_checkpoint_meta_has_training_metrics_and_calibration(data):
+    _, meta = data
+    m = meta["metrics"]
+    for k in ("pred_rms", "identity_rms", "decoder_rms", "heldout_decoder_rms", "loop_rms", "target_std"):
+        assert np.isfinite(m[k]), k
+    assert meta["metrics"]["heldout_decoder"]["method"] == "leave-one-sequence-out"
+    assert set(meta["metrics"]["heldout_decoder"]["per_sequence"]) == {"s1", "s2"}
+    s = meta["sigmas"]
+    assert s["couple"] == m["heldout_decoder_rms"] and len(s["mot"]) == 6 and len(s["loop_x"]) == 6
+    assert meta["places"]["min_gap"] == 10 and 0 < meta["places"]["loop"]["threshold"] < 1
+
+
+def test_the_graph_has_every_term_and_joint_matches_gtsam_lm(data):
+    root, _ = data
+    seq, model, opts, prep = _prepared(root, solver="joint")
+    assert len(prep.pose_loops) > 0 and len(prep.proposals) > 0 and len(prep.landmarks) > 0
+    fg = sq.FrameGraph(prep, model, opts)
+    graph, initial = fg.whole()
+    assert {"prior", "obs", "pred", "mot", "couple", "loop", "loop_x", "lmk"} <= set(graph.terms)
+    ours = sq.solve_batch(fg)
+    params = gtsam.LevenbergMarquardtParams()  # GTSAM's defaults: relative and absolute tolerance 1e-5
+    ref = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+    ref_poses = np.stack([ref.atPose3(X(t)).matrix() for t in range(fg.n)])
+    ref_lat = np.stack([ref.atVector(Z(t)) for t in range(fg.n)])
+    assert np.abs(ours.poses[:, :3, 3] - ref_poses[:, :3, 3]).max() < 1e-4
+    assert np.abs(ours.latents - ref_lat).max() < 5e-3  # both stop at a relative error change of 1e-5
+    assert abs(graph.error(ours.values) - graph.error(ref)) <= 1e-5 * graph.error(ref)
+
+
+def test_online_ends_within_a_centimetre_of_batch(data):
+    root, _ = data
+    seq, model, opts, prep = _prepared(root, solver="joint", online=True)
+    sol, online = sq.solve_online(sq.FrameGraph(prep, model, opts))
+    batch = sq.solve_batch(sq.FrameGraph(prep, model, sq.SequenceOptions(solver="joint")))
+    d = np.linalg.norm(sol.poses[:, :3, 3] - batch.poses[:, :3, 3], axis=1)
+    assert d.max() < 0.01 and d[-1] < 0.01
+    # the online estimate of each frame is the one available when it arrived: the first is at the anchor,
+    # the last is the smoother's estimate of the last frame before finishing
+    assert np.allclose(online["online_pose"][0], prep.anchor, atol=1e-3)
+    assert online["online_pose"].shape == (fg_n := len(prep.timestamps), 4, 4)
+    assert online["online_latent"].shape == (fg_n, model.latent_dim)
+    assert (online["online_step_seconds"] > 0).all()
+    assert 0 < sol.report["step_seconds_median"] <= sol.report["step_seconds_p95"]
+
+
+def test_marginals_match_gtsam_marginals(data):
+    root, _ = data
+    seq, model, opts, prep = _prepared(root, solver="joint")
+    fg = sq.FrameGraph(prep, model, opts)
+    sol = sq.solve_batch(fg)
+    ps, ls = sq.marginal_sigmas(sol.graph, sol.values, fg.n, True)
+    ref = gtsam.Marginals(sol.graph, sol.values)
+    for t in (0, fg.n // 2, fg.n - 1):
+        assert np.allclose(ps[t], np.sqrt(np.diag(ref.marginalCovariance(X(t)))), rtol=1e-6)
+        assert np.allclose(ls[t], np.sqrt(np.diag(ref.marginalCovariance(Z(t)))), rtol=1e-6)
+    assert ps[0, 3:].max() < 2e-3  # anchored by the prior
+    assert ps[-1, 3:].max() > ps[0, 3:].max()  # uncertainty grows away from the anchor
+
+
+def test_learned_loops_never_use_groundtruth(data, tmp_path):
+    root, _ = data
+    blind = copy_without_groundtruth(root / "s0", tmp_path / "s0")
+    outs = {}
+    for name, src in (("with", root / "s0"), ("without", blind)):
+        out = tmp_path / f"{name}.h5"
+        s = sq.smooth_sequence(
+            src, out, checkpoint=root / "ckpt", options=sq.SequenceOptions(solver="joint", anchor="identity")
+        )
+        outs[name] = (out, s)
+    with h5py.File(outs["with"][0]) as a, h5py.File(outs["without"][0]) as b:
+        for k in ("loops/proposals", "loops/pose_loops", "loops/relative", "landmarks/assignments", "pose"):
+            assert np.array_equal(a[k][()], b[k][()]), k
+        assert len(a["loops/pose_loops"]) > 0
+        assert "groundtruth" in a and "groundtruth" not in b
+    assert outs["without"][1]["metrics"] == {} and outs["with"][1]["metrics"]["smoothed"]["frames"] == 48
+
+
+def test_smooth_writes_every_frame_and_resumes(data, tmp_path, monkeypatch):
+    root, _ = data
+    out, traj = tmp_path / "o.h5", tmp_path / "o.txt"
+    calls = {"n": 0}
+    real = sq.IncrementalSmoother.step
+
+    def flaky(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == sq.ONLINE_CHUNK + 3:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(sq.IncrementalSmoother, "step", flaky)
+    opts = sq.SequenceOptions(solver="joint", online=True)
+    with pytest.raises(KeyboardInterrupt):
+        sq.smooth_sequence(root / "s0", out, checkpoint=root / "ckpt", trajectory=traj, options=opts)
+    side = tmp_path / "o.h5.partial"
+    assert not out.exists() and (side / "prepared.npz").is_file() and (side / "online.npz").is_file()
+    with pytest.raises(JlawError, match="--resume"):
+        sq.smooth_sequence(root / "s0", out, checkpoint=root / "ckpt", options=opts)
+    with pytest.raises(JlawError, match="other options"):
+        sq.smooth_sequence(
+            root / "s0", out, checkpoint=root / "ckpt", options=sq.SequenceOptions(solver="joint"), resume=True
+        )
+    s = sq.smooth_sequence(root / "s0", out, checkpoint=root / "ckpt", trajectory=traj, options=opts, resume=True)
+    assert s["solve"]["resumed_at"] == sq.ONLINE_CHUNK and not side.exists()
+    stamps, poses = read_trajectory(traj)
+    seq = load_sequence(root / "s0")
+    assert np.array_equal(np.round(stamps, 6), np.round(seq.timestamps, 6)) and len(poses) == len(seq)
+    with h5py.File(out) as f:
+        assert f["pose"].shape == (48, 4, 4) and f["pose_sigma"].shape == (48, 6)
+        assert f["latent_sigma"].shape == (48, 4) and f["online_pose"].shape == (48, 4, 4)
+        assert np.isfinite(f["online_step_seconds"][()]).all()
+        assert np.allclose(poses, f["pose"][()], atol=1e-6)
+    with pytest.raises(JlawError, match="exists"):
+        sq.smooth_sequence(root / "s0", out, checkpoint=root / "ckpt", options=opts)
+
+
+def test_pose_graph_baseline_has_no_latents(data, tmp_path):
+    root, _ = data
+    out = tmp_path / "pg.h5"
+    s = sq.smooth_sequence(root / "s0", out, checkpoint=root / "ckpt", options=sq.SequenceOptions(solver="pose-graph"))
+    with h5py.File(out) as f:
+        assert "latent" not in f and "latent_sigma" not in f and f["pose_sigma"].shape == (48, 6)
+    assert s["solve"]["terms"].keys() <= {"prior", "mot", "loop_x"}
+    m = s["metrics"]
+    assert m["smoothed"]["ate"] <= m["odometry"]["ate"]  # verified loops remove drift
+
+
+def test_landmark_assignments_follow_proposals_in_order():
+    props = [(0, 10, 0.9), (1, 12, 0.8), (10, 30, 0.9), (0, 31, 0.7)]
+    assert sq.landmark_assignments(props) == [(0, 0), (10, 0), (1, 1), (12, 1), (30, 0), (31, 0)]
+
+
+def test_options_are_validated():
+    for bad, match in (
+        ({"solver": "magic"}, "--solver"),
+        ({"lag": 5}, "--lag needs --online"),
+        ({"online": True, "lag": 1}, "at least 2"),
+        ({"online": True, "solver": "pose-only"}, "batch only"),
+        ({"anchor": "moon"}, "--anchor"),
+        ({"couple_sigma": -1.0}, "--couple-sigma"),
+    ):
+        with pytest.raises(JlawError, match=match):
+            sq.SequenceOptions(**bad).validate()
