@@ -84,3 +84,20 @@ def tiny_train_config():
         negatives_per_sequence=60,
         device="cpu",
     )
+
+
+def shared_data(tmp_path_factory) -> Path:
+    """Three tiny sequences s0 (to smooth), s1, s2 and a checkpoint ``ckpt`` trained on s1 and s2, made once per
+    test session (under pytest's base temporary directory) and shared by the test modules that ask."""
+    root = Path(tmp_path_factory.getbasetemp()) / "jlaw-sequences"
+    if (root / "ckpt" / "config.json").is_file():
+        return root
+    from jlaw_gtsam.pipelines.sequence_train import train_tum
+
+    root.mkdir(exist_ok=True)
+    for i in range(3):
+        if not (root / f"s{i}" / "odometry.txt").is_file():
+            shutil.rmtree(root / f"s{i}", ignore_errors=True)
+            make_sequence(root / f"s{i}", index=i)
+    train_tum([root / "s1", root / "s2"], root / "ckpt", tiny_train_config(), progress=False)
+    return root

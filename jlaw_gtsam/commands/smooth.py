@@ -1,29 +1,45 @@
-"""`jlaw smooth`: batch J-LAW smoothing of a PushT recording into a new HDF5 file of latents."""
+"""`jlaw smooth`: J-LAW smoothing of a PushT recording (windowed latent graphs) or of a TUM-layout SE(3)
+sequence directory (one pose + latent graph over the whole trajectory: `commands.smooth_sequences`)."""
 
 from __future__ import annotations
 
 import sys
 
+from jlaw_gtsam.commands import smooth_sequences
 from jlaw_gtsam.core.errors import JlawError
 
 
 def register(sub) -> None:
     p = sub.add_parser(
         "smooth",
-        help="smooth every step's latent of a recording with windowed latent factor graphs",
+        help="smooth a recording (windowed latent graphs) or a sequence directory (poses + latents, whole trajectory)",
         description="Encodes every frame with the checkpoint's frozen encoder (pixels are resized to its input "
         "size), cuts each episode into windows of --window frames at the checkpoint's frameskip "
         "(one chain per phase, so every raw step is covered once), solves each window's latent graph "
         "(observations where the mask keeps them + transitions [+ state revisit loops, landmarks, "
         "proprio coupling]) and writes OUT.h5 with a 'latent' column (one row per step, ep_len / "
         "ep_offset layout) and per-window metrics. The input is opened read-only; OUT.h5 appears "
-        "only when complete (finished windows are kept in OUT.h5.partial/ for --resume).",
+        "only when complete (finished windows are kept in OUT.h5.partial/ for --resume). A sequence "
+        "directory (rgb.txt, odometry.txt, ...) is smoothed as one graph over the whole trajectory "
+        "(see the sequence options below and docs/sequences.md).",
     )
-    p.add_argument("recording", metavar="RECORDING.h5", help="input recording (never modified)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.h5", help="output HDF5 file")
+    p.add_argument(
+        "inputs",
+        nargs="+",
+        metavar="INPUT",
+        help="recordings (RECORDING.h5) or sequence directories, never modified; several inputs need -o DIR",
+    )
+    p.add_argument(
+        "-o", "--output", required=True, metavar="OUT.h5", help="output HDF5 file (a directory for several inputs)"
+    )
     p.add_argument("--checkpoint", metavar="DIR", help="checkpoint directory (default: the shipped PushT one)")
     p.add_argument("--episodes", metavar="LIST", help="comma-separated episode indices (default: all)")
-    p.add_argument("--window", type=int, default=16, help="frames per window (default 16)")
+    p.add_argument(
+        "--window",
+        type=_window,
+        default=16,
+        help="frames per window (default 16), or 'all': one graph per episode (and frameskip phase)",
+    )
     p.add_argument(
         "--mask",
         default="none",
@@ -33,9 +49,10 @@ def register(sub) -> None:
     p.add_argument("--mask-seed", type=int, default=0, help="seed of random masks (default 0)")
     p.add_argument(
         "--loops",
-        choices=("none", "state"),
+        choices=("none", "state", "learned"),
         default="none",
-        help="latent loop factors: none (default) or state-derived revisits (needs a state column)",
+        help="latent loop factors: none (default), state-derived revisits (needs a state column) or learned "
+        "(the checkpoint's loop-proposal model on the observed latents; no state used)",
     )
     p.add_argument(
         "--landmarks", action="store_true", help="landmark variables of a place map built from the recording's states"
@@ -55,7 +72,19 @@ def register(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the finished windows of OUT.h5.partial/")
     p.add_argument("--force", action="store_true", help="replace OUT.h5 if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    smooth_sequences.add_sequence_arguments(p)
     p.set_defaults(handler=run)
+
+
+def _window(text: str):
+    if text == "all":
+        return "all"
+    import argparse
+
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of frames or 'all', got {text!r}") from None
 
 
 def _episodes(spec):
@@ -89,13 +118,16 @@ def run(args) -> int:
         loop_cauchy=args.loop_cauchy,
         max_iterations=args.max_iterations,
     ).validate()
+    if smooth_sequences.wants_dispatch(args):
+        workers = None if args.workers == 0 else args.workers
+        return smooth_sequences.run(args, {"episodes": _episodes(args.episodes), "options": opts}, workers)
 
     def say(msg):
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
 
     s = smooth_recording(
-        args.recording,
+        args.inputs[0],
         args.output,
         checkpoint=args.checkpoint,
         episodes=_episodes(args.episodes),

@@ -11,23 +11,20 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from sequences import copy_without_groundtruth, make_sequence, tiny_train_config  # noqa: E402
+from sequences import copy_without_groundtruth, shared_data  # noqa: E402
 
 from jlaw_gtsam.core.errors import JlawError  # noqa: E402
 from jlaw_gtsam.core.keys import X, Z  # noqa: E402
 from jlaw_gtsam.data.sequence import load_sequence  # noqa: E402
 from jlaw_gtsam.data.tum import read_trajectory  # noqa: E402
+from jlaw_gtsam.models.checkpoint import load_checkpoint  # noqa: E402
 from jlaw_gtsam.pipelines import sequence as sq  # noqa: E402
-from jlaw_gtsam.pipelines.sequence_train import train_tum  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("seq")
-    for i in range(3):
-        make_sequence(root / f"s{i}", index=i)
-    meta = train_tum([root / "s1", root / "s2"], root / "ckpt", tiny_train_config(), progress=False)
-    return root, meta
+    root = shared_data(tmp_path_factory)
+    return root, load_checkpoint(root / "ckpt").meta
 
 
 def _prepared(root, **opts):
