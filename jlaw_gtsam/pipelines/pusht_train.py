@@ -11,10 +11,13 @@ import torch
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.data.recording import Recording
-from jlaw_gtsam.data.windows import split_episodes
+from jlaw_gtsam.data.windows import Episode, split_episodes
 from jlaw_gtsam.models.checkpoint import save_checkpoint
 from jlaw_gtsam.models.encoder import encode, resize_frames
+from jlaw_gtsam.models.loops import LoopModel, choose_threshold, fit_loop_model
 from jlaw_gtsam.models.world_model import build_world_model
+from jlaw_gtsam.pipelines.places import loop_pairs
+from jlaw_gtsam.pipelines.pusht import WINDOW_LENGTH, make_windows
 from jlaw_gtsam.training.decoder import train_decoder
 from jlaw_gtsam.training.jepa import TrainConfig, evaluate_jepa, train_jepa
 
@@ -40,13 +43,15 @@ def train_pusht(
     say = say or (lambda m: None)
     torch.set_num_threads(int(threads))
     with Recording.open(recording, require=("pixels", "action", "proprio")) as rec:
+        has_state = "state" in rec.columns
         if rec.num_episodes < 3:
             raise JlawError(
                 f"{recording}: need at least 3 episodes for the train/val/test split, got {rec.num_episodes}"
             )
         split = split_episodes(rec, seed=split_seed)
         eps = np.concatenate([split.train, split.val])
-        parts = [rec.episode(int(e), ["pixels", "action", "proprio"]) for e in eps]
+        cols = ["pixels", "action", "proprio"] + (["state"] if has_state else [])
+        parts = [rec.episode(int(e), cols) for e in eps]
         n_train = len(split.train)
     ep_len = np.array([len(p["action"]) for p in parts])
     pixels = np.concatenate([p["pixels"] for p in parts])
@@ -117,9 +122,45 @@ def train_pusht(
         "decoder_val_mse": dval,
         "decoder_input": "proprio (agent xy, agent velocity)",
     }
+    meta = {"frameskip": frameskip, "train": info}
+    if has_state:  # the loop-proposal model `jlaw smooth --loops learned` uses (labels from the train states)
+        lm, lm_eval = train_loop_model(parts, z, ep_len, eps, n_train, frameskip, seed)
+        meta["loop_model"], info["loop_model"] = lm.to_dict(), lm_eval
+        say(f"loop model: threshold {lm.threshold:.2f}, val precision {lm_eval['val_precision']:.2f}")
     save_checkpoint(
         out,
         {"encoder": model.encoder, "predictor": model.predictor, "decoder": dec},
-        meta={"frameskip": frameskip, "train": info},
+        meta=meta,
     )
     return info
+
+
+def train_loop_model(parts, z, ep_len, eps, n_train: int, frameskip: int, seed: int) -> tuple[LoopModel, dict]:
+    """A loop-proposal model on 16-frame windows of the train episodes (state revisits as labels); its threshold
+    by F1 on the val episodes' windows."""
+    off = np.r_[0, np.cumsum(ep_len)[:-1]]
+    episodes = {
+        int(e): Episode(
+            int(e),
+            z[off[k] : off[k] + ep_len[k]],
+            np.asarray(parts[k]["action"], float),
+            None,
+            np.asarray(parts[k]["state"], float),
+        )
+        for k, e in enumerate(eps)
+    }
+    train_w = make_windows(episodes, WINDOW_LENGTH, frameskip, 4 * frameskip, [int(e) for e in eps[:n_train]])
+    val_w = make_windows(episodes, WINDOW_LENGTH, frameskip, 4 * frameskip, [int(e) for e in eps[n_train:]])
+    if not train_w:
+        raise JlawError(f"episodes too short for {WINDOW_LENGTH}-frame windows at frameskip {frameskip}")
+    lm = fit_loop_model(*loop_pairs(train_w, seed=seed))
+    vzi, vzj, vy = loop_pairs(val_w or train_w, seed=seed + 1)
+    lm.threshold = choose_threshold(lm, vzi, vzj, vy)
+    pred = lm.prob(vzi, vzj) >= lm.threshold
+    tp = int(np.sum(pred & (vy > 0)))
+    return lm, {
+        "threshold": lm.threshold,
+        "val_pairs": int(len(vy)),
+        "val_precision": tp / max(1, int(pred.sum())),
+        "val_recall": tp / max(1, int((vy > 0).sum())),
+    }

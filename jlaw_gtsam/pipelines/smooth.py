@@ -37,7 +37,9 @@ from jlaw_gtsam.core.parallel import map_windows
 from jlaw_gtsam.data.recording import Recording
 from jlaw_gtsam.data.windows import covering_windows, outage_mask, random_mask
 from jlaw_gtsam.eval.metrics import latent_rmse
-from jlaw_gtsam.pipelines.places import build_place_map, state_places
+from jlaw_gtsam.models.checkpoint import load_checkpoint
+from jlaw_gtsam.models.loops import LoopModel, propose_loops
+from jlaw_gtsam.pipelines.places import LOOP_GAP, build_place_map, state_places
 from jlaw_gtsam.pipelines.pusht import (
     load_episodes,
     load_model,
@@ -51,10 +53,10 @@ from jlaw_gtsam.pipelines.pusht import (
 
 @dataclass
 class SmoothOptions:
-    window: int = 16
+    window: int | str = 16  # frames per window, or "all": one window per episode (and phase)
     mask: str = "none"  # none | random:P | outage:N
     mask_seed: int = 0
-    loops: str = "none"  # none | state
+    loops: str = "none"  # none | state | learned (the checkpoint's loop model, on observed latents)
     landmarks: bool = False
     coupling: bool = False
     couple_weight: float = 3.0
@@ -65,11 +67,13 @@ class SmoothOptions:
     max_iterations: int = 30
 
     def validate(self) -> SmoothOptions:
-        if int(self.window) < 2:
+        if self.window != "all" and (isinstance(self.window, bool) or not isinstance(self.window, int)):
+            raise JlawError(f"--window must be a number of frames or 'all', got {self.window!r}")
+        if self.window != "all" and int(self.window) < 2:
             raise JlawError(f"--window must be at least 2 frames, got {self.window}")
-        parse_mask(self.mask, self.window, 0)
-        if self.loops not in ("none", "state"):
-            raise JlawError(f"--loops must be none or state, got {self.loops!r}")
+        parse_mask(self.mask, 2 if self.window == "all" else int(self.window), 0)
+        if self.loops not in ("none", "state", "learned"):
+            raise JlawError(f"--loops must be none, state or learned, got {self.loops!r}")
         for name in ("couple_weight", "loop_weight", "loop_cauchy"):
             if not getattr(self, name) > 0:
                 raise JlawError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
@@ -80,6 +84,14 @@ class SmoothOptions:
         if self.max_iterations < 1:
             raise JlawError(f"--max-iterations must be at least 1, got {self.max_iterations}")
         return self
+
+    @property
+    def frames(self) -> int:
+        """Frames per window (``window='all'``: longer than any episode, so each phase chain is one window)."""
+        return WHOLE_EPISODE if self.window == "all" else int(self.window)
+
+
+WHOLE_EPISODE = 10**9
 
 
 def parse_mask(spec: str, length: int, seed: int) -> np.ndarray:
@@ -114,6 +126,8 @@ def smooth_job(item) -> dict:
     t0 = time.perf_counter()
     model = load_model(item["checkpoint"])
     w, obs = item["window"], item["observed"]
+    if item.get("loop_model") is not None:  # learned proposals among the observed frames' latents
+        item["loops"] = propose_loops(LoopModel.from_dict(item["loop_model"]), w.targets, obs, min_gap=LOOP_GAP)
     z, rep = solve_window(
         model,
         w,
@@ -154,8 +168,10 @@ def smooth_recording(
     force: bool = False,
     progress=None,
     say=None,
+    ray_address: str | None = None,
 ) -> dict:
-    """Smooth ``input_path`` into ``output_path``; returns a summary dict."""
+    """Smooth ``input_path`` into ``output_path``; returns a summary dict. ``ray_address``: solve the windows
+    on Ray (see `jlaw_gtsam.core.parallel.map_windows`) instead of ``workers`` processes."""
     say = say or (lambda m: None)
     opts = (options or SmoothOptions()).validate()
     inp, out = Path(input_path), Path(output_path)
@@ -182,6 +198,13 @@ def smooth_recording(
             raise JlawError(f"{inp}: state loops and landmarks need a state column")
         if opts.coupling and model.decoder is None:
             raise JlawError(f"checkpoint {ckpt} has no decoder: --coupling needs one")
+        loop_model = None
+        if opts.loops == "learned":
+            loop_model = load_checkpoint(ckpt).meta.get("loop_model")
+            if not isinstance(loop_model, dict):
+                raise JlawError(
+                    f"checkpoint {ckpt} has no loop model (meta 'loop_model'); train one with 'jlaw train pusht'"
+                )
         say(f"encoding {len(eps)} episode(s) of {inp.name} with {ckpt.name}")
         data = load_episodes(rec, model, eps)
     k = model.frameskip
@@ -192,7 +215,7 @@ def smooth_recording(
                 f"{inp}: episode {e} has {len(data[e].action)} steps; smoothing at frameskip {k} needs "
                 f"at least {2 * k} (two frames in every phase)"
             )
-        for phi, s, L in covering_windows(len(data[e].action), opts.window, k):
+        for phi, s, L in covering_windows(len(data[e].action), opts.frames, k):
             w = pusht_window(data[e], phi + k * s, L, k)
             if w is None:
                 raise JlawError(f"{inp}: episode {e} has NaN or Inf actions inside a window at step {phi + k * s}")
@@ -262,12 +285,13 @@ def smooth_recording(
                 "prototypes": protos if lmks else None,
                 "coupling": opts.coupling,
                 "max_iterations": opts.max_iterations,
+                "loop_model": loop_model,
                 "sidecar": str(sidecar),
                 "index": i,
             }
         )
     say(f"smoothing {len(items)} window(s) of {opts.window} frames (frameskip {k})")
-    map_windows(smooth_job, items, workers=workers, progress=progress)
+    map_windows(smooth_job, items, workers=workers, ray_address=ray_address, progress=progress)
 
     # assemble
     D = model.latent_dim
