@@ -39,14 +39,15 @@ def add_sequence_arguments(p) -> None:
         "--online",
         action="store_true",
         help="feed the frames one at a time to iSAM2; writes online_* datasets (the estimate of each frame when "
-        "it arrived) and per-step latencies; the final trajectory is iSAM2's joint optimum",
+        "it arrived) and per-step latencies; the final trajectory is the joint optimum (batch LM from iSAM2's "
+        "last estimate)",
     )
     g.add_argument("--lag", type=int, metavar="N", help="with --online: a fixed-lag smoother over the last N frames")
     g.add_argument(
         "--relinearize-threshold",
         type=float,
-        default=0.01,
-        help="with --online: iSAM2 relinearizes a variable whose update exceeds this (default 0.01)",
+        default=0.1,
+        help="with --online: iSAM2 relinearizes a variable whose update exceeds this (default 0.1)",
     )
     g.add_argument(
         "--relinearize-skip",

@@ -31,8 +31,9 @@ factors alone, z_t = h(x_t)), ``pose-graph`` (prior + odometry + verified pose
 loops: the classical baseline on the same data, no latents). ``online``
 feeds the frames one at a time to `IncrementalSmoother` (iSAM2, or its
 fixed-lag smoother with ``lag``), keeps the estimate of every frame as it was
-when the frame arrived, and ends with the smoother's `finish` (the joint
-optimum: compare it with ``--solver joint``).
+when the frame arrived, and ends with batch LM on the whole graph started at
+iSAM2's last estimate (the joint optimum: compare it with ``--solver joint``;
+with a lag, each frame's last estimate before it left the window).
 
 Uncertainty: ``pose_sigma`` (N, 6: rad, rad, rad, m, m, m in the pose's own
 frame, GTSAM's tangent) and ``latent_sigma`` (N, D): marginal standard
@@ -91,10 +92,6 @@ ANCHORS = ("auto", "groundtruth", "identity")
 FORMAT = "jlaw-smoothed-sequence/1"
 #: online progress is saved to the sidecar every this many frames (for --resume)
 ONLINE_CHUNK = 25
-#: `IncrementalSmoother.finish` settings at the end of an online pass: a few exact iSAM2 updates reach the
-#: batch optimum to well under a millimetre (each one relinearizes every factor, the slow part)
-FINISH_UPDATES = 5
-FINISH_TOLERANCE = 1e-5
 
 
 # ---------------------------------------------------------------- options and model
@@ -116,7 +113,9 @@ class SequenceOptions:
     loop_cauchy: float = 1.0
     obs_sigma: float | None = None  # None: 0.5 x the checkpoint's prediction sigma
     couple_sigma: float | None = None  # None: the checkpoint's held-out h(x) RMS
-    relinearize_threshold: float = 0.01
+    #: iSAM2's relinearization threshold: the latents are of unit scale, and at GTSAM's usual 0.01 every step
+    #: relinearizes nearly every learned factor of the chain (each one a Python callback)
+    relinearize_threshold: float = 0.1
     relinearize_skip: int = 1
     max_iterations: int = 100
 
@@ -485,14 +484,20 @@ def solve_online(
     say: Say | None = None,
 ) -> tuple[Solution, dict]:
     """Feed the frames one at a time; returns the final solution and the per-frame online arrays
-    (``online_pose``, ``online_latent``, ``online_step_seconds``)."""
-    n, lat = fg.n, fg.opts.with_latents
+    (``online_pose``, ``online_latent``, ``online_step_seconds``).
+
+    Without a lag the final solution is batch LM on the whole graph started from the smoother's last estimate
+    (the joint optimum, reached in a few iterations from there). With a lag, each frame's final estimate is its
+    last one before the fixed-lag smoother marginalised it, and factors that reach further back than the lag
+    (old loops and landmark members) cannot be added: they are dropped and counted."""
+    n, lat, lag = fg.n, fg.opts.with_latents, fg.opts.lag
     sm = _start_smoother(fg)
     online_pose = np.zeros((n, 4, 4))
     online_lat = np.zeros((n, fg.model.latent_dim)) if lat else None
+    last_pose_est, last_lat_est = np.zeros((n, 4, 4)), (np.zeros((n, fg.model.latent_dim)) if lat else None)
     secs = np.zeros(n)
-    start = 0
-    if resume is not None:  # restart from the saved estimate of frames < k, all their factors in one update
+    start, dropped = 0, 0
+    if resume is not None and lag is None:  # restart from the saved estimate of frames < k, in one update
         start = int(resume["done"])
         online_pose[:start] = resume["online_pose"][:start]
         secs[:start] = resume["online_step_seconds"][:start]
@@ -517,32 +522,40 @@ def solve_online(
 
         bar = tqdm(total=n, initial=start, unit="frame", desc="online", dynamic_ncols=True, leave=False)
     last_pose = online_pose[start - 1] if start else None
+    window: set[int] = set()
     try:
         for t in range(start, n):
             g, v = Graph(), gtsam.Values()
             guess = None if last_pose is None else last_pose @ fg.prep.odometry[t - 1]
             fg.step(t, g, v, guess)
+            if lag is not None:  # only factors on variables still in the window (or new) can be added
+                g, d = _within(g, window | set(v.keys()))
+                dropped += d
             t0 = time.perf_counter()
-            out = sm.step(g, v, float(t), estimate="new")
+            out = sm.step(g, v, float(t), estimate="new" if lag is None else "all")
             secs[t] = time.perf_counter() - t0
             online_pose[t] = out.atPose3(X(t)).matrix()
             last_pose = online_pose[t]
             if lat:
                 online_lat[t] = out.atVector(Z(t))
+            if lag is not None:
+                window = set(out.keys())
+                for k in window:
+                    sym = gtsam.Symbol(k)
+                    if sym.chr() == ord("x"):
+                        last_pose_est[sym.index()] = out.atPose3(k).matrix()
+                    elif sym.chr() == ord("z"):
+                        last_lat_est[sym.index()] = out.atVector(k)
             if bar is not None:
                 bar.update(1)
-            if sidecar is not None and ((t + 1) % ONLINE_CHUNK == 0) and t + 1 < n:
+            if lag is None and sidecar is not None and ((t + 1) % ONLINE_CHUNK == 0) and t + 1 < n:
                 _save_online(sidecar, sm, t + 1, online_pose, online_lat, secs)
     finally:
         if bar is not None:
             bar.close()
-    t0 = time.perf_counter()
-    est = sm.finish(max_updates=FINISH_UPDATES, tolerance=FINISH_TOLERANCE)
-    finish_s = time.perf_counter() - t0
     srt = np.sort(secs[start:])
     report = {
-        "method": "online (iSAM2)" if fg.opts.lag is None else f"online (fixed lag {fg.opts.lag})",
-        "finish_seconds": finish_s,
+        "method": "online (iSAM2)" if lag is None else f"online (fixed lag {lag})",
         "step_seconds_median": float(np.median(srt)) if len(srt) else float("nan"),
         "step_seconds_p95": float(srt[min(len(srt) - 1, max(0, math.ceil(0.95 * len(srt)) - 1))])
         if len(srt)
@@ -551,13 +564,35 @@ def solve_online(
         "resumed_at": start,
         "relinearize_threshold": fg.opts.relinearize_threshold,
         "relinearize_skip": fg.opts.relinearize_skip,
+        "dropped_factors": dropped,
     }
-    sol = _solution(fg, est, report, None)
+    t0 = time.perf_counter()
+    if lag is None:
+        graph, _ = fg.whole()
+        params = LMParams(max_iterations=fg.opts.max_iterations)
+        est, rep = optimize(graph, sm.estimate(), params)
+        report.update(finish_iterations=int(rep.iterations), final_error=float(rep.final_error))
+        sol = _solution(fg, est, report, graph)
+    else:
+        sol = Solution(last_pose_est, last_lat_est, None, report)
+    report["finish_seconds"] = time.perf_counter() - t0
     sol.smoother = sm
     online = {"online_pose": online_pose, "online_step_seconds": secs}
     if lat:
         online["online_latent"] = online_lat
     return sol, online
+
+
+def _within(graph: Graph, keys: set) -> tuple[Graph, int]:
+    """The factors of ``graph`` whose variables are all in ``keys``, and how many were left out."""
+    out, dropped = Graph(), 0
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if all(k in keys for k in f.keys()):
+            out.add(f, graph.term(i))
+        else:
+            dropped += 1
+    return out, dropped
 
 
 def _save_online(sidecar: Path, sm: IncrementalSmoother, done: int, pose, lat, secs) -> None:

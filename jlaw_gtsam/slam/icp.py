@@ -34,6 +34,10 @@ COVARIANCE_FLOOR = (1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3)
 MAX_SIGMA = 10.0
 #: the pairing distance gate shrinks by this factor per iteration, from max_distance down to min_distance
 GATE_DECAY = 0.7
+#: the residual standard deviation assumed at least (m): perfect synthetic depth must not give zero covariance
+RESIDUAL_FLOOR = 5e-4
+#: converged when a Gauss-Newton step is shorter than this (rad and m together) at the final gate
+CONVERGED_STEP = 2e-5
 
 
 @dataclass
@@ -161,15 +165,16 @@ def icp(
         H = Aw.T @ A
         x = np.linalg.solve(H + 1e-9 * np.eye(6), -Aw.T @ r)
         T = se3_exp(x) @ T
-        if np.linalg.norm(x) < 1e-7 and gate <= min_distance:
+        if np.linalg.norm(x) < CONVERGED_STEP and gate <= min_distance:
             converged = True
             break
     # covariance at the final estimate (left perturbation), then in the measurement's right tangent
     dof = max(1.0, float(w.sum()) - 6.0)
-    s2 = float(np.sum(w * r**2) / dof)
+    s2 = max(float(np.sum(w * r**2) / dof), RESIDUAL_FLOOR**2)
     evals, evecs = np.linalg.eigh(H)
-    inv = np.where(evals > 1e-12, 1.0 / np.maximum(evals, 1e-12), MAX_SIGMA**2 / max(s2, 1e-12))
-    cov_left = s2 * (evecs * inv) @ evecs.T
+    seen = evals > 1e-9 * max(float(evals[-1]), 1e-300)  # directions the geometry constrains at all
+    inv = np.where(seen, s2 / np.maximum(evals, 1e-300), MAX_SIGMA**2)
+    cov_left = (evecs * inv) @ evecs.T
     Ad = _adjoint(_inverse(T))
     cov = Ad @ cov_left @ Ad.T
     cov = 0.5 * (cov + cov.T) + np.diag(np.square(COVARIANCE_FLOOR))

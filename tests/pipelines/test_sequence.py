@@ -176,3 +176,16 @@ def test_options_are_validated():
     ):
         with pytest.raises(JlawError, match=match):
             sq.SequenceOptions(**bad).validate()
+
+
+def test_fixed_lag_drops_factors_older_than_the_lag(data, tmp_path):
+    root, _ = data
+    out = tmp_path / "lag.h5"
+    s = sq.smooth_sequence(
+        root / "s0", out, checkpoint=root / "ckpt", options=sq.SequenceOptions(solver="joint", online=True, lag=8)
+    )
+    assert s["solve"]["method"] == "online (fixed lag 8)" and s["solve"]["dropped_factors"] > 0
+    with h5py.File(out) as f:
+        assert np.isfinite(f["pose"][()]).all() and np.isfinite(f["online_pose"][()]).all()
+        sig = f["pose_sigma"][()]
+        assert np.isnan(sig[0]).all() and np.isfinite(sig[-1]).all()  # marginalised frames have no marginal left
