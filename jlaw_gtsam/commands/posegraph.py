@@ -158,6 +158,8 @@ def run(args: argparse.Namespace) -> int:
             raise JlawError(f"{args.output}: is a directory")
 
     path = args.input if args.input is not None else g2o.default_dataset()
+    if args.output is not None:
+        g2o.check_not_input(path, args.output)  # before loading, and never after the optimisation
     t_load = time.perf_counter()
     pg = g2o.load_pose_graph(path)
     t_load = time.perf_counter() - t_load

@@ -14,13 +14,15 @@ import math
 import os
 import re
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.io import create_temp_beside
 
 # Prior on the first pose, as GTSAM's own examples do (Pose3SLAMExample_g2o.py /
 # Pose2SLAMExample_g2o.py): variances, in GTSAM tangent order (rotation first for Pose3,
@@ -145,9 +147,10 @@ def _read_text(path: str) -> str:
         raise JlawError(f"{path}: line {line}: not a text file (undecodable byte)") from None
 
 
-def _parse(path: str):
-    """Validate the whole file; return (is3d, vertex ids with their lines, edges, 2D noise format)."""
-    text = _read_text(path)
+def _parse(path: str, text: str | None = None):
+    """Validate the whole file (``text``: its contents, already read); return (is3d, vertex ids with their
+    lines, edges, 2D noise format)."""
+    text = _read_text(path) if text is None else text
     dim_seen: tuple[int, str, int] | None = None  # (dim, tag, line) of the first pose record
     vertices: dict[int, int] = {}
     edges: list[_Edge] = []
@@ -353,13 +356,8 @@ CITY10000_ODOMETRY_SIGMAS = (1.0 / 30.0, 1.0 / 30.0, 1.0 / 100.0)
 CITY10000_PRIOR_SIGMAS = (1e-4, 1e-4, 1e-4)
 
 
-def _looks_like_city10000(path: str) -> bool:
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(4096).decode("utf-8", "replace").splitlines()
-    except OSError:
-        return False
-    for line in head:
+def _looks_like_city10000(text: str) -> bool:
+    for line in text[:4096].splitlines():
         toks = line.split()
         if not toks or toks[0].startswith("#"):
             continue
@@ -369,10 +367,11 @@ def _looks_like_city10000(path: str) -> bool:
     return False
 
 
-def load_city10000(path: str, max_edges: int | None = None) -> PoseGraph:
-    """GTSAM's City10000 multi-hypothesis file as a classical 2D pose graph (first hypothesis per edge)."""
+def load_city10000(path: str, max_edges: int | None = None, text: str | None = None) -> PoseGraph:
+    """GTSAM's City10000 multi-hypothesis file as a classical 2D pose graph (first hypothesis per edge);
+    ``text``: the file's contents when they are already read."""
     path = os.fspath(path)
-    text = _read_text(path)
+    text = _read_text(path) if text is None else text
     edges: list[tuple[int, int, gtsam.Pose2]] = []
     for lineno, raw in enumerate(text.split("\n"), start=1):
         toks = raw.split()
@@ -416,6 +415,21 @@ def load_city10000(path: str, max_edges: int | None = None) -> PoseGraph:
     )
 
 
+@contextmanager
+def _regular_file(path: str, text: str) -> Iterator[str]:
+    """``path`` itself when it is a regular file, else (a pipe, a device) a temporary copy of ``text``."""
+    if os.path.isfile(path):
+        yield path
+        return
+    fd, tmp = tempfile.mkstemp(suffix=".g2o")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        yield tmp
+    finally:
+        os.unlink(tmp)
+
+
 def load_pose_graph(path: str, prior_variances: Sequence[float] | None = None) -> PoseGraph:
     """Read a g2o or TORO pose graph (2D or 3D, detected from its records) and add a prior on the
     first (lowest-key) pose at its initial value.
@@ -426,19 +440,21 @@ def load_pose_graph(path: str, prior_variances: Sequence[float] | None = None) -
     (rotation first), (1e-6, 1e-6, 1e-8) for Pose2.
     """
     path = os.fspath(path)
-    if _looks_like_city10000(path):
-        return load_city10000(path)
-    is3d, vertices, edges, noise2d = _parse(path)
+    text = _read_text(path)  # read once: a pipe (``/dev/stdin``) cannot be read again
+    if _looks_like_city10000(text):
+        return load_city10000(path, text=text)
+    is3d, vertices, edges, noise2d = _parse(path, text)
     keys = sorted(vertices) if vertices else sorted({k for e in edges for k in (e.i, e.j)})
     _check_connected(path, keys, edges)
 
-    try:
-        if is3d or noise2d == "g2o":
-            graph, values = gtsam.readG2o(path, is3d)
-        else:
-            graph, values = gtsam.load2D(path, None, 0, False, True, gtsam.NoiseFormat.NoiseFormatTORO)
-    except (RuntimeError, ValueError) as exc:
-        raise JlawError(f"{path}: GTSAM could not read it: {gtsam_message(exc)}") from None
+    with _regular_file(path, text) as readable:  # GTSAM reads the file itself, by name
+        try:
+            if is3d or noise2d == "g2o":
+                graph, values = gtsam.readG2o(readable, is3d)
+            else:
+                graph, values = gtsam.load2D(readable, None, 0, False, True, gtsam.NoiseFormat.NoiseFormatTORO)
+        except (RuntimeError, ValueError) as exc:
+            raise JlawError(f"{path}: GTSAM could not read it: {gtsam_message(exc)}") from None
     if graph.size() != len(edges):
         raise JlawError(f"{path}: GTSAM read {graph.size()} edges but the file has {len(edges)}")
     if vertices and values.size() != len(vertices):
@@ -460,6 +476,7 @@ def load_pose_graph(path: str, prior_variances: Sequence[float] | None = None) -
 def write_pose_graph(pg: PoseGraph, values: gtsam.Values, out_path: str) -> str:
     """Write `values` as vertices and the file's edges (not the added prior) as a g2o file,
     atomically (temporary file in the same directory, then os.replace). Returns the path.
+    ``out_path`` must not be the file the graph was read from (also through links).
 
     GTSAM's `writeG2o` prints only 6 significant digits, which would move optimised poses by up
     to ~1e-4 m on a map tens of metres wide; this writer emits the same records (VERTEX_SE2 /
@@ -472,8 +489,9 @@ def write_pose_graph(pg: PoseGraph, values: gtsam.Values, out_path: str) -> str:
         raise JlawError(f"{out_path}: directory {directory} does not exist")
     if os.path.isdir(out_path):
         raise JlawError(f"{out_path}: is a directory")
+    check_not_input(pg.path, out_path)
     lines = _g2o_lines(pg, values)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(out_path) + ".", suffix=".tmp")
+    fd, tmp = create_temp_beside(out_path)  # mode 0o666 & ~umask, as the user expects of a new file
     try:
         with os.fdopen(fd, "w", encoding="ascii") as fh:
             fh.write("\n".join(lines))
@@ -494,6 +512,16 @@ def write_pose_graph(pg: PoseGraph, values: gtsam.Values, out_path: str) -> str:
             pass
         raise
     return out_path
+
+
+def check_not_input(in_path: str, out_path: str) -> None:
+    """Refuse an output that is the input file (the same file by ``os.path.samefile``: links, ``..``)."""
+    try:
+        same = os.path.exists(out_path) and os.path.samefile(in_path, out_path)
+    except OSError:
+        same = False
+    if same:
+        raise JlawError(f"{out_path}: is the input file {in_path}; write the optimised graph to another file")
 
 
 def _fmt(x: float) -> str:
@@ -556,6 +584,7 @@ __all__ = [
     "load_pose_graph",
     "load_city10000",
     "write_pose_graph",
+    "check_not_input",
     "gtsam_message",
     "relative_pose",
     "value_at",

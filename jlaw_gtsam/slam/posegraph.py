@@ -4,8 +4,9 @@ Both return ``(values, SolveReport)`` like every solver of the package.
 Batch is GTSAM's own ``LevenbergMarquardtOptimizer`` (progress through its
 ``iterationHook``); incremental feeds the graph pose by pose to
 `jlaw_gtsam.solvers.incremental.IncrementalSmoother`, the package's iSAM2 driver.
-A solve whose error is not finite, or that ends above where it started, is
-an error, not a result.
+A solve whose error is not finite, that ends above where it started, or in
+which LM could not take a single step (GTSAM then reports "converged" on the
+unchanged error), is an error, not a result.
 """
 
 from __future__ import annotations
@@ -62,6 +63,13 @@ def solve_batch(
     seconds = time.perf_counter() - t0
     final_error = float(pg.graph.error(values))
     _check_solution(pg, initial_error, final_error, "LM")
+    if initial_error > 0 and not final_error < initial_error and opt.lambda_() >= params.getlambdaUpperBound():
+        # GTSAM's LM swallows an indeterminate or overflowing linear system: it raises lambda to its bound,
+        # takes no step and then reports "converged" on the unchanged error
+        raise JlawError(
+            f"{pg.path}: Levenberg-Marquardt could not take a single step from error {initial_error:.6g} "
+            "(the linear system is singular or overflows; are the information matrices too large?)"
+        )
     iterations = int(opt.iterations())
     converged = iterations < max_iterations or (
         len(history) >= 2 and gtsam.checkConvergence(params, history[-2], history[-1])
