@@ -18,8 +18,19 @@ action        (N, A) float    action taken at the step (PushT: target xy)
 proprio       (N, 4) float    agent x, y, vx, vy
 state         (N, 7) float    agent x, y, block x, y, block angle, agent vx, vy
 episode_idx   (N,) int        the episode id of each row (``ep_idx`` is read too)
-step_idx      (N,) int        0, 1, ... within each episode
+step_idx      (N,) int        s0, s0 + 1, ... within each episode (optional)
 ============  ==============  ================================================
+
+``step_idx`` counts up by one within each episode from the episode's first
+value ``s0 >= 0``: this writer starts at 0, stable-worldmodel 0.1.1's recorder at
+1 (it drops the reset observation). A gap or a repeat is an error; a file
+without ``step_idx`` is read as well.
+
+Every dataset, ``ep_len`` and ``ep_offset`` included, is written chunked with
+an unlimited first axis (``maxshape=(None, ...)``), as stable-worldmodel writes
+them, so that its ``HDF5Writer(path, mode="append")`` can add episodes to our
+files. No file attribute counts episodes or steps (an append could not keep it
+up to date): ``ep_len`` is the only count.
 
 Other per-step columns (``reward``, ``terminated``, ...) are kept and returned
 as they are. stable-worldmodel records no action after an episode's last
@@ -29,8 +40,10 @@ anywhere else is an error naming the column, row, episode and step.
 
 Files written with compression need no plugin (gzip and lzf are built into
 HDF5, ``"blosc"`` uses ``hdf5plugin``); files with plugin filters, like the
-official one (Blosc/LZ4), are opened after ``import hdf5plugin``, which
-``Recording.open`` does.
+official ``pusht_expert_train.h5`` (Blosc/LZ4), are opened after
+``import hdf5plugin``, which ``Recording.open`` does. stable-worldmodel 0.1.1's
+own writer (``HDF5Writer``, and ``World.collect``) writes uncompressed datasets,
+one row per chunk.
 
 Pure numpy / h5py: nothing here knows of GTSAM.
 """
@@ -56,6 +69,10 @@ ALIASES = {"ep_idx": "episode_idx"}
 STATE_FIELDS = ("agent_x", "agent_y", "block_x", "block_y", "block_angle", "agent_vx", "agent_vy")
 PROPRIO_FIELDS = ("agent_x", "agent_y", "agent_vx", "agent_vy")
 COMPRESSIONS = (None, "gzip", "lzf", "blosc")
+#: rows per chunk of ep_len / ep_offset (stable-worldmodel's writer lets h5py choose; 1024 for these)
+INDEX_CHUNK = 1024
+#: the largest first step_idx of an episode (so that first + step never overflows int64)
+MAX_FIRST_STEP = 2**62
 #: float columns at most this large are checked for NaN/Inf when the file is opened,
 #: larger ones episode by episode when they are read
 EAGER_CHECK_BYTES = 256 * 2**20
@@ -67,7 +84,7 @@ _DESCRIPTIONS = {
     "proprio": "agent x, agent y, agent vx, agent vy",
     "state": "agent x, agent y, block x, block y, block angle, agent vx, agent vy",
     "episode_idx": "episode id of the row",
-    "step_idx": "step within the episode, from 0",
+    "step_idx": "step within the episode (this writer counts from 0)",
 }
 
 
@@ -97,8 +114,8 @@ def _check_column_type(where: str, name: str, dtype, shape) -> None:
     """Dtype and trailing-shape rules of the known columns (``shape`` includes the row axis)."""
     got = f"{np.dtype(dtype) if dtype.kind != 'O' else dtype} {tuple(shape)}"
     if name == "pixels":
-        if np.dtype(dtype) != np.uint8 or _pixel_layout(shape) is None:
-            raise JlawError(f"{where}: column 'pixels' must be uint8 of shape (N, H, W, 3), got {got}")
+        if np.dtype(dtype) != np.uint8 or _pixel_layout(shape) is None or 0 in tuple(shape[1:]):
+            raise JlawError(f"{where}: column 'pixels' must be uint8 of shape (N, H, W, 3) with H, W >= 1, got {got}")
     elif name == "action":
         if not _is_float(dtype) or len(shape) != 2 or shape[1] < 1:
             raise JlawError(f"{where}: column 'action' must be float of shape (N, A), got {got}")
@@ -318,26 +335,38 @@ class RecordingWriter:
             row = int(np.flatnonzero(ep != ep[0])[0])
             raise JlawError(f"{where}: column 'episode_idx' step {row} is {ep[row]}, its first step has {ep[0]}")
         steps = cols["step_idx"]
-        wrong = np.flatnonzero(steps != np.arange(length))
+        first = int(steps[0])
+        if not 0 <= first <= MAX_FIRST_STEP:
+            raise JlawError(f"{where}: column 'step_idx' starts at {first}; it must start between 0 and 2**62")
+        wrong = np.flatnonzero(steps != first + np.arange(length, dtype=np.int64))
         if wrong.size:
             row = int(wrong[0])
-            raise JlawError(f"{where}: column 'step_idx' step {row} is {steps[row]}, expected {row}")
+            raise JlawError(
+                f"{where}: column 'step_idx' step {row} is {steps[row]}, expected {first + row} (a gap or a "
+                "repeat: steps count up by one from the episode's first)"
+            )
 
     def _finish(self) -> None:
         if not self._lengths:
             raise JlawError(f"{self.path}: no episodes to write")
         f = self._file
         lengths = np.asarray(self._lengths, dtype=np.int32)
-        f.create_dataset("ep_len", data=lengths, dtype=np.int32)
-        f.create_dataset("ep_offset", data=np.r_[0, np.cumsum(lengths)[:-1]].astype(np.int64), dtype=np.int64)
+        write_index(f, lengths)
         for key, value in self.attrs.items():
             f.attrs[key] = _attr_value(value)
-        f.attrs.setdefault("num_episodes", len(lengths))
-        f.attrs.setdefault("num_steps", int(lengths.sum()))
         f.attrs.setdefault("layout", "stable-worldmodel hdf5 (flat columns + ep_len/ep_offset)")
         self._close_file()
         if self.validate:  # the same checks a reader makes, on the finished temporary file
             Recording.open(self._tmp, require=self.require, name=str(self.path)).close()
+
+
+def write_index(f: h5py.File, lengths) -> None:
+    """``ep_len`` (int32) and ``ep_offset`` (int64) of an open file, chunked and resizable (``maxshape=(None,)``)
+    like every column, so that stable-worldmodel's ``HDF5Writer(mode="append")`` can grow them."""
+    lengths = np.asarray(lengths, dtype=np.int32)
+    offsets = np.r_[0, np.cumsum(lengths, dtype=np.int64)[:-1]].astype(np.int64)
+    for name, values in (("ep_len", lengths), ("ep_offset", offsets)):
+        f.create_dataset(name, data=values, maxshape=(None,), chunks=(INDEX_CHUNK,))
 
 
 def _attr_value(value):
@@ -496,8 +525,6 @@ class Recording:
             raise JlawError(f"{where}: 'ep_len' has {ep_len.shape[0]} entries but 'ep_offset' has {ep_offset.shape[0]}")
         if ep_len.shape[0] == 0:
             raise JlawError(f"{where}: the file has no episodes ('ep_len' is empty)")
-        lengths = ep_len[()].astype(np.int64)
-        offsets = ep_offset[()].astype(np.int64)
 
         names: dict[str, str] = {}
         for key in datasets:
@@ -525,7 +552,9 @@ class Recording:
                 + ", ".join(f"'{c}' has {rows[c]} rows" for c in odd)
                 + f", the other columns {ref}"
             )
-        n = next(iter(rows.values())) if rows else int(lengths.sum())
+        if not rows:
+            raise JlawError(f"{where}: the file has no per-step columns (only {', '.join(sorted(datasets))})")
+        n = next(iter(rows.values()))
 
         pixel_layout = None
         for c, k in names.items():
@@ -534,6 +563,7 @@ class Recording:
             if c == "pixels":
                 pixel_layout = _pixel_layout(ds.shape)
 
+        lengths, offsets = _bounded_index(where, ep_len[()], ep_offset[()], n, min_episode_len)
         short = np.flatnonzero(lengths < min_episode_len)
         expected = np.r_[0, np.cumsum(lengths)[:-1]]
         shifted = np.flatnonzero(offsets != expected)
@@ -585,10 +615,28 @@ class Recording:
                 raise JlawError(f"{where}: column '{col}': episodes {eps[0]} and {eps[1]} share the id {dup}")
         if "step_idx" in names:
             steps = datasets[names["step_idx"]][()]
-            wrong = np.flatnonzero(steps != step_of_row)
+            if steps.dtype.kind == "u":  # compared as int64 below (uint64 against int64 would compare as floats)
+                big = np.flatnonzero(steps > np.uint64(MAX_FIRST_STEP + n))
+                if big.size:
+                    r = int(big[0])
+                    raise JlawError(f"{where}: column 'step_idx' {at(r)} is {steps[r]}, larger than any step index")
+                steps = steps.astype(np.int64)
+            first = steps[offsets]  # each episode's first step: 0 here, 1 in stable-worldmodel 0.1.1's recorder
+            odd = np.flatnonzero((first < 0) | (first > MAX_FIRST_STEP))
+            if odd.size:
+                e = int(odd[0])
+                raise JlawError(
+                    f"{where}: column 'step_idx' {at(int(offsets[e]))} is {first[e]}; an episode's first step must "
+                    "be between 0 and 2**62"
+                )
+            expected = np.repeat(first.astype(np.int64), lengths) + step_of_row
+            wrong = np.flatnonzero(steps != expected)
             if wrong.size:
                 r = int(wrong[0])
-                raise JlawError(f"{where}: column 'step_idx' {at(r)} is {steps[r]}, expected {step_of_row[r]}")
+                raise JlawError(
+                    f"{where}: column 'step_idx' {at(r)} is {steps[r]}, expected {expected[r]} (a gap or a repeat: "
+                    "steps count up by one from the episode's first)"
+                )
 
         last_rows = offsets + lengths - 1
         lazy, final_action_nan = [], False
@@ -732,6 +780,33 @@ class Recording:
             f"Recording({str(self.path)!r}, {self.num_episodes} episodes, {self.num_steps} steps, "
             f"columns={list(self.columns)})"
         )
+
+
+def _bounded_index(where: str, raw_len: np.ndarray, raw_off: np.ndarray, n: int, min_episode_len: int):
+    """``ep_len`` and ``ep_offset`` as int64, once every entry is known to lie in [0, n] (checked in the stored
+    dtype, before any arithmetic: lengths whose int64 sum wraps round to ``n`` would otherwise pass the sum test
+    and make ``np.repeat`` write out of bounds)."""
+
+    def outside(raw: np.ndarray, low: int) -> np.ndarray:
+        if raw.dtype.kind == "u":
+            return np.flatnonzero(raw.astype(np.uint64) > np.uint64(n))
+        v = raw.astype(np.int64)
+        return np.flatnonzero((v < low) | (v > n))
+
+    bad = outside(raw_len, 0)
+    if bad.size:
+        i = int(bad[0])
+        if int(raw_len[i]) < 0:
+            raise JlawError(
+                f"{where}: episode {i} has {raw_len[i]} step(s) (ep_len[{i}]={raw_len[i]}); an episode needs at "
+                f"least {min_episode_len}"
+            )
+        raise JlawError(f"{where}: ep_len[{i}]={raw_len[i]} (episode {i}) is larger than the {n} rows of the columns")
+    bad = outside(raw_off, 0)
+    if bad.size:
+        i = int(bad[0])
+        raise JlawError(f"{where}: ep_offset[{i}]={raw_off[i]} (episode {i}) is outside the {n} rows of the columns")
+    return raw_len.astype(np.int64), raw_off.astype(np.int64)
 
 
 def _read(ds: h5py.Dataset, where, column: str, start: int, stop: int) -> np.ndarray:

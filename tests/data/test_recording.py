@@ -421,3 +421,92 @@ def test_outage_mask_hides_the_end():
     assert outage_mask(4, 0).all()
     with pytest.raises(JlawError, match=r"outage must be an integer in \[0, 5\]"):
         outage_mask((3, 6), 6)
+
+
+# --------------------------------------------------------------------------- stable-worldmodel 0.1.1 layout
+# (issue 14, points 1 and 2; the interop tests against the real package are in tests/data/test_swm_interop.py)
+
+
+def test_step_idx_may_start_at_any_constant_offset_per_episode(tmp_path):
+    cols = good_columns()
+    starts = np.r_[0, np.cumsum(LENGTHS)[:-1]]
+    cols["step_idx"] = np.concatenate([first + np.arange(n) for first, n in zip((1, 0, 7), LENGTHS)])
+    with Recording.open(write_raw(tmp_path / "r.h5", cols, LENGTHS)) as rec:  # swm 0.1.1's recorder starts at 1
+        assert [rec.episode(e)["step_idx"][0] for e in range(3)] == [1, 0, 7]
+        assert rec.episode(2)["step_idx"].tolist() == list(range(7, 7 + LENGTHS[2]))
+    del cols["step_idx"]
+    with Recording.open(write_raw(tmp_path / "none.h5", cols, LENGTHS)) as rec:  # no step_idx at all
+        assert "step_idx" not in rec.columns and rec.num_steps == sum(LENGTHS)
+    # the writer takes the same rule, and keeps the values it is given
+    eps = make_episodes()
+    for e, first in zip(eps, (1, 3, 0)):
+        e["step_idx"] = first + np.arange(len(e["action"]))
+    with Recording.open(write_recording(tmp_path / "w.h5", eps)) as rec:
+        assert rec.column("step_idx")[starts].tolist() == [1, 3, 0]
+
+
+@pytest.mark.parametrize(
+    "change, text",
+    [
+        (lambda s: s.__setitem__(7, 9), "row 7 (episode 1, step 2) is 9, expected 3 (a gap or a repeat"),
+        (lambda s: s.__setitem__(slice(5, 13), np.r_[1, 2, 3, 3, 4, 5, 6, 7]), "row 8 (episode 1, step 3) is 3, "),
+        (lambda s: s.__setitem__(slice(5, 13), np.r_[1, 2, 3, 5, 6, 7, 8, 9]), "row 8 (episode 1, step 3) is 5, "),
+        (lambda s: s.__setitem__(slice(5, 13), -1 + np.arange(8)), "is -1; an episode's first step must be between"),
+    ],
+    ids=["wrong", "repeat", "gap", "negative"],
+)
+def test_step_idx_gaps_and_repeats_are_refused(tmp_path, change, text):
+    cols = good_columns()
+    cols["step_idx"][5:13] += 1  # episode 1 starts at 1 (accepted) ...
+    change(cols["step_idx"])  # ... but not with a gap, a repeat or a negative start
+    assert text in _message(write_raw(tmp_path / "bad.h5", cols, LENGTHS))
+    eps = make_episodes()
+    eps[1]["step_idx"] = cols["step_idx"][5:13]
+    with pytest.raises(JlawError, match="episode 1: column 'step_idx'"):
+        write_recording(tmp_path / "w.h5", eps)
+
+
+def test_every_dataset_is_chunked_and_resizable_and_no_count_attribute_goes_stale(tmp_path):
+    path = write_recording(tmp_path / "r.h5", make_episodes())
+    with h5py.File(path, "r") as f:
+        for name, ds in f.items():
+            assert ds.chunks is not None and ds.maxshape[0] is None, (name, ds.chunks, ds.maxshape)
+        assert f["ep_len"].dtype == np.int32 and f["ep_offset"].dtype == np.int64
+        assert "num_episodes" not in f.attrs and "num_steps" not in f.attrs
+    # an episode appended the way stable-worldmodel's HDF5Writer(mode="append") does it: resize, then write
+    extra = make_episodes((4,), seed=3)[0]
+    with h5py.File(path, "a") as f:
+        start = int(f["ep_len"][()].sum())
+        for k, v in extra.items():
+            f[k].resize(start + 4, axis=0)
+            f[k][start:] = v
+        for k in ("episode_idx", "step_idx"):
+            f[k].resize(start + 4, axis=0)
+            f[k][start:] = 3 if k == "episode_idx" else 1 + np.arange(4)
+        for k, v in (("ep_len", 4), ("ep_offset", start)):
+            f[k].resize(4, axis=0)
+            f[k][3] = v
+    with Recording.open(path) as rec:
+        assert rec.ep_len.tolist() == [*LENGTHS, 4]
+        np.testing.assert_array_equal(rec.episode(3)["pixels"], extra["pixels"])
+
+
+def test_empty_pixel_frames_are_refused(tmp_path):
+    cols = good_columns()
+    cols["pixels"] = np.zeros((sum(LENGTHS), 0, 0, 3), np.uint8)
+    assert "'pixels' must be uint8 of shape (N, H, W, 3) with H, W >= 1" in _message(
+        write_raw(tmp_path / "px0.h5", cols, LENGTHS)
+    )
+
+
+def test_index_entries_outside_the_rows_are_refused_before_any_arithmetic(tmp_path):
+    # (lengths whose int64 sum wraps round to the row count crashed the reader: that case runs in a subprocess,
+    # tests/commands/test_reliability.py::test_01 and tests/data/test_recording_index_properties.py)
+    cols = good_columns()
+    assert "ep_offset[2]=99 (episode 2) is outside the 19 rows" in _message(
+        write_raw(tmp_path / "off.h5", cols, LENGTHS, ep_offset=[0, 5, 99])
+    )
+    assert "ep_len[1]=20 (episode 1) is larger than the 19 rows" in _message(
+        write_raw(tmp_path / "long.h5", cols, (5, 20, -6))
+    )
+    assert "episode 1 has -3 step(s)" in _message(write_raw(tmp_path / "neg.h5", cols, (5, -3, 17)))

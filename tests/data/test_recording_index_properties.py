@@ -43,7 +43,8 @@ WORKER = textwrap.dedent(r"""
             ep = rec.episode(i)
             if any(len(v) != L[i] for v in ep.values()):
                 return f"episode {i}: columns of lengths {[len(v) for v in ep.values()]}, ep_len {L[i]}"
-            if "step_idx" in ep and ep["step_idx"].tolist() != list(range(L[i])):
+            s = ep.get("step_idx")  # a constant per-episode offset >= 0 (stable-worldmodel 0.1.1 starts at 1)
+            if s is not None and (int(s[0]) < 0 or s.tolist() != list(range(int(s[0]), int(s[0]) + L[i]))):
                 return f"episode {i}: step_idx {ep['step_idx'].tolist()}"
             if "episode_idx" in ep:
                 ids = set(ep["episode_idx"].tolist())
@@ -193,8 +194,10 @@ def index_columns(draw):
             continue
         if name == "episode_idx":
             base = episode_of_row.tolist()
-        else:
+        else:  # 0, 1, ... in each episode, or from a per-episode first step (stable-worldmodel's recorder: 1)
+            first = draw(st.sampled_from([0, 0, 1, 7, 2**62, 2**63 - 1]))
             base = (np.arange(n) - starts[episode_of_row]).tolist()
+            base = [min(b + first, 2**63 - 1) for b in base]
         if ck == "damaged" and n:
             i = draw(st.integers(0, n - 1))
             base[i] += draw(st.sampled_from([-1, 1, 7]))
