@@ -16,8 +16,9 @@ def register(sub) -> None:
         "(one chain per phase, so every raw step is covered once), solves each window's latent graph "
         "(observations where the mask keeps them + transitions [+ state revisit loops, landmarks, "
         "proprio coupling]) and writes OUT.h5 with a 'latent' column (one row per step, ep_len / "
-        "ep_offset layout) and per-window metrics. The input is opened read-only; OUT.h5 appears "
-        "only when complete (finished windows are kept in OUT.h5.partial/ for --resume).",
+        "ep_offset layout, loadable by stable-worldmodel's load_dataset) and per-window metrics as "
+        "window_* file attributes. The input is opened read-only; OUT.h5 appears only when complete "
+        "(finished windows are kept in OUT.h5.partial/ for --resume; one run at a time per output).",
     )
     p.add_argument("recording", metavar="RECORDING.h5", help="input recording (never modified)")
     p.add_argument("-o", "--output", required=True, metavar="OUT.h5", help="output HDF5 file")
@@ -52,7 +53,12 @@ def register(sub) -> None:
     )
     p.add_argument("--max-iterations", type=int, default=30, help="LM iterations per window (default 30)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1; 0 = one per core)")
-    p.add_argument("--resume", action="store_true", help="continue from the finished windows of OUT.h5.partial/")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the finished windows of OUT.h5.partial/ (refused when the checkpoint's content, the "
+        "input, an option or the jlaw_gtsam version differs)",
+    )
     p.add_argument("--force", action="store_true", help="replace OUT.h5 if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     p.set_defaults(handler=run)

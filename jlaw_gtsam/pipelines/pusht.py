@@ -73,7 +73,8 @@ class PushTModel:
     path: str
 
 
-_MODELS: dict[str, PushTModel] = {}
+#: resolved checkpoint path -> (its files' stamp, the model); a checkpoint rewritten in place is loaded again
+_MODELS: dict[str, tuple[tuple, PushTModel]] = {}
 
 
 def resolve_checkpoint(path=None) -> Path:
@@ -85,12 +86,22 @@ def resolve_checkpoint(path=None) -> Path:
     return p
 
 
+def _content_stamp(p: Path) -> tuple:
+    """What changes when a checkpoint's files change: each file's name, inode, size and mtime."""
+    files = [p] if p.is_file() else sorted(f for f in p.iterdir() if f.is_file())
+    stats = [(f.name, f.stat()) for f in files]
+    return tuple((name, st.st_ino, st.st_size, st.st_mtime_ns) for name, st in stats)
+
+
 def load_model(path=None) -> PushTModel:
-    """Load (once per process) a checkpoint written by `jlaw train pusht`; default the shipped one."""
+    """Load (once per process, and again when its files change) a checkpoint written by `jlaw train pusht`;
+    default the shipped one."""
     p = resolve_checkpoint(path)
     key = str(p.resolve())
-    if key in _MODELS:
-        return _MODELS[key]
+    stamp = _content_stamp(p)
+    cached = _MODELS.get(key)
+    if cached is not None and cached[0] == stamp:
+        return cached[1]
     ck = load_checkpoint(p)
     if "encoder" not in ck.components or "predictor" not in ck.components:
         raise JlawError(f"checkpoint {p} needs an encoder and a predictor; it has {sorted(ck.components)}")
@@ -109,7 +120,7 @@ def load_model(path=None) -> PushTModel:
         int(ck.predictor.action_dim),
         key,
     )
-    _MODELS[key] = model
+    _MODELS[key] = (stamp, model)
     return model
 
 

@@ -8,22 +8,36 @@ Levenberg-Marquardt on observations (at the steps the mask keeps) + transitions
 [+ state-derived revisit loops, landmarks of a place map built from the
 recording's own states, proprio coupling at the hidden steps].
 
-Output (HDF5, written to a temporary file and renamed): ``latent`` (N, D) float32,
-``target`` (N, D) (the encoder's E(o_t)), ``observed`` (N,) bool, ``episode_idx``,
-``step_idx``, ``ep_len``, ``ep_offset`` over the smoothed episodes, one row per step,
-and a group ``windows`` of per-window arrays (episode, phase, start, length, latent
-RMSE over all and over hidden steps, iterations, final error, seconds). The input
-is opened read-only. While running, finished windows are kept in
-``OUT.h5.partial/`` (one ``.npz`` per window plus ``options.json``); ``resume=True``
-continues from them, and the sidecar is removed once the output is in place.
+Output (HDF5, written to a temporary file and renamed), in the layout stable-worldmodel's
+``load_dataset`` reads and its ``HDF5Writer(mode="append")`` appends to: per-row datasets
+``latent`` (N, D) float32, ``target`` (N, D) (the encoder's E(o_t)), ``observed`` (N,) bool,
+``episode_idx`` (the input's episode index), ``step_idx`` (the input's own values, so rows
+join back to it; 0, 1, ... when it has none), ``window`` (N,) int32 (the window that
+produced the row's latent), and ``ep_len`` / ``ep_offset`` over the smoothed episodes, all
+chunked and resizable at the top level. The per-window table is a set of 1-D file
+attributes ``window_episode``, ``window_phase``, ``window_start_frame``, ``window_length``,
+``window_rmse_all``, ``window_rmse_hidden`` (latent RMSE over all and over hidden steps),
+``window_iterations``, ``window_error`` (final error) and ``window_seconds``. The input is
+opened read-only.
+
+While running, finished windows are kept in ``OUT.h5.partial/`` (one ``.npz`` per window,
+``options.json`` with the resume key, and ``lock``, which an exclusive ``fcntl`` lock
+holds for the run and which names its pid). ``resume=True`` continues from them if the
+key matches: the checkpoint's content, the input's identity (path, size, mtime and a hash
+of its index columns), the package version and every option. The sidecar is checked
+before any window is solved (a damaged window is solved again, a foreign file refused by
+name), removed once the output is in place, and removed on a failure before the first
+window is finished, so such a failure leaves nothing behind.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import json
+import math
 import os
-import shutil
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,9 +46,9 @@ import h5py
 import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.core.io import atomic_path
+from jlaw_gtsam.core.io import Sidecar, atomic_path
 from jlaw_gtsam.core.parallel import map_windows
-from jlaw_gtsam.data.recording import Recording
+from jlaw_gtsam.data.recording import Recording, write_index
 from jlaw_gtsam.data.windows import covering_windows, outage_mask, random_mask
 from jlaw_gtsam.eval.metrics import latent_rmse
 from jlaw_gtsam.pipelines.places import build_place_map, state_places
@@ -65,21 +79,59 @@ class SmoothOptions:
     max_iterations: int = 30
 
     def validate(self) -> SmoothOptions:
+        """Every value checked before any work: positive and finite, and each sigma (given or derived from the
+        given ones) usable, so that no option fails deep inside the first window."""
         if int(self.window) < 2:
             raise JlawError(f"--window must be at least 2 frames, got {self.window}")
+        if isinstance(self.mask_seed, bool) or not isinstance(self.mask_seed, (int, np.integer)) or self.mask_seed < 0:
+            raise JlawError(f"--mask-seed must be an integer >= 0, got {self.mask_seed}")
         parse_mask(self.mask, self.window, 0)
         if self.loops not in ("none", "state"):
             raise JlawError(f"--loops must be none or state, got {self.loops!r}")
         for name in ("couple_weight", "loop_weight", "loop_cauchy"):
-            if not getattr(self, name) > 0:
-                raise JlawError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise JlawError(f"--{name.replace('_', '-')} must be positive and finite, got {v}")
         for name in ("obs_sigma", "pred_sigma"):
             v = getattr(self, name)
-            if v is not None and not v > 0:
-                raise JlawError(f"--{name.replace('_', '-')} must be positive, got {v}")
+            if v is not None and not (v > 0 and math.isfinite(v)):
+                raise JlawError(f"--{name.replace('_', '-')} must be positive and finite, got {v}")
         if self.max_iterations < 1:
             raise JlawError(f"--max-iterations must be at least 1, got {self.max_iterations}")
+        if self.pred_sigma is not None:
+            self.sigmas(self.pred_sigma)
+        elif self.obs_sigma is not None:
+            self.sigmas(1.0, check_pred=False)
         return self
+
+    def sigmas(self, pred_sigma: float, check_pred: bool = True) -> dict[str, float]:
+        """The term sigmas for a transition sigma (given, or estimated from the recording), each checked usable:
+        finite and positive with a finite 1/sigma^2, named by the option that sets it."""
+        obs = self.obs_sigma if self.obs_sigma is not None else 0.5 * pred_sigma
+        origin = "--obs-sigma" if self.obs_sigma is not None else "--pred-sigma"
+        out = {
+            "pred_sigma": (pred_sigma, "--pred-sigma"),
+            "obs_sigma": (obs, origin),
+            "loop_sigma": (obs / math.sqrt(self.loop_weight), f"{origin} with --loop-weight"),
+            "couple_sigma": (obs / math.sqrt(self.couple_weight), f"{origin} with --couple-weight"),
+        }
+        for name, (v, option) in out.items():
+            if name == "pred_sigma" and not check_pred:
+                continue
+            if not (v > 0 and math.isfinite(v) and math.isfinite(SIGMA_HEADROOM / v / v)):
+                what = "too small (1/sigma^2 overflows)" if v >= 0 and math.isfinite(v) else "not usable"
+                raise JlawError(f"{option} {option_value(self, option, pred_sigma)} gives a {name} of {v:.3g}: {what}")
+        return {k: v for k, (v, _) in out.items()}
+
+
+#: a sigma is usable when SIGMA_HEADROOM / sigma^2 is finite (residuals up to 1e6 still whiten finitely)
+SIGMA_HEADROOM = 1e12
+
+
+def option_value(opts: SmoothOptions, option: str, pred_sigma: float) -> str:
+    name = option.split()[0]
+    value = {"--obs-sigma": opts.obs_sigma, "--pred-sigma": opts.pred_sigma}.get(name)
+    return f"{pred_sigma:.3g} (estimated)" if name == "--pred-sigma" and value is None else f"{value:g}"
 
 
 def parse_mask(spec: str, length: int, seed: int) -> np.ndarray:
@@ -88,25 +140,58 @@ def parse_mask(spec: str, length: int, seed: int) -> np.ndarray:
     if spec == "none":
         return np.ones(length, bool)
     kind, _, arg = spec.partition(":")
+    p = n = None
     try:
         if kind == "random":
             p = float(arg)
-            if not 0 <= p <= 1:
-                raise ValueError
-            return random_mask(length, p, seed=seed)
-        if kind == "outage":
+        elif kind == "outage":
             n = int(arg)
-            if n < 0:
-                raise ValueError
-            return outage_mask(length, min(n, length - 1))
     except (ValueError, TypeError):
         pass
+    if p is not None and 0 <= p <= 1:
+        return random_mask(length, p, seed=seed)
+    if n is not None and n >= 0:
+        return outage_mask(length, min(n, length - 1))
     raise JlawError(f"--mask must be none, random:P with P in [0, 1], or outage:N with N >= 0; got {spec!r}")
 
 
-def _options_key(opts: SmoothOptions, extra: dict) -> str:
-    blob = json.dumps({**opts.__dict__, **extra}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+def checkpoint_digest(path: Path) -> str:
+    """sha256 of a checkpoint's content: every regular file of its directory (name and bytes), or the file."""
+    h = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for f in files:
+        h.update(str(f.relative_to(path) if f != path else f.name).encode() + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()[:16]
+
+
+def input_identity(path: Path, rec: Recording) -> dict:
+    """The input file's identity: where it is, its size and mtime, and a hash of its index columns."""
+    st = os.stat(path)
+    h = hashlib.sha256(np.ascontiguousarray(rec.ep_len, np.int64).tobytes())
+    h.update(np.ascontiguousarray(rec.ep_offset, np.int64).tobytes())
+    for c in ("episode_idx", "step_idx"):
+        if c in rec.columns:
+            h.update(c.encode() + np.ascontiguousarray(rec.column(c), np.int64).tobytes())
+    return {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns, "index": h.hexdigest()[:16]}
+
+
+def resume_key(opts: SmoothOptions, episodes, checkpoint: Path, source: dict) -> dict:
+    """What a sidecar's windows depend on: the checkpoint's content, the input, the package version and every
+    option; a sidecar made with any other value is refused on --resume."""
+    try:
+        version = importlib.metadata.version("jlaw_gtsam")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - run from a source tree
+        version = "unknown"
+    key = {
+        "checkpoint": {"path": str(checkpoint.resolve()), "sha256": checkpoint_digest(checkpoint)},
+        "input": source,
+        "options": {**opts.__dict__, "episodes": list(episodes)},
+        "version": version,
+    }
+    return json.loads(json.dumps(key, default=str))  # as it reads back from the manifest (tuples as lists)
 
 
 def smooth_job(item) -> dict:
@@ -155,7 +240,12 @@ def smooth_recording(
     progress=None,
     say=None,
 ) -> dict:
-    """Smooth ``input_path`` into ``output_path``; returns a summary dict."""
+    """Smooth ``input_path`` into ``output_path``; returns a summary dict.
+
+    Every option and the output path are checked before any work; the sidecar ``OUT.h5.partial/`` is locked
+    for this run (a second run on the same output is refused naming this one's pid), and removed again if the
+    run fails before its first window is finished.
+    """
     say = say or (lambda m: None)
     opts = (options or SmoothOptions()).validate()
     inp, out = Path(input_path), Path(output_path)
@@ -163,12 +253,80 @@ def smooth_recording(
         raise JlawError(f"-o {out}: the output must end in .h5 or .hdf5")
     if not out.resolve().parent.is_dir():
         raise JlawError(f"output directory {out.resolve().parent} does not exist")
-    if inp.exists() and out.exists() and out.resolve() == inp.resolve():
-        raise JlawError("the output must not be the input (the input is never modified)")
+    if inp.exists() and out.exists() and os.path.samefile(inp, out):
+        raise JlawError(f"-o {out} is the input {inp} (the input is never modified)")
+    if out.exists() and not out.is_file():
+        raise JlawError(f"-o {out} exists and is not a file")
     if out.exists() and not force:
         raise JlawError(f"{out} exists; pass --force to replace it")
-    sidecar = out.with_name(out.name + ".partial")
     ckpt = resolve_checkpoint(checkpoint)
+    sidecar = Sidecar(out, "jlaw smooth").acquire()
+    try:
+        return _smooth_locked(inp, out, sidecar, ckpt, episodes, opts, workers, resume, progress, say)
+    finally:
+        sidecar.release(remove_if_empty=WINDOW_GLOB)
+
+
+WINDOW_GLOB = "w[0-9][0-9][0-9][0-9][0-9][0-9].npz"
+_WINDOW_NAME = re.compile(r"w(\d{6})\.npz")
+
+
+def _check_sidecar(sidecar: Sidecar, key: dict, plan: list, latent_dim: int, resume: bool, say) -> set[int]:
+    """The finished windows of a sidecar made with ``key``; an unknown or foreign file is refused by name,
+    a damaged window is deleted (and solved again)."""
+    old = sidecar.manifest()
+    if old is None:  # a new sidecar (or one whose run died before writing anything)
+        sidecar.write_manifest({"key": key})
+        return set()
+    if not resume:
+        raise JlawError(f"{sidecar.path} holds an unfinished run; pass --resume to continue it or remove it")
+    old_key = old.get("key")
+    if old_key != key:
+        parts = [
+            p
+            for p in ("options", "input", "checkpoint", "version")
+            if not isinstance(old_key, dict) or old_key.get(p) != key[p]
+        ]
+        what = {
+            "options": "other options",
+            "input": "another input (or the input changed)",
+            "checkpoint": "another checkpoint (or its weights changed)",
+            "version": "another jlaw_gtsam version",
+        }
+        raise JlawError(
+            f"{sidecar.path} was made with {', '.join(what[p] for p in parts) or 'other options'}; remove it to restart"
+        )
+    found = {}
+    for p in sorted(sidecar.path.iterdir()):  # first every name, so that a refusal changes nothing
+        if p.name in (Sidecar.LOCK, Sidecar.MANIFEST) or p.name.endswith(".tmp.npz"):
+            continue
+        m = _WINDOW_NAME.fullmatch(p.name)
+        if m is None or int(m.group(1)) >= len(plan):
+            raise JlawError(f"{p} is not a window of this run ({len(plan)} windows); remove {sidecar.path} to restart")
+        found[int(m.group(1))] = p
+    done = set()
+    for i, p in found.items():
+        try:
+            with np.load(p) as r:
+                lat = r["latent"]
+                ok = lat.shape == (plan[i][3], latent_dim) and np.isfinite(lat).all()
+                ok = ok and all(np.shape(r[n]) == () for n in METRICS)
+        except Exception:  # noqa: BLE001 - any damage (truncated zip, missing key, wrong type) means: solve again
+            ok = False
+        if not ok:
+            say(f"{p.name} is damaged: solving that window again")
+            p.unlink()
+            continue
+        done.add(i)
+    for p in sidecar.path.glob("*.tmp.npz"):  # half-written by a killed worker
+        p.unlink()
+    return done
+
+
+METRICS = ("rmse_all", "rmse_hidden", "iterations", "error", "seconds")
+
+
+def _smooth_locked(inp, out, sidecar, ckpt, episodes, opts, workers, resume, progress, say) -> dict:
     model = load_model(ckpt)
     t0 = time.perf_counter()
     with Recording.open(inp, require=("pixels", "action")) as rec:
@@ -182,27 +340,33 @@ def smooth_recording(
             raise JlawError(f"{inp}: state loops and landmarks need a state column")
         if opts.coupling and model.decoder is None:
             raise JlawError(f"checkpoint {ckpt} has no decoder: --coupling needs one")
+        k = model.frameskip
+        plan = []
+        for e in eps:
+            T = int(rec.ep_len[e])
+            if T < 2 * k:
+                raise JlawError(
+                    f"{inp}: episode {e} has {T} steps; smoothing at frameskip {k} needs "
+                    f"at least {2 * k} (two frames in every phase)"
+                )
+            plan.extend((e, phi, s, L) for phi, s, L in covering_windows(T, opts.window, k))
+        if not plan:  # pragma: no cover - every episode has two frames in every phase
+            raise JlawError(f"{inp}: no episode has at least 2 frames at frameskip {k}")
+        key = resume_key(opts, eps, ckpt, input_identity(inp, rec))
+        done = _check_sidecar(sidecar, key, plan, model.latent_dim, resume, say)
+        steps = {e: rec.episode(e, ["step_idx"])["step_idx"] if "step_idx" in rec.columns else None for e in eps}
         say(f"encoding {len(eps)} episode(s) of {inp.name} with {ckpt.name}")
         data = load_episodes(rec, model, eps)
-    k = model.frameskip
-    plan, windows = [], []
-    for e in eps:
-        if len(data[e].action) < 2 * k:
-            raise JlawError(
-                f"{inp}: episode {e} has {len(data[e].action)} steps; smoothing at frameskip {k} needs "
-                f"at least {2 * k} (two frames in every phase)"
-            )
-        for phi, s, L in covering_windows(len(data[e].action), opts.window, k):
-            w = pusht_window(data[e], phi + k * s, L, k)
-            if w is None:
-                raise JlawError(f"{inp}: episode {e} has NaN or Inf actions inside a window at step {phi + k * s}")
-            plan.append((e, phi, s, L))
-            windows.append(w)
-    if not windows:
-        raise JlawError(f"{inp}: no episode has at least 2 frames at frameskip {k}")
+    windows = []
+    for e, phi, s, L in plan:
+        w = pusht_window(data[e], phi + k * s, L, k)
+        if w is None:
+            raise JlawError(f"{inp}: episode {e} has NaN or Inf actions inside a window at step {phi + k * s}")
+        windows.append(w)
     masks = [parse_mask(opts.mask, w.length, opts.mask_seed + i) for i, w in enumerate(windows)]
     pred_sigma = opts.pred_sigma or _residual_sigma(model, windows, masks)
-    obs_sigma = opts.obs_sigma or 0.5 * pred_sigma
+    sig = opts.sigmas(pred_sigma)  # an estimated sigma is checked too, before any window is solved
+    obs_sigma = sig["obs_sigma"]
     wd = dict(
         obs_sigma=obs_sigma,
         pred_sigma=pred_sigma,
@@ -217,29 +381,6 @@ def smooth_recording(
         pmap = build_place_map(windows)
         protos = {i: p for i, p in enumerate(pmap["prototypes"])}
 
-    key = _options_key(
-        opts,
-        {
-            "input": str(inp.resolve()),
-            "checkpoint": str(ckpt.resolve()),
-            "episodes": eps,
-            "obs_sigma": obs_sigma,
-            "pred_sigma": pred_sigma,
-            "size": os.path.getsize(inp),
-            "mtime": os.path.getmtime(inp),
-        },
-    )
-    if sidecar.exists():
-        manifest = sidecar / "options.json"
-        old = json.loads(manifest.read_text()).get("key") if manifest.is_file() else None
-        if not resume:
-            raise JlawError(f"{sidecar} holds an unfinished run; pass --resume to continue it or remove it")
-        if old != key:
-            raise JlawError(f"{sidecar} was made with other options, input or checkpoint; remove it to restart")
-    else:
-        sidecar.mkdir()
-        (sidecar / "options.json").write_text(json.dumps({"key": key, "options": opts.__dict__}, default=str))
-    done = {int(p.stem[1:]) for p in sidecar.glob("w*.npz") if not p.name.endswith(".tmp.npz")}
     todo = [i for i in range(len(windows)) if i not in done]
     if done:
         say(f"resuming: {len(done)} of {len(windows)} windows already finished")
@@ -262,7 +403,7 @@ def smooth_recording(
                 "prototypes": protos if lmks else None,
                 "coupling": opts.coupling,
                 "max_iterations": opts.max_iterations,
-                "sidecar": str(sidecar),
+                "sidecar": str(sidecar.path),
                 "index": i,
             }
         )
@@ -277,43 +418,60 @@ def smooth_recording(
     latent = np.full((N, D), np.nan, np.float32)
     observed = np.zeros(N, bool)
     covered = np.zeros(N, bool)
-    metrics = {n: np.zeros(len(windows)) for n in ("rmse_all", "rmse_hidden", "iterations", "error", "seconds")}
+    window_of_row = np.full(N, -1, np.int32)
+    metrics = {n: np.zeros(len(windows)) for n in METRICS}
     pos = {e: i for i, e in enumerate(eps)}
     for i, ((e, phi, s, L), w) in enumerate(zip(plan, windows)):
-        r = np.load(sidecar / f"w{i:06d}.npz")
+        path = sidecar.path / f"w{i:06d}.npz"
+        try:
+            with np.load(path) as r:
+                lat_i, met_i = r["latent"], {n: float(r[n]) for n in metrics}
+        except Exception as exc:  # noqa: BLE001 - damaged after the check at the start (another process?)
+            raise JlawError(f"{path} cannot be read ({type(exc).__name__}); run again with --resume") from None
         rows = ep_off[pos[e]] + w.rows
         new = ~covered[rows]
-        latent[rows[new]] = r["latent"][new]
+        latent[rows[new]] = lat_i[new]
         observed[rows[new]] = masks[i][new]
+        window_of_row[rows[new]] = i
         covered[rows] = True
         for n in metrics:
-            metrics[n][i] = float(r[n])
+            metrics[n][i] = met_i[n]
     if not covered.all():  # pragma: no cover - covering_windows covers every step
         raise JlawError(f"internal error: {int((~covered).sum())} steps were not smoothed")
     target = np.concatenate([data[e].targets for e in eps]).astype(np.float32)
+    step_idx = np.concatenate(
+        [
+            np.arange(n, dtype=np.int64) if steps[e] is None else np.asarray(steps[e], np.int64)
+            for e, n in zip(eps, ep_len)
+        ]
+    )
     P = np.array(plan, np.int64)
-
-    with atomic_path(out) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.create_dataset("latent", data=latent, compression="gzip")
-            f.create_dataset("target", data=target, compression="gzip")
-            f.create_dataset("observed", data=observed)
-            f.create_dataset("episode_idx", data=np.repeat(np.asarray(eps, np.int64), ep_len))
-            f.create_dataset("step_idx", data=np.concatenate([np.arange(n) for n in ep_len]).astype(np.int64))
-            f.create_dataset("ep_len", data=ep_len)
-            f.create_dataset("ep_offset", data=ep_off)
-            g = f.create_group("windows")
-            for n, col in (("episode", 0), ("phase", 1), ("start_frame", 2), ("length", 3)):
-                g.create_dataset(n, data=P[:, col])
-            for n, v in metrics.items():
-                g.create_dataset(n, data=v)
-            f.attrs["source"] = str(inp.name)
-            f.attrs["checkpoint"] = str(ckpt)
-            f.attrs["frameskip"] = k
-            f.attrs["options"] = json.dumps(
-                {**opts.__dict__, "obs_sigma": obs_sigma, "pred_sigma": pred_sigma}, default=str
-            )
-    shutil.rmtree(sidecar, ignore_errors=True)
+    write_smoothed(
+        out,
+        {
+            "latent": latent,
+            "target": target,
+            "observed": observed,
+            "episode_idx": np.repeat(np.asarray(eps, np.int64), ep_len),
+            "step_idx": step_idx,
+            "window": window_of_row,
+        },
+        ep_len,
+        {
+            "episode": P[:, 0],
+            "phase": P[:, 1],
+            "start_frame": P[:, 2],
+            "length": P[:, 3],
+            **metrics,
+        },
+        {
+            "source": str(inp.name),
+            "checkpoint": str(ckpt),
+            "frameskip": k,
+            "options": json.dumps({**opts.__dict__, "obs_sigma": obs_sigma, "pred_sigma": pred_sigma}, default=str),
+        },
+    )
+    sidecar.remove()
     hid = ~observed
     summary = {
         "output": str(out),
@@ -328,6 +486,25 @@ def smooth_recording(
         "pred_sigma": pred_sigma,
     }
     return summary
+
+
+def write_smoothed(out: Path, columns: dict, ep_len, windows: dict, attrs: dict) -> None:
+    """The smoothed output, atomically, in the layout stable-worldmodel reads and appends to: per-row datasets
+    and ``ep_len`` / ``ep_offset`` at the top level, every one chunked and resizable; the per-window table as
+    1-D file attributes ``window_<name>`` (a group there would trip swm's reader)."""
+    with atomic_path(out) as tmp:
+        with h5py.File(tmp, "w", libver="latest") as f:  # latest: dense attribute storage for large tables
+            for name, values in columns.items():
+                values = np.asarray(values)
+                row_bytes = max(1, values[:1].nbytes)
+                chunk = (int(np.clip(2**20 // row_bytes, 1, max(1, len(values)))), *values.shape[1:])
+                gz = {"compression": "gzip"} if values.ndim == 2 and values.dtype.kind == "f" else {}
+                f.create_dataset(name, data=values, maxshape=(None, *values.shape[1:]), chunks=chunk, **gz)
+            write_index(f, ep_len)
+            for name, values in windows.items():
+                f.attrs[f"window_{name}"] = np.asarray(values)
+            for name, value in attrs.items():
+                f.attrs[name] = value
 
 
 def _residual_sigma(model, windows, masks) -> float:
