@@ -3,6 +3,8 @@ synthetic SE(3) coupled problem as a table (and a plot)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from jlaw_gtsam.commands.common import add_settings_arguments, logger, settings_from
 from jlaw_gtsam.core.errors import JlawError
 
@@ -39,6 +41,16 @@ def register(sub) -> None:
     p.set_defaults(handler=run)
 
 
+def check_output_file(out) -> None:
+    """An output file the demo writes at the end: its directory exists and it is not a directory itself."""
+    if not out:
+        return
+    if not Path(out).resolve().parent.is_dir():
+        raise JlawError(f"output directory {Path(out).resolve().parent} does not exist")
+    if Path(out).exists() and not Path(out).is_file():
+        raise JlawError(f"{out} exists and is not a file")
+
+
 def run(args) -> int:
     if not args.synthetic:
         return run_pusht(args)
@@ -46,11 +58,8 @@ def run(args) -> int:
         raise JlawError(f"--steps must be at least 40 so the circuit has revisits, got {args.steps}")
     if args.latent_dim < 1 or args.rounds < 1:
         raise JlawError("--latent-dim and --rounds must be positive")
-    from pathlib import Path
-
     for out in (args.json, args.plot):  # fail before the work, not after it
-        if out and not Path(out).resolve().parent.is_dir():
-            raise JlawError(f"output directory {Path(out).resolve().parent} does not exist")
+        check_output_file(out)
     from jlaw_gtsam.pipelines.synthetic import run_synthetic_demo
 
     say = logger(args.quiet)
@@ -89,14 +98,11 @@ def run(args) -> int:
 
 
 def run_pusht(args) -> int:
-    from pathlib import Path
-
     if args.plot:
         raise JlawError("--plot is only drawn for the synthetic demo (add --synthetic)")
     if args.max_windows < 2:
         raise JlawError(f"--max-windows must be at least 2, got {args.max_windows}")
-    if args.json and not Path(args.json).resolve().parent.is_dir():
-        raise JlawError(f"output directory {Path(args.json).resolve().parent} does not exist")
+    check_output_file(args.json)
     import time
 
     import torch

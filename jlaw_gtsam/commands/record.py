@@ -31,7 +31,9 @@ def register(sub) -> None:
     q.add_argument("-o", "--output", required=True, metavar="OUT.h5", help="the HDF5 file to write (atomically)")
     q.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
     q.add_argument("--steps", type=int, default=300, help="steps per episode, at least 2 (default 300)")
-    q.add_argument("--seed", type=int, default=0, help="seed of initial states and policy noise (default 0)")
+    q.add_argument(
+        "--seed", type=int, default=0, help="seed of initial states and policy noise, 0 to 2**32 - 1 (default 0)"
+    )
     q.add_argument("--image-size", type=int, default=96, help="side of the square RGB frames in pixels (default 96)")
     q.add_argument("--state-only", action="store_true", help="record no pixels (several times faster)")
     q.add_argument(
@@ -39,8 +41,10 @@ def register(sub) -> None:
         choices=("gzip", "lzf", "blosc", "none"),
         default="gzip",
         help="HDF5 compression of the columns (default gzip: about 0.6 MB per 1000 steps of 96x96 "
-        "frames, lzf about 2.3 MB, blosc (LZ4, as stable-worldmodel writes; needs hdf5plugin to "
-        "read) about 0.7 MB, none about 28 MB)",
+        "frames, lzf about 2.3 MB, blosc (LZ4 through hdf5plugin, as the official PushT dataset is "
+        "stored; readers need `import hdf5plugin`, which stable-worldmodel does) about 0.7 MB, none "
+        "about 28 MB; stable-worldmodel 0.1.1 itself writes uncompressed, one row per chunk). Every "
+        "choice is readable by stable-worldmodel's load_dataset",
     )
     q.add_argument("--force", action="store_true", help="replace OUT.h5 if it exists")
     q.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
@@ -53,6 +57,8 @@ def run_pusht(args) -> int:
         raise JlawError(f"--episodes must be at least 1, got {args.episodes}")
     if args.steps < 2:
         raise JlawError(f"--steps must be at least 2, got {args.steps}")
+    if not 0 <= args.seed < 2**32:
+        raise JlawError(f"--seed must be between 0 and 2**32 - 1, got {args.seed}")
     if not 8 <= args.image_size <= 1024:
         raise JlawError(f"--image-size must be between 8 and 1024, got {args.image_size}")
     if out.suffix not in (".h5", ".hdf5"):

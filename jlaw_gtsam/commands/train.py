@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -53,11 +54,21 @@ def run_pusht(args) -> int:
         raise JlawError(f"--batch-size must be at least 2, got {args.batch_size}")
     if not 16 <= args.image_size <= 512:
         raise JlawError(f"--image-size must be between 16 and 512, got {args.image_size}")
-    if out.exists() and not args.force:
-        raise JlawError(f"{out} exists; pass --force to replace it")
+    if args.latent_dim < 1:
+        raise JlawError(f"--latent-dim must be at least 1, got {args.latent_dim}")
+    # every output check before any work (training takes minutes; save_checkpoint comes last)
     if not out.resolve().parent.is_dir():
         raise JlawError(f"output directory {out.resolve().parent} does not exist")
-    from jlaw_gtsam.pipelines.pusht import train_pusht
+    recording = Path(args.recording)
+    if out.exists() and recording.exists() and os.path.samefile(out, recording):
+        raise JlawError(f"-o {out} is the input recording {recording}; give a checkpoint directory")
+    if out.exists() and not args.force:
+        raise JlawError(f"{out} exists; pass --force to replace it")
+    from jlaw_gtsam.models.checkpoint import is_checkpoint_dir
+
+    if out.exists() and not is_checkpoint_dir(out):
+        raise JlawError(f"-o {out} exists and is not a jlaw checkpoint directory; not replacing it")
+    from jlaw_gtsam.pipelines.pusht_train import train_pusht
 
     def say(msg):
         if not args.quiet:

@@ -398,7 +398,8 @@ def write_recording(
     ``columns``: a mapping column -> (N, ...) array, cut into episodes by
     ``ep_len`` (or, when ``ep_len`` is None, by the runs of ``episode_idx``).
     ``compression``: None, ``"gzip"`` (``compression_opts`` = level, 4 by default),
-    ``"lzf"`` or ``"blosc"`` (LZ4, as stable-worldmodel writes). ``attrs`` become
+    ``"lzf"`` or ``"blosc"`` (LZ4 through ``hdf5plugin``, as the official PushT dataset is stored;
+    readers need ``import hdf5plugin``; stable-worldmodel 0.1.1 itself writes uncompressed). ``attrs`` become
     file attributes (e.g. fps, frameskip, source). With ``validate`` the episodes
     are checked as the reader checks them (NaN/Inf, index columns, at least two
     steps) before the file is put in place.

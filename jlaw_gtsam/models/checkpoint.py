@@ -94,7 +94,7 @@ def _sniff(path: Path) -> str:
         return "a zip archive (torch.save format, which unpickles on load)"
     if head[:1] == b"\x80" or head[:1] in (b"(", b"c", b"]", b"}"):
         return "a Python pickle"
-    return "not a safetensors file"
+    return "a file of unknown format"
 
 
 def read_safetensors(path) -> dict[str, torch.Tensor]:
@@ -117,7 +117,7 @@ def read_safetensors(path) -> dict[str, torch.Tensor]:
                 ok = first == b"{"
     if not ok:
         raise JlawError(
-            f"refusing to load {path}: it is {_sniff(path)}, not safetensors (checkpoints are never unpickled)"
+            f"refusing to load {path}: it is {_sniff(path)}, not a safetensors file (checkpoints are never unpickled)"
         )
     try:
         return load_file(str(path), device="cpu")
@@ -222,7 +222,7 @@ def save_checkpoint(path, model, meta: Mapping[str, Any] | None = None, overwrit
     if path.exists():
         if not overwrite:
             raise JlawError(f"{path} exists; pass overwrite=True to replace it")
-        if not _is_checkpoint_dir(path):
+        if not is_checkpoint_dir(path):
             raise JlawError(f"{path} exists and is not a jlaw checkpoint directory; not replacing it")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
@@ -248,7 +248,10 @@ def save_checkpoint(path, model, meta: Mapping[str, Any] | None = None, overwrit
     return path
 
 
-def _is_checkpoint_dir(path: Path) -> bool:
+def is_checkpoint_dir(path) -> bool:
+    """Whether ``path`` is a jlaw checkpoint directory (or an empty directory), which `save_checkpoint` may
+    replace."""
+    path = Path(path)
     if not path.is_dir():
         return False
     if not any(path.iterdir()):
@@ -400,6 +403,11 @@ def load_checkpoint(path, device="cpu") -> Checkpoint:
     if isinstance(manifest, dict):
         check_state(expected, manifest, f"the tensor list in {CONFIG_NAME}", "the component configs")
     check_state(expected, found, str(path / WEIGHTS_NAME))
+    dtypes = {f"{n}.{k}": v.dtype for n, m in comps.items() for k, v in m.state_dict().items()}
+    for k in sorted(found):  # load_state_dict would cast silently (an int32 tensor of rounded weights, say)
+        if found[k].dtype != dtypes[k]:
+            got, want = (str(d).replace("torch.", "") for d in (found[k].dtype, dtypes[k]))
+            raise JlawError(f"{path / WEIGHTS_NAME}: tensor {k!r} is {got}, the config implies {want}")
     for name, mod in comps.items():
         prefix = name + "."
         state = {k[len(prefix) :]: v for k, v in found.items() if k.startswith(prefix)}
@@ -422,6 +430,7 @@ __all__ = [
     "read_safetensors",
     "check_state",
     "build_component",
+    "is_checkpoint_dir",
     "FORMAT",
     "VERSION",
 ]

@@ -483,8 +483,12 @@ def _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, 
         for key, v in losses.items():
             acc[key] = acc.get(key, 0.0) + float(v.detach())
         n_acc += 1
-        if not math.isfinite(float(losses["loss"].detach())):
-            raise JlawError(f"training diverged at step {step}: loss is {float(losses['loss'])}; lower lr")
+        loss = float(losses["loss"].detach())
+        if not math.isfinite(loss):
+            raise JlawError(
+                f"training diverged at step {step}: loss is {loss} (lower TrainConfig.lr or raise batch_size; "
+                "`jlaw train pusht`: try another --seed or --batch-size)"
+            )
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             hist["step"].append(step + 1)
             for key in ("loss", "pred_loss", "sigreg", "identity_loss", "emb_std"):
