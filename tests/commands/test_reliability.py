@@ -402,6 +402,20 @@ def test_09a_train_onto_its_input_is_refused_before_training(tmp_path, recs):
     one_line_error(rc, err, src, command="train")
 
 
+def test_09a_train_refuses_a_foreign_directory_first_and_writes_a_checkpoint(tmp_path, recs):
+    foreign = tmp_path / "notes"
+    foreign.mkdir()
+    (foreign / "todo.txt").write_text("keep me")
+    tiny = ["--steps", "2", "--decoder-steps", "2", "--batch-size", "4", "--latent-dim", "8", "--image-size", "16"]
+    rc, _, err = cli(["train", "pusht", recs["four"], "-o", foreign, "--force", *tiny], deadline=30)
+    assert "phase 1" not in err, f"the output was checked only after training: {err[-600:]!r}"
+    one_line_error(rc, err, "not a jlaw checkpoint directory", command="train")
+    assert (foreign / "todo.txt").read_text() == "keep me"
+    rc, out, err = cli(["train", "pusht", recs["four"], "-o", tmp_path / "ck", "--quiet", *tiny])
+    assert rc == 0, err
+    assert load_checkpoint(tmp_path / "ck").meta["frameskip"] == 5
+
+
 def test_09b_smooth_onto_a_directory_is_refused_before_any_window(tmp_path, recs):
     out = tmp_path / "dir.h5"
     out.mkdir()
