@@ -42,8 +42,8 @@ def test_rpe_matches_hand_computation():
         rpe(est, gt, 4)
 
 
-def test_ate_against_evo_if_installed():
-    """Cross-check with evo (not a dependency: ``pip install --no-deps --target DIR evo``, then PYTHONPATH=DIR)."""
+def test_ate_against_evo():
+    """Cross-check with evo (a test dependency: the [test] extra installs it; skipped only where it is missing)."""
     evo_traj = pytest.importorskip("evo.core.trajectory")
     from evo.core import metrics, sync  # noqa: F401
 
@@ -111,6 +111,15 @@ def test_pipeline_rows_for_every_method_and_alternating_descends(tiny_scenes, tm
         assert np.isfinite(r["latent_rmse"]) and np.isfinite(r["endpoint_error"])
         if r["method"] not in ("open-loop", "latent-fg", "latent-fg+loops"):
             assert np.isfinite(r["ate"]) and np.isfinite(r["rpe_trans"])
+    # the latent factor graphs beat open-loop rollout on the hidden latents, and every graph solve descends
+    by = {(r["H"], r["method"]): r for r in rows}
+    for H in (40, 80):
+        open_loop = by[(H, "open-loop")]["latent_rmse"]
+        for m in ("latent-fg", "joint", "alternating", "alternating+irls"):
+            assert by[(H, m)]["latent_rmse"] < open_loop, (H, m, by[(H, m)]["latent_rmse"], open_loop)
+            assert by[(H, m)]["final_error"] < by[(H, m)]["initial_error"], (H, m)
+        if by[(H, "pose-only")]["loops"] == 0:  # no revisits: pose-only decoding is the odometry itself
+            assert by[(H, "pose-only")]["ate"] == pytest.approx(by[(H, "odometry")]["ate"], rel=1e-9)
     for r in rows:
         if r["method"].startswith("alternating"):
             assert r["final_error"] <= r["initial_error"]
