@@ -194,6 +194,23 @@ def test_03_resume_after_the_checkpoint_changed_does_not_mix_models(tmp_path, re
     )
 
 
+def test_03_model_cache_sees_a_checkpoint_rewritten_in_place(ckpt_copy):
+    """The in-process cache of `load_model` (notebooks, tests, long-lived workers) must not serve old weights."""
+    from jlaw_gtsam.pipelines.pusht import load_model
+
+    first = load_model(ckpt_copy)
+    assert load_model(ckpt_copy) is first  # still a cache
+    ck = load_checkpoint(ckpt_copy)
+    with torch.no_grad():
+        for p in ck.components["predictor"].parameters():
+            p.mul_(1.5)
+    save_checkpoint(ckpt_copy, ck.components, meta=ck.meta)
+    second = load_model(ckpt_copy)
+    old = [p.detach().clone() for p in first.predictor.parameters()]
+    new = [p.detach() for p in second.predictor.parameters()]
+    assert second is not first and any(not torch.equal(a, b) for a, b in zip(old, new))
+
+
 # ===================================================================================== 4. late option errors
 
 
