@@ -106,32 +106,35 @@ class SmoothOptions:
 
     def sigmas(self, pred_sigma: float, check_pred: bool = True) -> dict[str, float]:
         """The term sigmas for a transition sigma (given, or estimated from the recording), each checked usable:
-        finite and positive with a finite 1/sigma^2, named by the option that sets it."""
-        obs = self.obs_sigma if self.obs_sigma is not None else 0.5 * pred_sigma
-        origin = "--obs-sigma" if self.obs_sigma is not None else "--pred-sigma"
+        finite and positive with a finite 1/sigma^2, named by the options that set it."""
+        if self.pred_sigma is not None:
+            source = f"--pred-sigma {self.pred_sigma:g}"
+        else:
+            source = f"the estimated transition sigma {pred_sigma:.3g} (give --pred-sigma)"
+        if self.obs_sigma is not None:
+            obs, obs_source = self.obs_sigma, f"--obs-sigma {self.obs_sigma:g}"
+        else:
+            obs, obs_source = 0.5 * pred_sigma, source
         out = {
-            "pred_sigma": (pred_sigma, "--pred-sigma"),
-            "obs_sigma": (obs, origin),
-            "loop_sigma": (obs / math.sqrt(self.loop_weight), f"{origin} with --loop-weight"),
-            "couple_sigma": (obs / math.sqrt(self.couple_weight), f"{origin} with --couple-weight"),
+            "pred_sigma": (pred_sigma, source),
+            "obs_sigma": (obs, obs_source),
+            "loop_sigma": (obs / math.sqrt(self.loop_weight), f"{obs_source} with --loop-weight {self.loop_weight:g}"),
+            "couple_sigma": (
+                obs / math.sqrt(self.couple_weight),
+                f"{obs_source} with --couple-weight {self.couple_weight:g}",
+            ),
         }
-        for name, (v, option) in out.items():
+        for name, (v, why) in out.items():
             if name == "pred_sigma" and not check_pred:
                 continue
             if not (v > 0 and math.isfinite(v) and math.isfinite(SIGMA_HEADROOM / v / v)):
                 what = "too small (1/sigma^2 overflows)" if v >= 0 and math.isfinite(v) else "not usable"
-                raise JlawError(f"{option} {option_value(self, option, pred_sigma)} gives a {name} of {v:.3g}: {what}")
+                raise JlawError(f"{why} gives {name} {v:.3g}: {what}")
         return {k: v for k, (v, _) in out.items()}
 
 
 #: a sigma is usable when SIGMA_HEADROOM / sigma^2 is finite (residuals up to 1e6 still whiten finitely)
 SIGMA_HEADROOM = 1e12
-
-
-def option_value(opts: SmoothOptions, option: str, pred_sigma: float) -> str:
-    name = option.split()[0]
-    value = {"--obs-sigma": opts.obs_sigma, "--pred-sigma": opts.pred_sigma}.get(name)
-    return f"{pred_sigma:.3g} (estimated)" if name == "--pred-sigma" and value is None else f"{value:g}"
 
 
 def parse_mask(spec: str, length: int, seed: int) -> np.ndarray:
