@@ -1,4 +1,9 @@
-"""Loader for the released LeWM checkpoint layout: ``weights.pt`` + ``config.json`` in one directory.
+"""LeWM checkpoints (``weights.pt`` or ``weights_epoch_N.pt`` + ``config.json``): loading, and exporting for
+stable-worldmodel.
+
+``export_lewm`` writes the reverse: a folder stable-worldmodel 0.1.1's ``load_pretrained`` instantiates
+(``config.json`` with Hydra ``_target_`` keys: its ``LeWM``, ``Predictor``, ``Embedder``, ``MLP`` and a
+``transformers.ViTModel``; the ViT's tensor names of the transformers major version in use).
 
 The release (``weights.pt``, ~70 MB, not reachable from here) is a torch
 state dict of LeWM's ``JEPA`` module (``encoder``, ``projector``,
@@ -49,7 +54,14 @@ ASSUMED config.json (the release's, keys read when present, else inferred from t
                  "input_dim": 192, "hidden_dim": 192, "output_dim": 192, ...},
    "action_encoder": {"input_dim": 10, "emb_dim": 192, ["smoothed_dim", "mlp_scale"]},
    "projector": {...}, "pred_proj": {...}}
-  (a whole Hydra config with these under "model" is accepted too; "_target_" keys are ignored).
+  (a whole Hydra config with these under "model" is accepted too, as stable-worldmodel's training callback
+  saves it; "_target_" keys are ignored; an encoder given as {"_target_": "transformers.ViTModel",
+  "config": {ViTConfig keys}} is read from its "config"; frameskip from "frameskip", "data.frameskip" or
+  "data.dataset.frameskip").
+
+Where the weights are (``resolve_lewm_weights``): a ``.pt`` file, or a folder holding ``weights.pt`` or
+exactly one ``*.pt`` (LeWM's training callback writes ``weights_epoch_N.pt``); a folder with several and no
+``weights.pt`` is refused naming them, as stable-worldmodel's own resolver refuses it.
 
 Semantics assumed (and reproduced): HF ViT pre-norm blocks with exact GELU and
 LayerNorm eps 1e-12, CLS = token 0 of the final LayerNorm output; the
@@ -209,6 +221,8 @@ def _agree(what: str, from_config, from_weights, tensor: str):
 
 
 def _encoder_config(cfg: Mapping, proj: Mapping, state: Mapping[str, torch.Tensor]) -> dict[str, Any]:
+    if isinstance(cfg, Mapping) and isinstance(cfg.get("config"), Mapping):  # transformers.ViTModel(config=...)
+        cfg = {**cfg, **cfg["config"]}
     size = _value(cfg, "size", "tiny")
     if size not in _VIT_SIZES:
         raise JlawError(f"unknown ViT size {size!r} in config.json; known: {sorted(_VIT_SIZES)}")
@@ -341,34 +355,96 @@ def _unwrap(obj, path: Path) -> Mapping[str, torch.Tensor]:
     return obj
 
 
-def load_lewm(path, action_mean=None, action_std=None, frameskip: int | None = None, device="cpu") -> WorldModel:
-    """A ``WorldModel`` (ViTEncoder + TransformerPredictor) from a LeWM release directory.
+def resolve_lewm_weights(path) -> Path:
+    """The weights file of a LeWM checkpoint: ``path`` itself if a file, else the folder's ``weights.pt``, else
+    its only ``*.pt``; a folder with several ``*.pt`` and no ``weights.pt`` is refused naming them."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    if not path.is_dir():
+        raise JlawError(f"no LeWM checkpoint at {path} (neither a .pt file nor a folder)")
+    if (path / WEIGHTS).is_file():
+        return path / WEIGHTS
+    found = sorted(p.name for p in path.glob("*.pt") if p.is_file())
+    if len(found) == 1:
+        return path / found[0]
+    if not found:
+        raise JlawError(f"no LeWM weights in {path}: it has no {WEIGHTS} and no other *.pt file")
+    raise JlawError(f"{path} holds several LeWM weight files ({', '.join(found)}) and no {WEIGHTS}; pass the file")
 
-    ``path``: the directory with ``weights.pt`` and ``config.json`` (or the
-    ``weights.pt`` file itself, with ``config.json`` beside it). ``action_mean``
-    / ``action_std`` (of the predictor's ``frameskip x action_dim`` inputs) are
-    the z-scoring statistics of the training actions; without them the
+
+def read_lewm_config(weights) -> dict[str, Any]:
+    """The ``config.json`` beside a LeWM weights file (``{}`` when there is none), model part at the top level."""
+    cfg_path = Path(weights).parent / CONFIG
+    if not cfg_path.is_file():
+        return {}
+    try:
+        cfg = json.loads(cfg_path.read_text())
+    except ValueError as exc:
+        raise JlawError(f"{cfg_path} is not valid JSON: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise JlawError(f"cannot read {cfg_path}: {exc}") from None
+    if not isinstance(cfg, dict):
+        raise JlawError(f"{cfg_path} must hold a JSON object")
+    if "encoder" not in cfg and isinstance(cfg.get("model"), dict):
+        cfg = {**cfg["model"], **{k: v for k, v in cfg.items() if k != "model"}}
+    return cfg
+
+
+def is_lewm_checkpoint(path) -> bool:
+    """Whether ``path`` looks like a LeWM / stable-worldmodel checkpoint: a ``.pt`` file, or a folder with a
+    ``*.pt`` whose ``config.json`` (if any) is not a jlaw checkpoint config."""
+    path = Path(path)
+    if path.is_file():
+        return path.suffix == ".pt"
+    if not path.is_dir() or not any(p.is_file() for p in path.glob("*.pt")):
+        return False
+    try:
+        cfg = json.loads((path / CONFIG).read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return True
+    return not (isinstance(cfg, dict) and cfg.get("format") == "jlaw-checkpoint")
+
+
+def lewm_frameskip(cfg: Mapping, action_dim: int) -> int:
+    """Raw steps per model step from a LeWM config: ``frameskip``, ``data.frameskip`` or
+    ``data.dataset.frameskip`` (stable-worldmodel's training config), else 5 for 10 action inputs, else 1."""
+    data = cfg.get("data") if isinstance(cfg.get("data"), Mapping) else {}
+    dataset = data.get("dataset") if isinstance(data.get("dataset"), Mapping) else {}
+    for where, value in (
+        ("frameskip", _value(cfg, "frameskip")),
+        ("data.frameskip", _value(data, "frameskip")),
+        ("data.dataset.frameskip", _value(dataset, "frameskip")),
+    ):
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value or value < 1:
+            raise JlawError(f"config.json gives {where} = {value!r}; it must be an integer >= 1")
+        if action_dim % int(value):
+            raise JlawError(
+                f"config.json gives {where} = {value} but the predictor takes {action_dim} action inputs, "
+                f"not a multiple of it"
+            )
+        return int(value)
+    return 5 if action_dim == 10 else 1
+
+
+def load_lewm(path, action_mean=None, action_std=None, frameskip: int | None = None, device="cpu") -> WorldModel:
+    """A ``WorldModel`` (ViTEncoder + TransformerPredictor) from a LeWM checkpoint.
+
+    ``path``: a ``.pt`` weights file with ``config.json`` beside it, or a folder
+    (see ``resolve_lewm_weights``). ``action_mean`` / ``action_std`` (of the
+    predictor's ``frameskip x action_dim`` inputs) are the z-scoring statistics
+    of the training actions; without them the config's ``jlaw_action_mean`` /
+    ``jlaw_action_std`` (written by ``export_lewm``) are used, else the
     predictor sees actions unscaled. ``frameskip`` (metadata for building
-    actions from raw steps) defaults to the config's, else 5 for 10 action
-    inputs (PushT: 5 x 2), else 1. The model is returned in eval mode.
+    actions from raw steps) defaults to the config's (``lewm_frameskip``). The
+    model is returned in eval mode.
     """
     from jlaw_gtsam.models.world_model import WorldModel
 
-    path = Path(path)
-    weights = path if path.is_file() else path / WEIGHTS
-    cfg_path = weights.parent / CONFIG
-    if not weights.is_file():
-        raise JlawError(f"no LeWM weights at {weights}")
-    cfg: dict[str, Any] = {}
-    if cfg_path.is_file():
-        try:
-            cfg = json.loads(cfg_path.read_text())
-        except ValueError as exc:
-            raise JlawError(f"{cfg_path} is not valid JSON: {exc}") from None
-        if not isinstance(cfg, dict):
-            raise JlawError(f"{cfg_path} must hold a JSON object")
-        if "encoder" not in cfg and isinstance(cfg.get("model"), dict):
-            cfg = {**cfg["model"], **{k: v for k, v in cfg.items() if k != "model"}}
+    weights = resolve_lewm_weights(path)
+    cfg = read_lewm_config(weights)
     state = translate_state_dict(_unwrap(safe_torch_load(weights), weights))
     enc_cfg = _encoder_config(cfg.get("encoder") or {}, cfg.get("projector") or {}, state)
     pred_cfg = _predictor_config(
@@ -378,7 +454,10 @@ def load_lewm(path, action_mean=None, action_std=None, frameskip: int | None = N
         state,
         enc_cfg["latent_dim"],
     )
-    encoder = ViTEncoder(**enc_cfg)
+    pixel = {k: cfg[f"jlaw_pixel_{k}"] for k in ("mean", "std") if isinstance(cfg.get(f"jlaw_pixel_{k}"), list)}
+    encoder = ViTEncoder(**enc_cfg, **pixel)
+    if action_mean is None and action_std is None:
+        action_mean, action_std = cfg.get("jlaw_action_mean"), cfg.get("jlaw_action_std")
     predictor = TransformerPredictor(**pred_cfg, action_mean=action_mean, action_std=action_std)
     expected = {
         **{f"encoder.{k}": v for k, v in encoder.state_dict().items()},
@@ -392,11 +471,7 @@ def load_lewm(path, action_mean=None, action_std=None, frameskip: int | None = N
     encoder.load_state_dict({k[8:]: v for k, v in state.items() if k.startswith("encoder.")}, strict=True)
     predictor.load_state_dict({k[10:]: v for k, v in state.items() if k.startswith("predictor.")}, strict=True)
     if frameskip is None:
-        frameskip = (
-            _value(cfg, "frameskip")
-            or _value(cfg.get("data") or {}, "frameskip")
-            or (5 if pred_cfg["action_dim"] == 10 else 1)
-        )
+        frameskip = lewm_frameskip(cfg, pred_cfg["action_dim"])
     return WorldModel(encoder, predictor, int(frameskip)).to(device).eval()
 
 
@@ -483,23 +558,89 @@ def _lewm_names(model) -> list[str]:
     return names
 
 
-def export_lewm(model, path) -> Path:
-    """Write ``weights.pt`` (a plain state dict, LeWM names) and ``config.json`` (the release's keys) into ``path``."""
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
+_SWM = "stable_worldmodel.wm.lewm"
+_V5_RULES = [
+    (re.compile(r"encoder\.encoder\.layer\.(\d+)\.attention\.attention\.(query|key|value)\.(weight|bias)\Z"), None),
+    (
+        re.compile(r"encoder\.encoder\.layer\.(\d+)\.attention\.output\.dense\.(weight|bias)\Z"),
+        r"encoder.layers.\1.attention.o_proj.\2",
+    ),
+    (
+        re.compile(r"encoder\.encoder\.layer\.(\d+)\.intermediate\.dense\.(weight|bias)\Z"),
+        r"encoder.layers.\1.mlp.fc1.\2",
+    ),
+    (re.compile(r"encoder\.encoder\.layer\.(\d+)\.output\.dense\.(weight|bias)\Z"), r"encoder.layers.\1.mlp.fc2.\2"),
+    (
+        re.compile(r"encoder\.encoder\.layer\.(\d+)\.(layernorm_before|layernorm_after)\.(weight|bias)\Z"),
+        r"encoder.layers.\1.\2.\3",
+    ),
+]
+
+
+def transformers5_name(name: str) -> str:
+    """A HF ViT name of transformers 4 (``encoder.encoder.layer.{i}.attention.attention.query.weight``) as
+    transformers 5 names it (``encoder.layers.{i}.attention.q_proj.weight``); other names unchanged."""
+    for pat, rep in _V5_RULES:
+        m = pat.match(name)
+        if m and rep is None:
+            return f"encoder.layers.{m[1]}.attention.{m[2][0]}_proj.{m[3]}"
+        if m:
+            return pat.sub(rep, name)
+    return name
+
+
+def installed_transformers_names() -> str:
+    """ "4" or "5": the ViT naming of the installed transformers (its major version; "5" when it is absent)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        major = int(version("transformers").split(".")[0])
+    except (PackageNotFoundError, ValueError):
+        return "5"
+    return "4" if major < 5 else "5"
+
+
+def _mlp_target(mod, in_dim: int, out_dim: int, what: str):
+    if isinstance(mod, torch.nn.Identity):
+        return None
+    if not hasattr(mod, "bn"):
+        raise JlawError(f"the {what} is a {type(mod).__name__}; a LeWM {what} is an MLP with BatchNorm or none")
+    return {
+        "_target_": f"{_SWM}.module.MLP",
+        "input_dim": in_dim,
+        "hidden_dim": mod.fc1.out_features,
+        "output_dim": out_dim,
+        "norm_fn": {"_target_": "torch.nn.BatchNorm1d", "_partial_": True},
+    }
+
+
+def lewm_config(model, transformers_names: str = "5", action_convention: str | None = None) -> dict[str, Any]:
+    """The ``config.json`` of ``export_lewm``: stable-worldmodel's LeWM as Hydra ``_target_`` nodes at the top
+    level (what ``stable_worldmodel.wm.utils.load_pretrained`` instantiates), the encoder as
+    ``transformers.ViTModel(ViTConfig(...))``, and jlaw's own metadata as top-level ``jlaw_*`` / ``frameskip``
+    keys (LeWM's constructor takes and ignores extra keyword arguments)."""
     e, p = model.encoder.config(), model.predictor.config()
-    cfg = {
+    if p["heads"] == 1 and p["dim_head"] == p["hidden_dim"]:
+        raise JlawError("a predictor with one head of the full width has no attention output layer in LeWM")
+    cfg: dict[str, Any] = {
+        "_target_": f"{_SWM}.LeWM",
         "encoder": {
-            "size": "tiny",
-            "patch_size": e["patch_size"],
-            "image_size": e["image_size"],
-            "hidden_size": e["width"],
-            "num_hidden_layers": e["depth"],
-            "num_attention_heads": e["heads"],
-            "intermediate_size": e["mlp_dim"],
-            "layer_norm_eps": e["ln_eps"],
+            "_target_": "transformers.ViTModel",
+            "config": {
+                "_target_": "transformers.ViTConfig",
+                "hidden_size": e["width"],
+                "num_hidden_layers": e["depth"],
+                "num_attention_heads": e["heads"],
+                "intermediate_size": e["mlp_dim"],
+                "image_size": e["image_size"],
+                "patch_size": e["patch_size"],
+                "layer_norm_eps": e["ln_eps"],
+            },
+            "add_pooling_layer": False,
+            "use_mask_token": False,
         },
         "predictor": {
+            "_target_": f"{_SWM}.module.Predictor",
             "num_frames": p["history"],
             "input_dim": p["latent_dim"],
             "hidden_dim": p["hidden_dim"],
@@ -512,22 +653,63 @@ def export_lewm(model, path) -> Path:
             "emb_dropout": 0.0,
         },
         "action_encoder": {
+            "_target_": f"{_SWM}.module.Embedder",
             "input_dim": p["action_dim"],
             "smoothed_dim": p["action_smoothed_dim"],
             "emb_dim": p["latent_dim"],
             "mlp_scale": p["action_mlp_scale"],
         },
-        "projector": {"input_dim": e["width"], "hidden_dim": e["projector_hidden"], "output_dim": e["latent_dim"]},
-        "pred_proj": {
-            "input_dim": p["latent_dim"],
-            "hidden_dim": p["out_projector_hidden"],
-            "output_dim": p["latent_dim"],
-        },
+        "projector": _mlp_target(model.encoder.projector, e["width"], e["latent_dim"], "projector"),
+        "pred_proj": _mlp_target(model.predictor.out_projector, p["latent_dim"], p["latent_dim"], "pred_proj"),
         "frameskip": model.frameskip,
+        "jlaw_transformers_names": transformers_names,
+        "jlaw_action_mean": p["action_mean"],
+        "jlaw_action_std": p["action_std"],
+        "jlaw_pixel_mean": e["mean"],
+        "jlaw_pixel_std": e["std"],
     }
-    torch.save(lewm_state_dict(model), path / WEIGHTS)
+    if action_convention is not None:
+        cfg["jlaw_action_convention"] = str(action_convention)
+    return cfg
+
+
+def export_lewm(model, path, transformers_names: str = "auto", action_convention: str | None = None) -> Path:
+    """Write a folder stable-worldmodel's ``load_pretrained(path)`` loads: ``weights.pt`` (a plain state dict of
+    its ``LeWM``) and ``config.json`` (``lewm_config``); ``load_lewm`` reads it back.
+
+    ``transformers_names``: the HF ViT naming of the encoder's tensors, "4" (``encoder.layer.{i}.attention.
+    attention.query``), "5" (``layers.{i}.attention.q_proj``) or "auto" (the installed transformers';
+    ``ViTModel.load_state_dict`` maps neither onto the other). The action statistics and the encoder's pixel
+    normalisation are stored as ``jlaw_*`` keys: LeWM keeps neither (its dataset transforms do that)."""
+    if transformers_names == "auto":
+        transformers_names = installed_transformers_names()
+    if transformers_names not in ("4", "5"):
+        raise JlawError(f"transformers_names must be 4, 5 or auto, got {transformers_names!r}")
+    path = Path(path)
+    cfg = lewm_config(model, transformers_names, action_convention)
+    state = lewm_state_dict(model)
+    if transformers_names == "5":
+        state = {transformers5_name(k): v for k, v in state.items()}
+    path.mkdir(parents=True, exist_ok=True)
+    stale = sorted(p.name for p in path.glob("*.pt") if p.name != WEIGHTS)
+    if stale:
+        raise JlawError(f"{path} already holds {', '.join(stale)}: a LeWM folder must hold one .pt file")
+    torch.save(state, path / WEIGHTS)
     (path / CONFIG).write_text(json.dumps(cfg, indent=1))
     return path
 
 
-__all__ = ["load_lewm", "export_lewm", "lewm_state_dict", "translate_name", "translate_state_dict"]
+__all__ = [
+    "load_lewm",
+    "export_lewm",
+    "lewm_config",
+    "lewm_frameskip",
+    "lewm_state_dict",
+    "is_lewm_checkpoint",
+    "read_lewm_config",
+    "resolve_lewm_weights",
+    "installed_transformers_names",
+    "transformers5_name",
+    "translate_name",
+    "translate_state_dict",
+]

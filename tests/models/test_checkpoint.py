@@ -19,7 +19,14 @@ from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.models import checkpoint as ckpt
 from jlaw_gtsam.models.checkpoint import load_checkpoint, load_world_model, safe_torch_load, save_checkpoint
 from jlaw_gtsam.models.encoder import IMAGENET_MEAN, IMAGENET_STD
-from jlaw_gtsam.models.lewm import export_lewm, load_lewm, translate_name
+from jlaw_gtsam.models.lewm import (
+    export_lewm,
+    is_lewm_checkpoint,
+    load_lewm,
+    resolve_lewm_weights,
+    transformers5_name,
+    translate_name,
+)
 from jlaw_gtsam.models.predictor import build_decoder
 from jlaw_gtsam.models.world_model import build_world_model
 
@@ -528,8 +535,8 @@ def test_lewm_release_loads_and_matches_reference(tmp_path, wrap):
         torch.testing.assert_close(wm.predictor(emb, act), ref, rtol=1e-4, atol=1e-5)
         # the graph's P(z, a): history 1 = the first position of the reference
         torch.testing.assert_close(wm.transition()(emb[:, 0], act[:, 0]), ref[:, 0], rtol=1e-4, atol=1e-5)
-    # export writes the same layout back
-    out = export_lewm(wm, tmp_path / "again")
+    # export writes the same layout back (transformers-4 names, as the release), or transformers-5 names
+    out = export_lewm(wm, tmp_path / "again", transformers_names="4")
     again = safe_torch_load(out / "weights.pt")
     assert set(again) == set(sd)
     for k in sd:
@@ -537,6 +544,11 @@ def test_lewm_release_loads_and_matches_reference(tmp_path, wrap):
     wm2 = load_lewm(out, action_mean=mean, action_std=std)
     with torch.no_grad():
         torch.testing.assert_close(wm2.encoder(pix), z)
+    v5 = safe_torch_load(export_lewm(wm, tmp_path / "v5", transformers_names="5") / "weights.pt")
+    assert "encoder.layers.0.attention.q_proj.weight" in v5 and not any(".attention.attention." in k for k in v5)
+    assert {k: v.shape for k, v in v5.items()} == {transformers5_name(k): v.shape for k, v in sd.items()}
+    with torch.no_grad():  # the export's own statistics come back without passing them
+        torch.testing.assert_close(load_lewm(tmp_path / "v5").predictor(emb, act), ref, rtol=1e-4, atol=1e-5)
 
 
 def test_lewm_loader_names_what_it_cannot_map(tmp_path):
@@ -588,3 +600,40 @@ def test_full_size_lewm_layout_round_trip(tmp_path):
     with torch.no_grad():
         torch.testing.assert_close(wm2.encoder(pix), wm.encoder(pix))
     assert ckpt.FORMAT == "jlaw-checkpoint"
+
+
+def test_lewm_folder_resolution_as_the_training_callback_saves(tmp_path):
+    """A folder with one weights_epoch_N.pt (LeWM's training callback) loads; several are refused naming them;
+    weights.pt wins; frameskip comes from data.dataset.frameskip (the whole training config, model under
+    "model")."""
+    sd = _lewm_state(3)
+    d = tmp_path / "run"
+    d.mkdir()
+    torch.save(sd, d / "weights_epoch_2.pt")
+    (d / "config.json").write_text(json.dumps({"model": _lewm_config(), "data": {"dataset": {"frameskip": 2}}}))
+    assert resolve_lewm_weights(d) == d / "weights_epoch_2.pt" and is_lewm_checkpoint(d)
+    wm = load_lewm(d)
+    assert wm.frameskip == 2  # (the test predictor takes 6 action inputs: 2 steps x 3)
+    torch.save(sd, d / "weights_epoch_3.pt")
+    with pytest.raises(JlawError, match=r"several LeWM weight files \(weights_epoch_2\.pt, weights_epoch_3\.pt\)"):
+        load_lewm(d)
+    torch.save(sd, d / "weights.pt")
+    assert resolve_lewm_weights(d) == d / "weights.pt"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(JlawError, match="no LeWM weights"):
+        resolve_lewm_weights(empty)
+    assert not is_lewm_checkpoint(empty) and not is_lewm_checkpoint(tmp_path / "missing")
+
+
+def test_lewm_frameskip_must_divide_the_action_inputs(tmp_path):
+    d = _write_release(tmp_path / "a", _lewm_state(4), {**_lewm_config(), "frameskip": 7})
+    with pytest.raises(JlawError, match="frameskip = 7 but the predictor takes"):
+        load_lewm(d)
+
+
+def test_jlaw_checkpoint_dir_is_not_taken_for_a_lewm(tmp_path):
+    wm = build_world_model(2, frameskip=1).eval()
+    d = ckpt.save_checkpoint(tmp_path / "ck", wm)
+    torch.save({}, d / "stray.pt")
+    assert not is_lewm_checkpoint(d)
