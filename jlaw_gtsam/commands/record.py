@@ -35,6 +35,12 @@ def register(sub) -> None:
     q.add_argument("--image-size", type=int, default=96, help="side of the square RGB frames in pixels (default 96)")
     q.add_argument("--state-only", action="store_true", help="record no pixels (several times faster)")
     q.add_argument(
+        "--relative-actions",
+        action="store_true",
+        help="store actions as stable-worldmodel's PushT does, (target - agent xy) / 100, instead of absolute "
+        "targets (file attribute action_convention says which)",
+    )
+    q.add_argument(
         "--compression",
         choices=("gzip", "lzf", "blosc", "none"),
         default="gzip",
@@ -78,6 +84,7 @@ def run_pusht(args) -> int:
         obs_type=obs_type,
         compression=None if args.compression == "none" else args.compression,
         progress=not args.quiet,
+        relative_actions=args.relative_actions,
     )
     if not args.quiet:
         with Recording.open(out, require=("action", "proprio", "state")) as rec:

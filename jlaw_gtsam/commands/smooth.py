@@ -21,7 +21,26 @@ def register(sub) -> None:
     )
     p.add_argument("recording", metavar="RECORDING.h5", help="input recording (never modified)")
     p.add_argument("-o", "--output", required=True, metavar="OUT.h5", help="output HDF5 file")
-    p.add_argument("--checkpoint", metavar="DIR", help="checkpoint directory (default: the shipped PushT one)")
+    p.add_argument(
+        "--checkpoint",
+        metavar="DIR|FILE.pt",
+        help="a jlaw checkpoint directory (default: the shipped PushT one), or a LeWM / stable-worldmodel "
+        "checkpoint: a folder with config.json and weights.pt or a single *.pt (as LeWM's training saves "
+        "weights_epoch_N.pt), or the .pt file itself",
+    )
+    p.add_argument(
+        "--action-stats",
+        metavar="auto|FILE.json|M1,M2:S1,S2",
+        help="action z-scoring of the predictor: auto (per-dimension mean / std of the recording's actions, "
+        "as LeWM's normaliser; the default for a LeWM, which keeps none), a JSON file with action_mean and "
+        "action_std, or the values per raw action dimension (default for a jlaw checkpoint: its own)",
+    )
+    p.add_argument(
+        "--convert-actions",
+        action="store_true",
+        help="convert the recording's actions exactly to the checkpoint's convention (absolute targets <-> "
+        "stable-worldmodel's relative moves) with each row's agent xy from the state or proprio column",
+    )
     p.add_argument("--episodes", metavar="LIST", help="comma-separated episode indices (default: all)")
     p.add_argument("--window", type=int, default=16, help="frames per window (default 16)")
     p.add_argument(
@@ -94,6 +113,9 @@ def run(args) -> int:
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
 
+    def warn(msg):  # also with --quiet
+        print(f"warning: {msg}", file=sys.stderr, flush=True)
+
     s = smooth_recording(
         args.recording,
         args.output,
@@ -105,6 +127,9 @@ def run(args) -> int:
         force=args.force,
         progress=not args.quiet,
         say=say,
+        action_stats=args.action_stats,
+        convert_actions=args.convert_actions,
+        warn=warn,
     )
     if not args.quiet:
         hid = (

@@ -57,11 +57,14 @@ def run_pusht(args) -> int:
         raise JlawError(f"{out} exists; pass --force to replace it")
     if not out.resolve().parent.is_dir():
         raise JlawError(f"output directory {out.resolve().parent} does not exist")
-    from jlaw_gtsam.pipelines.pusht import train_pusht
+    from jlaw_gtsam.pipelines.pusht_train import train_pusht
 
     def say(msg):
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
+
+    def warn(msg):  # also with --quiet
+        print(f"warning: {msg}", file=sys.stderr, flush=True)
 
     info = train_pusht(
         args.recording,
@@ -78,6 +81,7 @@ def run_pusht(args) -> int:
         device=args.device,
         progress=not args.quiet,
         say=say,
+        warn=warn,
     )
     print(
         f"wrote {out}: phase 1 {info['phase1_seconds']:.0f} s (val pred MSE {info['val_pred_mse']:.4f} vs "

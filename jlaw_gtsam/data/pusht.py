@@ -2,7 +2,10 @@
 
 The environment is ``gym_pusht/PushT-v0`` (pymunk physics, 10 Hz control,
 PD-controlled agent). Actions are absolute target positions of the agent in
-[0, 512]^2. Each recorded row ``t`` holds the observation before action
+[0, 512]^2; ``relative_actions=True`` records them as stable-worldmodel's
+PushT does, ``(target - agent_xy) / 100`` (not clipped; see
+`jlaw_gtsam.data.actions`), and the file attribute ``action_convention`` says
+which. Each recorded row ``t`` holds the observation before action
 ``t`` and that action, as in stable-worldmodel:
 
 - ``pixels``  (96 x 96 RGB by default, uint8),
@@ -271,6 +274,7 @@ def record_pusht(
     compression: str | None = "gzip",
     progress: bool | Callable[[int], None] = True,
     policy_factory: Callable[[int], Callable] | None = None,
+    relative_actions: bool = False,
 ) -> PushTRecordingInfo:
     """Record ``episodes`` PushT episodes of ``steps`` steps each into ``path`` (HDF5, written atomically).
 
@@ -280,6 +284,8 @@ def record_pusht(
     callable receiving the number of steps just recorded. ``policy_factory``:
     episode seed -> policy (default ``ScriptedPusher``). ``compression``: as
     ``write_recording`` (gzip: about 0.6 MB per 1000 steps of 96 x 96 frames).
+    ``relative_actions``: store ``(target - agent_xy) / 100`` (stable-worldmodel's PushT convention) instead
+    of the absolute target; the environment is driven by the same targets either way.
     """
     for name, value, low in (("episodes", episodes, 1), ("steps", steps, 2), ("image_size", image_size, 8)):
         if int(value) != value or value < low:
@@ -288,6 +294,7 @@ def record_pusht(
         raise JlawError(f"image_size must be at most 1024, got {image_size}")
     if obs_type not in OBS_TYPES:
         raise JlawError(f"obs_type must be one of {', '.join(OBS_TYPES)}, got {obs_type!r}")
+    from jlaw_gtsam.data.actions import ABSOLUTE, RELATIVE, SWM_PUSHT_SCALE
     from jlaw_gtsam.data.recording import RecordingWriter
 
     make_policy = policy_factory or (lambda s: ScriptedPusher(seed=s))
@@ -302,7 +309,13 @@ def record_pusht(
         "obs_type": obs_type,
         "image_size": int(image_size) if obs_type != "state" else 0,
         "policy": "jlaw ScriptedPusher (push / orbit / push back / orbit)" if policy_factory is None else "custom",
-        "action_space": "absolute agent target xy in [0, 512]^2, PD control",
+        "action_space": (
+            f"agent target xy relative to the agent, (target - agent_xy) / {SWM_PUSHT_SCALE:g}, PD control"
+            if relative_actions
+            else "absolute agent target xy in [0, 512]^2, PD control"
+        ),
+        "action_convention": RELATIVE if relative_actions else ABSOLUTE,
+        **({"action_scale": SWM_PUSHT_SCALE} if relative_actions else {}),
         "state_fields": "agent_x agent_y block_x block_y block_angle agent_vx agent_vy",
         "proprio_fields": "agent_x agent_y agent_vx agent_vy",
         "episode_seeds": seeds,
@@ -319,7 +332,10 @@ def record_pusht(
         with RecordingWriter(path, compression=compression, attrs=attrs, require=require) as writer:
             for e in range(episodes):
                 policy = make_policy(int(seeds[e]))
-                writer.add_episode(rollout(env, _Counted(policy, bar, progress), steps, int(seeds[e]), obs_type))
+                ep = rollout(env, _Counted(policy, bar, progress), steps, int(seeds[e]), obs_type)
+                if relative_actions:  # the targets the environment was driven with, relative to the agent
+                    ep["action"] = ((ep["action"] - ep["state"][:, :2]) / SWM_PUSHT_SCALE).astype(np.float32)
+                writer.add_episode(ep)
     finally:
         if bar is not None:
             bar.close()

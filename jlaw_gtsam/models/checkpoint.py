@@ -326,7 +326,8 @@ def _read_config(path: Path) -> dict[str, Any]:
     if cfg.get("format") != FORMAT:
         raise JlawError(
             f"{cfg_path} is not a jlaw checkpoint config (format {cfg.get('format')!r}); "
-            f"for a LeWM release use jlaw_gtsam.models.lewm.load_lewm"
+            f"a LeWM / stable-worldmodel checkpoint needs a *.pt beside it (then `jlaw smooth --checkpoint` "
+            f"and jlaw_gtsam.models.lewm.load_lewm read it)"
         )
     if cfg.get("version") != VERSION:
         raise JlawError(f"{cfg_path} has checkpoint version {cfg.get('version')!r}; this code reads {VERSION}")

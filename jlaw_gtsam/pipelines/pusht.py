@@ -33,6 +33,20 @@ import torch
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.keys import Z
 from jlaw_gtsam.core.values import stack_vectors
+from jlaw_gtsam.data.actions import (
+    RELATIVE,
+    UNKNOWN,
+    ActionConvention,
+    agent_xy,
+    contradiction,
+    convert_actions,
+    expand_stats,
+    fit_action_stats,
+    model_convention,
+    parse_action_stats,
+    recording_convention,
+    stats_warnings,
+)
 from jlaw_gtsam.data.recording import Recording
 from jlaw_gtsam.data.revisits import find_state_revisits
 from jlaw_gtsam.data.windows import Episode, Window, cut_window, random_mask, split_episodes, spread, window_starts
@@ -43,6 +57,7 @@ from jlaw_gtsam.factors.noise import gaussian
 from jlaw_gtsam.factors.proprio import proprio_coupling_factors
 from jlaw_gtsam.models.checkpoint import load_checkpoint
 from jlaw_gtsam.models.encoder import encode
+from jlaw_gtsam.models.lewm import is_lewm_checkpoint, load_lewm, read_lewm_config, resolve_lewm_weights
 from jlaw_gtsam.models.predictor import transition_network
 from jlaw_gtsam.solvers.baselines import open_loop
 from jlaw_gtsam.solvers.lm import LMParams, optimize
@@ -71,13 +86,23 @@ class PushTModel:
     latent_dim: int
     action_dim: int  # the predictor's (frameskip x raw action dim)
     path: str
+    kind: str = "jlaw"  # "jlaw" (a `jlaw train` checkpoint) or "lewm" (a LeWM / stable-worldmodel checkpoint)
+    action_mean: np.ndarray | None = None  # the predictor's action z-scoring (action_dim,)
+    action_std: np.ndarray | None = None
+    action_convention: ActionConvention | None = None
 
 
 _MODELS: dict[str, PushTModel] = {}
 
 
 def resolve_checkpoint(path=None) -> Path:
+    """A jlaw checkpoint directory, or the weights file of a LeWM / stable-worldmodel checkpoint (a ``.pt`` file
+    or a folder with one, see `jlaw_gtsam.models.lewm.resolve_lewm_weights`); default the shipped one."""
     p = Path(path) if path is not None else DEFAULT_CHECKPOINT
+    if is_lewm_checkpoint(p):
+        return resolve_lewm_weights(p)
+    if p.is_file():
+        raise JlawError(f"checkpoint {p} is a file: give a jlaw checkpoint directory, a LeWM folder or its .pt file")
     if not p.is_dir():
         raise JlawError(
             f"no checkpoint directory {p}" + ("" if path is not None else " (the shipped checkpoint is missing)")
@@ -85,29 +110,51 @@ def resolve_checkpoint(path=None) -> Path:
     return p
 
 
-def load_model(path=None) -> PushTModel:
-    """Load (once per process) a checkpoint written by `jlaw train pusht`; default the shipped one."""
+def load_model(path=None, action_stats=None) -> PushTModel:
+    """Load (once per process) a checkpoint: a `jlaw train pusht` directory (default the shipped one) or a LeWM.
+
+    ``action_stats``: (mean, std) of the predictor's inputs replacing the checkpoint's (a LeWM keeps none).
+    """
     p = resolve_checkpoint(path)
     key = str(p.resolve())
+    if action_stats is not None:
+        mean, std = (np.asarray(v, np.float64).reshape(-1) for v in action_stats)
+        key += "|" + ",".join(f"{v:.17g}" for v in np.r_[mean, std])
     if key in _MODELS:
         return _MODELS[key]
-    ck = load_checkpoint(p)
-    if "encoder" not in ck.components or "predictor" not in ck.components:
-        raise JlawError(f"checkpoint {p} needs an encoder and a predictor; it has {sorted(ck.components)}")
-    pred = transition_network(ck.predictor).to(torch.float64).eval()
-    dec = ck.components.get("decoder")
+    if p.is_file():  # a LeWM
+        wm = load_lewm(p, *(action_stats or (None, None)))
+        cfg = read_lewm_config(p)
+        enc, pred_mod, dec, frameskip = wm.encoder, wm.predictor, None, wm.frameskip
+        kind, meta = "lewm", {k[5:]: v for k, v in cfg.items() if k in ("jlaw_action_convention", "jlaw_action_scale")}
+    else:
+        ck = load_checkpoint(p)
+        if "encoder" not in ck.components or "predictor" not in ck.components:
+            raise JlawError(f"checkpoint {p} needs an encoder and a predictor; it has {sorted(ck.components)}")
+        if action_stats is not None:
+            ck.predictor.set_action_stats(*action_stats)
+        enc, pred_mod, dec, frameskip = ck.encoder, ck.predictor, ck.components.get("decoder"), ck.frameskip
+        kind, meta = "jlaw", ck.meta
+    pred = transition_network(pred_mod).to(torch.float64).eval()
     if dec is not None:
         dec = dec.to(torch.float64).eval()
-    enc = ck.encoder.eval()
+    enc = enc.eval()
+    stats = pred_mod.config()
+    mean = np.asarray(stats.get("action_mean"), np.float64) if "action_mean" in stats else None
+    std = np.asarray(stats.get("action_std"), np.float64) if "action_std" in stats else None
     model = PushTModel(
         enc,
         pred,
         dec,
-        ck.frameskip,
+        frameskip,
         int(getattr(enc, "image_size", 64)),
         int(enc.latent_dim),
-        int(ck.predictor.action_dim),
-        key,
+        int(pred_mod.action_dim),
+        str(p.resolve()),
+        kind,
+        mean,
+        std,
+        model_convention(meta, mean, std),
     )
     _MODELS[key] = model
     return model
@@ -121,11 +168,110 @@ def encode_pixels(model: PushTModel, pixels, batch_size: int = 256) -> np.ndarra
         return encode(model.encoder, np.asarray(pixels), batch_size=batch_size)
 
 
+# --------------------------------------------------------------------------- actions against the model
+
+
+def _warn(msg: str) -> None:
+    import warnings
+
+    warnings.warn(msg, UserWarning, stacklevel=3)
+
+
+def recording_actions(rec, convert: ActionConvention | None = None) -> np.ndarray:
+    """Every row's action of an open recording, converted to ``convert`` (as ``load_episodes`` does) if given."""
+    if convert is None:
+        return np.asarray(rec.column("action"), float)
+    xy = "state" if "state" in rec.columns else "proprio"
+    parts = []
+    for e in range(rec.num_episodes):
+        d = rec.episode(e, ["action", xy])
+        parts.append(convert_actions(d["action"], agent_xy(d, f"{rec.path} episode {e}"), convert, convert.scale))
+    return np.concatenate(parts)
+
+
+def prepare_actions(
+    rec, model: PushTModel, action_stats=None, convert: bool = False, say: Say | None = None, warn: Say | None = None
+) -> tuple[PushTModel, ActionConvention | None, tuple[np.ndarray, np.ndarray] | None]:
+    """Match a recording's actions to a model: conventions, conversion and action statistics.
+
+    Warns (``warn``, default ``warnings.warn``) when the recording's convention differs from the model's and
+    ``convert`` is off, when the recording's attribute contradicts its values, and when its actions lie far
+    outside the model's statistics (`jlaw_gtsam.data.actions.stats_warnings`). ``convert``: convert the actions
+    exactly to the model's convention (both must be known; needs a state or proprio column).
+    ``action_stats``: ``"auto"`` (LeWM's normaliser on this recording), a JSON file or ``M1,M2:S1,S2`` (see
+    `jlaw_gtsam.data.actions.parse_action_stats`); a LeWM without statistics of its own defaults to auto.
+    Returns the model to use (with the statistics), the conversion target (or None) and the statistics set.
+    """
+    say, warn = say or (lambda m: None), warn or _warn
+    name = Path(rec.path).name
+    ckpt = Path(model.path).name
+    rconv = recording_convention(rec)
+    mconv = model.action_convention or ActionConvention(UNKNOWN, None, "no convention recorded")
+    odd = contradiction(rec, rconv)
+    if odd:
+        warn(odd)
+    target = None
+    if convert:
+        if UNKNOWN in (rconv.name, mconv.name):
+            raise JlawError(
+                f"--convert-actions: {name} has {rconv.describe()} and {ckpt} {mconv.describe()}; both must be known"
+            )
+        if rconv.name == mconv.name:
+            say(f"--convert-actions: {name} and {ckpt} both use {rconv.name} actions; nothing to convert")
+        else:
+            if "state" not in rec.columns and "proprio" not in rec.columns:
+                raise JlawError(f"--convert-actions: {name} has no state or proprio column to take the agent xy from")
+            scale = rconv.scale if rconv.name == RELATIVE else mconv.scale
+            target = ActionConvention(mconv.name, scale, f"converted from {rconv.name}")
+            say(
+                f"converting the {rconv.name} actions of {name} to {mconv.name} (scale {scale:g}) "
+                f"with each row's agent xy"
+            )
+    elif UNKNOWN not in (rconv.name, mconv.name) and rconv.name != mconv.name:
+        warn(
+            f"{name} has {rconv.describe()} but {ckpt} was trained on {mconv.describe()}; "
+            f"pass --convert-actions to convert them exactly"
+        )
+    actions = recording_actions(rec, target)
+    identity = model.action_mean is None or (np.all(model.action_mean == 0) and np.all(model.action_std == 1))
+    if action_stats is None and model.kind == "lewm" and identity:
+        action_stats = "auto"
+        say(f"{ckpt} keeps no action statistics: z-scoring actions with {name}'s own (as LeWM's normaliser)")
+    stats = None
+    if action_stats is not None:
+        parsed = parse_action_stats(action_stats)
+        if isinstance(parsed, str):
+            mean, std = fit_action_stats(actions, model.frameskip)
+        else:
+            mean, std = expand_stats(*parsed, model.frameskip, model.action_dim)
+        if len(mean) != model.action_dim:
+            raise JlawError(
+                f"{name}: actions have {actions.shape[1]} dimensions, but the checkpoint's predictor takes "
+                f"{model.action_dim} = frameskip {model.frameskip} x {model.action_dim // model.frameskip}"
+            )
+        stats = (mean, std)
+        model = load_model(model.path, stats)
+        say(
+            f"action statistics: mean {np.round(mean[: actions.shape[1]], 4).tolist()}, "
+            f"std {np.round(std[: actions.shape[1]], 4).tolist()} (per raw action, tiled x{model.frameskip})"
+        )
+    far = stats_warnings(actions, model.action_mean, model.action_std)
+    if far:
+        warn(f"{name}: {far}; check the action convention (--convert-actions) or give --action-stats")
+    return model, target, stats
+
+
 # --------------------------------------------------------------------------- episodes and windows
 
 
-def load_episodes(recording, model: PushTModel, episodes=None, say: Say | None = None) -> dict[int, Episode]:
-    """Read and encode episodes of a recording (a path or an open ``Recording``)."""
+def load_episodes(
+    recording, model: PushTModel, episodes=None, say: Say | None = None, convert: ActionConvention | None = None
+) -> dict[int, Episode]:
+    """Read and encode episodes of a recording (a path or an open ``Recording``).
+
+    ``convert``: the convention to convert the recording's actions to (with ``convert.scale``), exactly, from
+    each row's agent xy (`jlaw_gtsam.data.actions.convert_actions`); None keeps them as recorded.
+    """
     own = not hasattr(recording, "episode")
     rec = Recording.open(recording, require=("pixels", "action")) if own else recording
     try:
@@ -137,6 +283,8 @@ def load_episodes(recording, model: PushTModel, episodes=None, say: Say | None =
             cols = [c for c in ("pixels", "action", "proprio", "state") if c in rec.columns]
             d = rec.episode(e, cols)
             act = np.asarray(d["action"], float)
+            if convert is not None:
+                act = convert_actions(act, agent_xy(d, f"{rec.path} episode {e}"), convert, convert.scale)
             if act.shape[1] * model.frameskip != model.action_dim:
                 raise JlawError(
                     f"{rec.path}: actions have {act.shape[1]} dimensions, but the checkpoint's "

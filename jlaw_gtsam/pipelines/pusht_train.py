@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.data.actions import contradiction, convention_meta, recording_convention
 from jlaw_gtsam.data.recording import Recording
 from jlaw_gtsam.data.windows import split_episodes
 from jlaw_gtsam.models.checkpoint import save_checkpoint
@@ -17,6 +18,12 @@ from jlaw_gtsam.models.encoder import encode, resize_frames
 from jlaw_gtsam.models.world_model import build_world_model
 from jlaw_gtsam.training.decoder import train_decoder
 from jlaw_gtsam.training.jepa import TrainConfig, evaluate_jepa, train_jepa
+
+
+def _warn(msg: str) -> None:
+    import warnings
+
+    warnings.warn(msg, UserWarning, stacklevel=3)
 
 
 def train_pusht(
@@ -35,11 +42,22 @@ def train_pusht(
     device: str = "auto",
     progress: bool = True,
     say: Callable[[str], None] | None = None,
+    warn: Callable[[str], None] | None = None,
 ) -> dict:
-    """Phase 1 (JEPA + SIGReg) and Phase 2 (proprio decoder) on the train episodes; writes a checkpoint dir."""
+    """Phase 1 (JEPA + SIGReg) and Phase 2 (proprio decoder) on the train episodes; writes a checkpoint dir.
+
+    The recording's action convention (its ``action_convention`` attribute, else inferred from the values) is
+    stored in the checkpoint's meta, so that `jlaw smooth` can tell a recording of the other convention;
+    ``warn`` (default ``warnings.warn``) is told when the attribute contradicts the values.
+    """
     say = say or (lambda m: None)
     torch.set_num_threads(int(threads))
     with Recording.open(recording, require=("pixels", "action", "proprio")) as rec:
+        convention = recording_convention(rec)
+        odd = contradiction(rec, convention)
+        if odd:
+            (warn or _warn)(odd)
+        say(f"actions: {convention.describe()}")
         if rec.num_episodes < 3:
             raise JlawError(
                 f"{recording}: need at least 3 episodes for the train/val/test split, got {rec.num_episodes}"
@@ -116,10 +134,11 @@ def train_pusht(
         "val_transition_mse": val["transition_mse"],
         "decoder_val_mse": dval,
         "decoder_input": "proprio (agent xy, agent velocity)",
+        "action_convention": convention.describe(),
     }
     save_checkpoint(
         out,
         {"encoder": model.encoder, "predictor": model.predictor, "decoder": dec},
-        meta={"frameskip": frameskip, "train": info},
+        meta={"frameskip": frameskip, "train": info, **convention_meta(convention)},
     )
     return info

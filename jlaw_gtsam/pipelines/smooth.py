@@ -42,6 +42,7 @@ from jlaw_gtsam.pipelines.pusht import (
     load_episodes,
     load_model,
     one_step,
+    prepare_actions,
     pusht_weights,
     pusht_window,
     resolve_checkpoint,
@@ -112,7 +113,7 @@ def _options_key(opts: SmoothOptions, extra: dict) -> str:
 def smooth_job(item) -> dict:
     """Solve one window (in a worker) and store its result in the sidecar; returns its metrics."""
     t0 = time.perf_counter()
-    model = load_model(item["checkpoint"])
+    model = load_model(item["checkpoint"], item.get("action_stats"))
     w, obs = item["window"], item["observed"]
     z, rep = solve_window(
         model,
@@ -154,8 +155,15 @@ def smooth_recording(
     force: bool = False,
     progress=None,
     say=None,
+    action_stats=None,
+    convert_actions: bool = False,
+    warn=None,
 ) -> dict:
-    """Smooth ``input_path`` into ``output_path``; returns a summary dict."""
+    """Smooth ``input_path`` into ``output_path``; returns a summary dict.
+
+    ``checkpoint``: a jlaw checkpoint directory (default the shipped one) or a LeWM / stable-worldmodel one.
+    ``action_stats``, ``convert_actions``, ``warn``: see `jlaw_gtsam.pipelines.pusht.prepare_actions`.
+    """
     say = say or (lambda m: None)
     opts = (options or SmoothOptions()).validate()
     inp, out = Path(input_path), Path(output_path)
@@ -182,8 +190,9 @@ def smooth_recording(
             raise JlawError(f"{inp}: state loops and landmarks need a state column")
         if opts.coupling and model.decoder is None:
             raise JlawError(f"checkpoint {ckpt} has no decoder: --coupling needs one")
+        model, convert, stats = prepare_actions(rec, model, action_stats, convert_actions, say, warn)
         say(f"encoding {len(eps)} episode(s) of {inp.name} with {ckpt.name}")
-        data = load_episodes(rec, model, eps)
+        data = load_episodes(rec, model, eps, convert=convert)
     k = model.frameskip
     plan, windows = [], []
     for e in eps:
@@ -225,6 +234,8 @@ def smooth_recording(
             "episodes": eps,
             "obs_sigma": obs_sigma,
             "pred_sigma": pred_sigma,
+            "action_stats": None if stats is None else np.r_[stats].tolist(),
+            "convert_actions": None if convert is None else convert.name,
             "size": os.path.getsize(inp),
             "mtime": os.path.getmtime(inp),
         },
@@ -254,6 +265,7 @@ def smooth_recording(
         items.append(
             {
                 "checkpoint": str(ckpt),
+                "action_stats": stats,
                 "window": w,
                 "observed": m,
                 "weights": wd,
@@ -326,6 +338,7 @@ def smooth_recording(
         "latent_rmse_hidden": float(np.sqrt(np.mean((latent[hid] - target[hid]) ** 2))) if hid.any() else float("nan"),
         "obs_sigma": obs_sigma,
         "pred_sigma": pred_sigma,
+        "action_stats": None if stats is None else [v.tolist() for v in stats],
     }
     return summary
 
