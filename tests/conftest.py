@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from swm_support import swm, swm_lewm  # noqa: F401  (fixtures of the stable-worldmodel interop tests)
 
 
 @pytest.fixture(autouse=True, scope="session")
