@@ -94,6 +94,10 @@ def run(args) -> int:
 
     if args.workers < 0:
         raise JlawError(f"--workers must be >= 0, got {args.workers}")
+    if args.action_stats is not None:  # refuse a malformed value before any model is loaded
+        from jlaw_gtsam.data.actions import parse_action_stats
+
+        parse_action_stats(args.action_stats)
     opts = SmoothOptions(
         window=args.window,
         mask=args.mask,
