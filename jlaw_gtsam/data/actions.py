@@ -139,9 +139,9 @@ def model_convention(meta, action_mean, action_std) -> ActionConvention:
     if np.all(m == 0) and np.all(s == 1):
         return ActionConvention(UNKNOWN, None, "no action statistics (identity)")
     if float(s.mean()) > 10:
-        return ActionConvention(ABSOLUTE, None, f"judged from its action statistics (std {s.mean():.3g})")
+        return ActionConvention(ABSOLUTE, None, f"judged from its action statistics: std {s.mean():.3g}")
     if float(np.abs(m).max()) <= 1 and float(s.max()) <= 1:
-        return ActionConvention(RELATIVE, SWM_PUSHT_SCALE, f"judged from its action statistics (std {s.mean():.3g})")
+        return ActionConvention(RELATIVE, SWM_PUSHT_SCALE, f"judged from its action statistics: std {s.mean():.3g}")
     return ActionConvention(UNKNOWN, None, "its action statistics fit neither convention")
 
 
