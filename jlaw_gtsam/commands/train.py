@@ -74,6 +74,9 @@ def run_pusht(args) -> int:
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
 
+    def warn(msg):  # also with --quiet
+        print(f"warning: {msg}", file=sys.stderr, flush=True)
+
     info = train_pusht(
         args.recording,
         out,
@@ -89,6 +92,7 @@ def run_pusht(args) -> int:
         device=args.device,
         progress=not args.quiet,
         say=say,
+        warn=warn,
     )
     print(
         f"wrote {out}: phase 1 {info['phase1_seconds']:.0f} s (val pred MSE {info['val_pred_mse']:.4f} vs "

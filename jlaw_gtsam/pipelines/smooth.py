@@ -56,6 +56,7 @@ from jlaw_gtsam.pipelines.pusht import (
     load_episodes,
     load_model,
     one_step,
+    prepare_actions,
     pusht_weights,
     pusht_window,
     resolve_checkpoint,
@@ -181,7 +182,7 @@ def input_identity(path: Path, rec: Recording) -> dict:
     return {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns, "index": h.hexdigest()[:16]}
 
 
-def resume_key(opts: SmoothOptions, episodes, checkpoint: Path, source: dict) -> dict:
+def resume_key(opts: SmoothOptions, episodes, checkpoint: Path, source: dict, actions: dict | None = None) -> dict:
     """What a sidecar's windows depend on: the checkpoint's content, the input, the package version and every
     option; a sidecar made with any other value is refused on --resume."""
     try:
@@ -191,7 +192,7 @@ def resume_key(opts: SmoothOptions, episodes, checkpoint: Path, source: dict) ->
     key = {
         "checkpoint": {"path": str(checkpoint.resolve()), "sha256": checkpoint_digest(checkpoint)},
         "input": source,
-        "options": {**opts.__dict__, "episodes": list(episodes)},
+        "options": {**opts.__dict__, "episodes": list(episodes), **(actions or {})},
         "version": version,
     }
     return json.loads(json.dumps(key, default=str))  # as it reads back from the manifest (tuples as lists)
@@ -200,7 +201,7 @@ def resume_key(opts: SmoothOptions, episodes, checkpoint: Path, source: dict) ->
 def smooth_job(item) -> dict:
     """Solve one window (in a worker) and store its result in the sidecar; returns its metrics."""
     t0 = time.perf_counter()
-    model = load_model(item["checkpoint"])
+    model = load_model(item["checkpoint"], item.get("action_stats"))
     w, obs = item["window"], item["observed"]
     z, rep = solve_window(
         model,
@@ -242,12 +243,17 @@ def smooth_recording(
     force: bool = False,
     progress=None,
     say=None,
+    action_stats=None,
+    convert_actions: bool = False,
+    warn=None,
 ) -> dict:
     """Smooth ``input_path`` into ``output_path``; returns a summary dict.
 
     Every option and the output path are checked before any work; the sidecar ``OUT.h5.partial/`` is locked
     for this run (a second run on the same output is refused naming this one's pid), and removed again if the
     run fails before its first window is finished.
+    ``checkpoint``: a jlaw checkpoint directory (default the shipped one) or a LeWM / stable-worldmodel one.
+    ``action_stats``, ``convert_actions``, ``warn``: see `jlaw_gtsam.pipelines.pusht.prepare_actions`.
     """
     say = say or (lambda m: None)
     opts = (options or SmoothOptions()).validate()
@@ -265,7 +271,9 @@ def smooth_recording(
     ckpt = resolve_checkpoint(checkpoint)
     sidecar = Sidecar(out, "jlaw smooth").acquire()
     try:
-        return _smooth_locked(inp, out, sidecar, ckpt, episodes, opts, workers, resume, progress, say)
+        return _smooth_locked(
+            inp, out, sidecar, ckpt, episodes, opts, workers, resume, progress, say, action_stats, convert_actions, warn
+        )
     finally:
         sidecar.release(remove_if_empty=WINDOW_GLOB)
 
@@ -329,7 +337,9 @@ def _check_sidecar(sidecar: Sidecar, key: dict, plan: list, latent_dim: int, res
 METRICS = ("rmse_all", "rmse_hidden", "iterations", "error", "seconds")
 
 
-def _smooth_locked(inp, out, sidecar, ckpt, episodes, opts, workers, resume, progress, say) -> dict:
+def _smooth_locked(
+    inp, out, sidecar, ckpt, episodes, opts, workers, resume, progress, say, action_stats, convert_actions, warn
+) -> dict:
     model = load_model(ckpt)
     t0 = time.perf_counter()
     with Recording.open(inp, require=("pixels", "action")) as rec:
@@ -343,6 +353,7 @@ def _smooth_locked(inp, out, sidecar, ckpt, episodes, opts, workers, resume, pro
             raise JlawError(f"{inp}: state loops and landmarks need a state column")
         if opts.coupling and model.decoder is None:
             raise JlawError(f"checkpoint {ckpt} has no decoder: --coupling needs one")
+        model, convert, stats = prepare_actions(rec, model, action_stats, convert_actions, say, warn)
         k = model.frameskip
         plan = []
         for e in eps:
@@ -355,11 +366,15 @@ def _smooth_locked(inp, out, sidecar, ckpt, episodes, opts, workers, resume, pro
             plan.extend((e, phi, s, L) for phi, s, L in covering_windows(T, opts.window, k))
         if not plan:  # pragma: no cover - every episode has two frames in every phase
             raise JlawError(f"{inp}: no episode has at least 2 frames at frameskip {k}")
-        key = resume_key(opts, eps, ckpt, input_identity(inp, rec))
+        actions = {
+            "action_stats": None if stats is None else np.r_[stats].tolist(),
+            "convert_actions": None if convert is None else convert.name,
+        }
+        key = resume_key(opts, eps, ckpt, input_identity(inp, rec), actions)
         done = _check_sidecar(sidecar, key, plan, model.latent_dim, resume, say)
         steps = {e: rec.episode(e, ["step_idx"])["step_idx"] if "step_idx" in rec.columns else None for e in eps}
         say(f"encoding {len(eps)} episode(s) of {inp.name} with {ckpt.name}")
-        data = load_episodes(rec, model, eps)
+        data = load_episodes(rec, model, eps, convert=convert)
     windows = []
     for e, phi, s, L in plan:
         w = pusht_window(data[e], phi + k * s, L, k)
@@ -398,6 +413,7 @@ def _smooth_locked(inp, out, sidecar, ckpt, episodes, opts, workers, resume, pro
         items.append(
             {
                 "checkpoint": str(ckpt),
+                "action_stats": stats,
                 "window": w,
                 "observed": m,
                 "weights": wd,
@@ -487,6 +503,7 @@ def _smooth_locked(inp, out, sidecar, ckpt, episodes, opts, workers, resume, pro
         "latent_rmse_hidden": float(np.sqrt(np.mean((latent[hid] - target[hid]) ** 2))) if hid.any() else float("nan"),
         "obs_sigma": obs_sigma,
         "pred_sigma": pred_sigma,
+        "action_stats": None if stats is None else [v.tolist() for v in stats],
     }
     return summary
 
