@@ -42,6 +42,15 @@ def import_swm():
     return stable_worldmodel
 
 
+def close(dataset) -> None:
+    """Close the file an swm ``HDF5Dataset`` keeps open (SWMR): h5py refuses a second, non-SWMR handle on the
+    same file in the same process while it is open."""
+    f = getattr(dataset, "h5_file", None)
+    if f is not None:
+        f.close()
+        dataset.h5_file = None
+
+
 def missing(reason: str) -> None:
     """Skip, or fail where JLAW_REQUIRE_SWM=1 (.ci/run sets it: there the interop tests must run, not skip)."""
     if os.environ.get("JLAW_REQUIRE_SWM") == "1":

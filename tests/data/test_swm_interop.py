@@ -38,7 +38,6 @@ def swm_write(path, episodes):
     return Path(path)
 
 
-
 def warnings_of(err):
     return [line for line in err.splitlines() if line.startswith("warning:")]
 

@@ -3,7 +3,7 @@
 swm writes -> jlaw reads (its own recorder ``World.collect`` and its ``HDF5Writer``); jlaw writes (``jlaw record``,
 ``jlaw smooth``) -> swm's ``load_dataset`` / ``load_episode`` read every column; swm appends to our files
 (``HDF5Writer(mode="append")``) and we read the result. Every test skips when swm is not installed
-(tests/swmtools.py says how to install it).
+(tests/swm_support.py says how it is installed).
 """
 
 from __future__ import annotations
@@ -15,21 +15,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-import swmtools
+from swm_support import close
 
 from jlaw_gtsam.cli import main
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.data.recording import Recording
 
 CANON = ("pixels", "action", "proprio", "state", "episode_idx", "step_idx")
-
-
-@pytest.fixture(scope="module")
-def swm(tmp_path_factory):
-    module = swmtools.import_swm()
-    with pytest.MonkeyPatch.context() as mp:  # swm creates $STABLEWM_HOME/datasets on every load_dataset
-        mp.setenv("STABLEWM_HOME", str(tmp_path_factory.mktemp("stablewm_home")))
-        yield module
 
 
 def jlaw_record(path, episodes=2, steps=30, image=32) -> Path:
@@ -59,7 +51,7 @@ def swm_episodes(swm, path, **kw) -> tuple[list[str], list[dict]]:
         eps = [{k: v.numpy() for k, v in ds.load_episode(i).items()} for i in range(len(ds.lengths))]
         return list(ds.column_names), eps
     finally:
-        swmtools.close(ds)
+        close(ds)
 
 
 def episode_like_swm(rng, T, step0=1, image=32) -> dict:
@@ -94,7 +86,7 @@ def test_jlaw_recording_reads_in_swm_every_column(swm, tmp_path):
             ep = clips[i]["episode_idx"].numpy()
             assert (ep == ep[0]).all() and clips[i]["action"].shape == (4, 10)  # never across an episode
     finally:
-        swmtools.close(clips)
+        close(clips)
 
 
 def test_smoothed_output_reads_in_swm_every_column(swm, tmp_path):
@@ -117,7 +109,7 @@ def test_smoothed_output_reads_in_swm_every_column(swm, tmp_path):
     try:
         assert ds[0]["latent"].shape == (3, per_row["latent"].shape[1])
     finally:
-        swmtools.close(ds)
+        close(ds)
 
 
 # --------------------------------------------------------------------------- swm writes -> jlaw reads
@@ -204,7 +196,7 @@ def test_swm_appends_to_jlaw_recording(swm, tmp_path):
     try:
         assert list(ds.lengths) == [30, 30, 25]
     finally:
-        swmtools.close(ds)
+        close(ds)
 
 
 def test_swm_appends_to_smoothed_output(swm, tmp_path):
