@@ -18,9 +18,10 @@ def register(sub) -> None:
         "(one chain per phase, so every raw step is covered once), solves each window's latent graph "
         "(observations where the mask keeps them + transitions [+ state revisit loops, landmarks, "
         "proprio coupling]) and writes OUT.h5 with a 'latent' column (one row per step, ep_len / "
-        "ep_offset layout) and per-window metrics. The input is opened read-only; OUT.h5 appears "
-        "only when complete (finished windows are kept in OUT.h5.partial/ for --resume). A sequence "
-        "directory (rgb.txt, odometry.txt, ...) is smoothed as one graph over the whole trajectory "
+        "ep_offset layout, loadable by stable-worldmodel's load_dataset) and per-window metrics as "
+        "window_* file attributes. The input is opened read-only; OUT.h5 appears only when complete "
+        "(finished windows are kept in OUT.h5.partial/ for --resume; one run at a time per output). A "
+        "sequence directory (rgb.txt, odometry.txt, ...) is smoothed as one graph over the whole trajectory "
         "(see the sequence options below and docs/sequences.md).",
     )
     p.add_argument(
@@ -32,7 +33,26 @@ def register(sub) -> None:
     p.add_argument(
         "-o", "--output", required=True, metavar="OUT.h5", help="output HDF5 file (a directory for several inputs)"
     )
-    p.add_argument("--checkpoint", metavar="DIR", help="checkpoint directory (default: the shipped PushT one)")
+    p.add_argument(
+        "--checkpoint",
+        metavar="DIR|FILE.pt",
+        help="a jlaw checkpoint directory (default: the shipped PushT one; for a sequence: one made by 'jlaw "
+        "train tum'), or a LeWM / stable-worldmodel checkpoint: a folder with config.json and weights.pt or a "
+        "single *.pt (as LeWM's training saves weights_epoch_N.pt), or the .pt file itself",
+    )
+    p.add_argument(
+        "--action-stats",
+        metavar="auto|FILE.json|M1,M2:S1,S2",
+        help="action z-scoring of the predictor: auto (per-dimension mean / std of the recording's actions, "
+        "as LeWM's normaliser; the default for a LeWM, which keeps none), a JSON file with action_mean and "
+        "action_std, or the values per raw action dimension (default for a jlaw checkpoint: its own)",
+    )
+    p.add_argument(
+        "--convert-actions",
+        action="store_true",
+        help="convert the recording's actions exactly to the checkpoint's convention (absolute targets <-> "
+        "stable-worldmodel's relative moves) with each row's agent xy from the state or proprio column",
+    )
     p.add_argument("--episodes", metavar="LIST", help="comma-separated episode indices (default: all)")
     p.add_argument(
         "--window",
@@ -69,7 +89,12 @@ def register(sub) -> None:
     )
     p.add_argument("--max-iterations", type=int, default=30, help="LM iterations per window (default 30)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1; 0 = one per core)")
-    p.add_argument("--resume", action="store_true", help="continue from the finished windows of OUT.h5.partial/")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the finished windows of OUT.h5.partial/ (refused when the checkpoint's content, the "
+        "input, an option or the jlaw_gtsam version differs)",
+    )
     p.add_argument("--force", action="store_true", help="replace OUT.h5 if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     smooth_sequences.add_sequence_arguments(p)
@@ -104,6 +129,10 @@ def run(args) -> int:
 
     if args.workers < 0:
         raise JlawError(f"--workers must be >= 0, got {args.workers}")
+    if args.action_stats is not None:  # refuse a malformed value before any model is loaded
+        from jlaw_gtsam.data.actions import parse_action_stats
+
+        parse_action_stats(args.action_stats)
     opts = SmoothOptions(
         window=args.window,
         mask=args.mask,
@@ -120,11 +149,20 @@ def run(args) -> int:
     ).validate()
     if smooth_sequences.wants_dispatch(args):
         workers = None if args.workers == 0 else args.workers
-        return smooth_sequences.run(args, {"episodes": _episodes(args.episodes), "options": opts}, workers)
+        pusht = {
+            "episodes": _episodes(args.episodes),
+            "options": opts,
+            "action_stats": args.action_stats,
+            "convert_actions": args.convert_actions,
+        }
+        return smooth_sequences.run(args, pusht, workers)
 
     def say(msg):
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
+
+    def warn(msg):  # also with --quiet
+        print(f"warning: {msg}", file=sys.stderr, flush=True)
 
     s = smooth_recording(
         args.inputs[0],
@@ -137,6 +175,9 @@ def run(args) -> int:
         force=args.force,
         progress=not args.quiet,
         say=say,
+        action_stats=args.action_stats,
+        convert_actions=args.convert_actions,
+        warn=warn,
     )
     if not args.quiet:
         hid = (

@@ -226,6 +226,9 @@ def _run_recordings(args, inputs, out, many, pusht_options, workers, say) -> int
             force=args.force,
             progress=not args.quiet,
             say=say,
+            action_stats=pusht_options["action_stats"],
+            convert_actions=pusht_options["convert_actions"],
+            warn=lambda msg: print(f"warning: {msg}", file=sys.stderr, flush=True),
             ray_address=args.ray,
         )
         if not args.quiet:

@@ -45,8 +45,8 @@ def test_window_all_is_one_graph_per_episode_and_phase_with_learned_loops(short,
     assert main(argv + ["--loops", "learned", "--mask", "random:0.3", "--quiet"]) == 0
     with h5py.File(out) as f:
         k = int(f.attrs["frameskip"])
-        assert len(f["windows/episode"]) == 2 * k  # one window per episode and phase
-        assert (f["windows/length"][()] == STEPS // k).all()
+        assert len(f.attrs["window_episode"]) == 2 * k  # one window per episode and phase
+        assert (f.attrs["window_length"] == STEPS // k).all()
         assert np.isfinite(f["latent"][()]).all()
         assert json.loads(f.attrs["options"])["loops"] == "learned"
 
