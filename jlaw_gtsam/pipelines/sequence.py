@@ -48,7 +48,6 @@ import hashlib
 import json
 import math
 import os
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -60,7 +59,7 @@ import numpy as np
 import torch
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.core.io import atomic_path
+from jlaw_gtsam.core.io import Sidecar, atomic_path
 from jlaw_gtsam.core.keys import M, X, Z
 from jlaw_gtsam.core.lie import dead_reckon, se3_log
 from jlaw_gtsam.core.values import stack_poses, stack_vectors
@@ -726,18 +725,23 @@ def smooth_sequence(
     seq = load_sequence(inp)
     model = load_sequence_model(checkpoint)
     t_start = time.perf_counter()
-    sidecar = out.with_name(out.name + ".partial")
     key = _run_key(seq, model, opts)
-    if sidecar.exists():
-        manifest = sidecar / "options.json"
-        old = json.loads(manifest.read_text()).get("key") if manifest.is_file() else None
-        if not resume:
-            raise JlawError(f"{sidecar} holds an unfinished run; pass --resume to continue it or remove it")
-        if old != key:
-            raise JlawError(f"{sidecar} was made with other options, input or checkpoint; remove it to restart")
-    else:
-        sidecar.mkdir()
-        (sidecar / "options.json").write_text(json.dumps({"key": key, "options": asdict(opts)}, default=str))
+    side = Sidecar(out, "jlaw smooth").acquire()
+    try:
+        return _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress, say, t_start)
+    finally:
+        side.release(remove_if_empty="*.npz")
+
+
+def _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress, say, t_start) -> dict:
+    sidecar = side.path
+    old = side.manifest()
+    if old is None:
+        side.write_manifest({"key": key, "options": asdict(opts)})
+    elif not resume:
+        raise JlawError(f"{sidecar} holds an unfinished run; pass --resume to continue it or remove it")
+    elif old.get("key") != key:
+        raise JlawError(f"{sidecar} was made with other options, input or checkpoint; remove it to restart")
     if (sidecar / "prepared.npz").is_file():
         with np.load(sidecar / "prepared.npz") as f:
             prep = Prepared.from_npz(f)
@@ -802,7 +806,7 @@ def smooth_sequence(
             sol.poses,
             header=f"jlaw smooth {seq.name}: {sol.report['method']} (checkpoint {model.path.name})",
         )
-    shutil.rmtree(sidecar, ignore_errors=True)
+    side.remove()
     return summary
 
 
