@@ -717,20 +717,33 @@ def smooth_sequence(
     inp, out = Path(input_dir), Path(output_path)
     traj = Path(trajectory) if trajectory is not None else None
     check_outputs(out, traj, force, resume, [inp])
-    if resume and out.exists() and (traj is None or traj.exists()) and not force:
-        with h5py.File(out, "r") as f:
-            if f.attrs.get("format") == FORMAT:
-                say(f"{out}: already complete, kept (--resume)")
-                return json.loads(f.attrs["summary"])
     seq = load_sequence(inp)
     model = load_sequence_model(checkpoint)
     t_start = time.perf_counter()
     key = _run_key(seq, model, opts)
+    if out.exists() and not force:  # --resume keeps a finished output of this very run, nothing else
+        done = _finished(out)
+        if resume and done is not None and done[0] == key and (traj is None or traj.exists()):
+            say(f"{out}: already complete, kept (--resume)")
+            return done[1]
+        why = " (made with other options, input or checkpoint)" if resume and done is not None else ""
+        raise JlawError(f"{out} exists{why}; pass --force to replace it")
     side = Sidecar(out, "jlaw smooth").acquire()
     try:
         return _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress, say, t_start)
     finally:
         side.release(remove_if_empty="*.npz")
+
+
+def _finished(out: Path) -> tuple[str, dict] | None:
+    """(run key, summary) of a finished output of this pipeline, or None."""
+    try:
+        with h5py.File(out, "r") as f:
+            if f.attrs.get("format") != FORMAT:
+                return None
+            return str(f.attrs["run_key"]), json.loads(f.attrs["summary"])
+    except (OSError, KeyError, ValueError):
+        return None
 
 
 def _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress, say, t_start) -> dict:
@@ -798,7 +811,7 @@ def _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress
         "metrics": metrics,
         "sigmas": fg.terms.sigmas,
     }
-    _write_h5(out, seq, model, opts, prep, sol, extra, pose_sigma, latent_sigma, summary)
+    _write_h5(out, seq, model, opts, prep, sol, extra, pose_sigma, latent_sigma, summary, key)
     if traj is not None:
         write_trajectory(
             traj,
@@ -810,7 +823,7 @@ def _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress
     return summary
 
 
-def _write_h5(out, seq, model, opts, prep: Prepared, sol: Solution, extra, pose_sigma, latent_sigma, summary):
+def _write_h5(out, seq, model, opts, prep: Prepared, sol: Solution, extra, pose_sigma, latent_sigma, summary, key):
     with atomic_path(out) as tmp:
         with h5py.File(tmp, "w") as f:
             f.create_dataset("timestamp", data=prep.timestamps)
@@ -839,6 +852,7 @@ def _write_h5(out, seq, model, opts, prep: Prepared, sol: Solution, extra, pose_
                 f.create_dataset("groundtruth", data=seq.groundtruth)
                 f.create_dataset("groundtruth_mask", data=seq.gt_mask)
             f.attrs["format"] = FORMAT
+            f.attrs["run_key"] = key
             f.attrs["source"] = str(seq.root)
             f.attrs["checkpoint"] = str(model.path)
             f.attrs["options"] = json.dumps(asdict(opts), default=str)

@@ -189,3 +189,16 @@ def test_fixed_lag_drops_factors_older_than_the_lag(data, tmp_path):
         assert np.isfinite(f["pose"][()]).all() and np.isfinite(f["online_pose"][()]).all()
         sig = f["pose_sigma"][()]
         assert np.isnan(sig[0]).all() and np.isfinite(sig[-1]).all()  # marginalised frames have no marginal left
+
+
+def test_resume_keeps_only_a_finished_output_of_the_same_run(data, tmp_path):
+    root, _ = data
+    out = tmp_path / "o.h5"
+    opts = sq.SequenceOptions(solver="pose-graph")
+    first = sq.smooth_sequence(root / "s0", out, checkpoint=root / "ckpt", options=opts)
+    again = sq.smooth_sequence(root / "s0", out, checkpoint=root / "ckpt", options=opts, resume=True)
+    assert again == first
+    with pytest.raises(JlawError, match="other options"):
+        sq.smooth_sequence(
+            root / "s0", out, checkpoint=root / "ckpt", options=sq.SequenceOptions(solver="joint"), resume=True
+        )
