@@ -87,7 +87,11 @@ def register(sub) -> None:
         type=float,
         help="transition sigma (default: RMS one-step residual on the recording's observed steps)",
     )
-    p.add_argument("--max-iterations", type=int, default=30, help="LM iterations per window (default 30)")
+    p.add_argument(
+        "--max-iterations",
+        type=int,
+        help="LM iterations per window (default 30); for a sequence, per LM solve (default 100)",
+    )
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1; 0 = one per core)")
     p.add_argument(
         "--resume",
@@ -145,7 +149,7 @@ def run(args) -> int:
         pred_sigma=args.pred_sigma,
         loop_weight=args.loop_weight,
         loop_cauchy=args.loop_cauchy,
-        max_iterations=args.max_iterations,
+        max_iterations=30 if args.max_iterations is None else args.max_iterations,
     ).validate()
     if smooth_sequences.wants_dispatch(args):
         workers = None if args.workers == 0 else args.workers

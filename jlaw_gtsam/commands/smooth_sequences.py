@@ -46,12 +46,14 @@ def add_sequence_arguments(p) -> None:
     g.add_argument(
         "--relinearize-threshold",
         type=float,
+        metavar="X",
         default=0.1,
         help="with --online: iSAM2 relinearizes a variable whose update exceeds this (default 0.1)",
     )
     g.add_argument(
         "--relinearize-skip",
         type=int,
+        metavar="N",
         default=1,
         help="with --online: iSAM2 checks for relinearization every N steps (default 1)",
     )
@@ -65,7 +67,12 @@ def add_sequence_arguments(p) -> None:
     g.add_argument("--no-latent-loops", action="store_true", help="no latent loops z_i = z_j (Φ_loop)")
     g.add_argument("--no-landmarks", action="store_true", help="no latent landmarks (Φ_lmk)")
     g.add_argument("--no-marginals", action="store_true", help="skip pose_sigma / latent_sigma")
-    g.add_argument("--couple-sigma", type=float, help="coupling sigma (default: the checkpoint's held-out h(x) RMS)")
+    g.add_argument(
+        "--couple-sigma",
+        type=float,
+        metavar="SIGMA",
+        help="coupling sigma (default: the checkpoint's held-out h(x) RMS)",
+    )
     g.add_argument(
         "--ray",
         metavar="ADDRESS",
@@ -101,7 +108,7 @@ def sequence_options(args) -> SequenceOptions:
         couple_sigma=args.couple_sigma,
         relinearize_threshold=args.relinearize_threshold,
         relinearize_skip=args.relinearize_skip,
-        max_iterations=args.max_iterations,
+        max_iterations=100 if args.max_iterations is None else args.max_iterations,
     ).validate()
 
 
