@@ -143,9 +143,13 @@ def train_pusht(
     }
     meta = {"frameskip": frameskip, "train": info, **convention_meta(convention)}
     if has_state:  # the loop-proposal model `jlaw smooth --loops learned` uses (labels from the train states)
-        lm, lm_eval = train_loop_model(parts, z, ep_len, eps, n_train, frameskip, seed)
-        meta["loop_model"], info["loop_model"] = lm.to_dict(), lm_eval
-        say(f"loop model: threshold {lm.threshold:.2f}, val precision {lm_eval['val_precision']:.2f}")
+        try:
+            lm, lm_eval = train_loop_model(parts, z, ep_len, eps, n_train, frameskip, seed)
+        except JlawError as exc:  # too short or no revisits: a checkpoint without one (--loops learned says so)
+            say(f"no loop model: {exc}")
+        else:
+            meta["loop_model"], info["loop_model"] = lm.to_dict(), lm_eval
+            say(f"loop model: threshold {lm.threshold:.2f}, val precision {lm_eval['val_precision']:.2f}")
     save_checkpoint(
         out,
         {"encoder": model.encoder, "predictor": model.predictor, "decoder": dec},
