@@ -1,16 +1,18 @@
-"""`jlaw smooth`: batch J-LAW smoothing of a PushT recording into a new HDF5 file of latents."""
+"""`jlaw smooth`: J-LAW smoothing of a PushT recording (windowed latent graphs) or of a TUM-layout SE(3)
+sequence directory (one pose + latent graph over the whole trajectory: `commands.smooth_sequences`)."""
 
 from __future__ import annotations
 
 import sys
 
+from jlaw_gtsam.commands import smooth_sequences
 from jlaw_gtsam.core.errors import JlawError
 
 
 def register(sub) -> None:
     p = sub.add_parser(
         "smooth",
-        help="smooth every step's latent of a recording with windowed latent factor graphs",
+        help="smooth a recording (windowed latent graphs) or a sequence directory (poses + latents, whole trajectory)",
         description="Encodes every frame with the checkpoint's frozen encoder (pixels are resized to its input "
         "size), cuts each episode into windows of --window frames at the checkpoint's frameskip "
         "(one chain per phase, so every raw step is covered once), solves each window's latent graph "
@@ -18,16 +20,25 @@ def register(sub) -> None:
         "proprio coupling]) and writes OUT.h5 with a 'latent' column (one row per step, ep_len / "
         "ep_offset layout, loadable by stable-worldmodel's load_dataset) and per-window metrics as "
         "window_* file attributes. The input is opened read-only; OUT.h5 appears only when complete "
-        "(finished windows are kept in OUT.h5.partial/ for --resume; one run at a time per output).",
+        "(finished windows are kept in OUT.h5.partial/ for --resume; one run at a time per output). A "
+        "sequence directory (rgb.txt, odometry.txt, ...) is smoothed as one graph over the whole trajectory "
+        "(see the sequence options below and docs/sequences.md).",
     )
-    p.add_argument("recording", metavar="RECORDING.h5", help="input recording (never modified)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.h5", help="output HDF5 file")
+    p.add_argument(
+        "inputs",
+        nargs="+",
+        metavar="INPUT",
+        help="recordings (RECORDING.h5) or sequence directories, never modified; several inputs need -o DIR",
+    )
+    p.add_argument(
+        "-o", "--output", required=True, metavar="OUT.h5", help="output HDF5 file (a directory for several inputs)"
+    )
     p.add_argument(
         "--checkpoint",
         metavar="DIR|FILE.pt",
-        help="a jlaw checkpoint directory (default: the shipped PushT one), or a LeWM / stable-worldmodel "
-        "checkpoint: a folder with config.json and weights.pt or a single *.pt (as LeWM's training saves "
-        "weights_epoch_N.pt), or the .pt file itself",
+        help="a jlaw checkpoint directory (default: the shipped PushT one; for a sequence: one made by 'jlaw "
+        "train tum'), or a LeWM / stable-worldmodel checkpoint: a folder with config.json and weights.pt or a "
+        "single *.pt (as LeWM's training saves weights_epoch_N.pt), or the .pt file itself",
     )
     p.add_argument(
         "--action-stats",
@@ -43,7 +54,12 @@ def register(sub) -> None:
         "stable-worldmodel's relative moves) with each row's agent xy from the state or proprio column",
     )
     p.add_argument("--episodes", metavar="LIST", help="comma-separated episode indices (default: all)")
-    p.add_argument("--window", type=int, default=16, help="frames per window (default 16)")
+    p.add_argument(
+        "--window",
+        type=_window,
+        default=16,
+        help="frames per window (default 16), or 'all': one graph per episode (and frameskip phase)",
+    )
     p.add_argument(
         "--mask",
         default="none",
@@ -53,9 +69,10 @@ def register(sub) -> None:
     p.add_argument("--mask-seed", type=int, default=0, help="seed of random masks (default 0)")
     p.add_argument(
         "--loops",
-        choices=("none", "state"),
+        choices=("none", "state", "learned"),
         default="none",
-        help="latent loop factors: none (default) or state-derived revisits (needs a state column)",
+        help="latent loop factors: none (default), state-derived revisits (needs a state column) or learned "
+        "(the checkpoint's loop-proposal model on the observed latents; no state used)",
     )
     p.add_argument(
         "--landmarks", action="store_true", help="landmark variables of a place map built from the recording's states"
@@ -70,7 +87,11 @@ def register(sub) -> None:
         type=float,
         help="transition sigma (default: RMS one-step residual on the recording's observed steps)",
     )
-    p.add_argument("--max-iterations", type=int, default=30, help="LM iterations per window (default 30)")
+    p.add_argument(
+        "--max-iterations",
+        type=int,
+        help="LM iterations per window (default 30); for a sequence, per LM solve (default 100)",
+    )
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1; 0 = one per core)")
     p.add_argument(
         "--resume",
@@ -80,7 +101,19 @@ def register(sub) -> None:
     )
     p.add_argument("--force", action="store_true", help="replace OUT.h5 if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    smooth_sequences.add_sequence_arguments(p)
     p.set_defaults(handler=run)
+
+
+def _window(text: str):
+    if text == "all":
+        return "all"
+    import argparse
+
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of frames or 'all', got {text!r}") from None
 
 
 def _episodes(spec):
@@ -116,8 +149,17 @@ def run(args) -> int:
         pred_sigma=args.pred_sigma,
         loop_weight=args.loop_weight,
         loop_cauchy=args.loop_cauchy,
-        max_iterations=args.max_iterations,
+        max_iterations=30 if args.max_iterations is None else args.max_iterations,
     ).validate()
+    if smooth_sequences.wants_dispatch(args):
+        workers = None if args.workers == 0 else args.workers
+        pusht = {
+            "episodes": _episodes(args.episodes),
+            "options": opts,
+            "action_stats": args.action_stats,
+            "convert_actions": args.convert_actions,
+        }
+        return smooth_sequences.run(args, pusht, workers)
 
     def say(msg):
         if not args.quiet:
@@ -127,7 +169,7 @@ def run(args) -> int:
         print(f"warning: {msg}", file=sys.stderr, flush=True)
 
     s = smooth_recording(
-        args.recording,
+        args.inputs[0],
         args.output,
         checkpoint=args.checkpoint,
         episodes=_episodes(args.episodes),

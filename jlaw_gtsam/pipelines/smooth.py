@@ -51,7 +51,9 @@ from jlaw_gtsam.core.parallel import map_windows
 from jlaw_gtsam.data.recording import Recording, write_index
 from jlaw_gtsam.data.windows import covering_windows, outage_mask, random_mask
 from jlaw_gtsam.eval.metrics import latent_rmse
-from jlaw_gtsam.pipelines.places import build_place_map, state_places
+from jlaw_gtsam.models.checkpoint import load_checkpoint
+from jlaw_gtsam.models.loops import LoopModel, propose_loops
+from jlaw_gtsam.pipelines.places import LOOP_GAP, build_place_map, state_places
 from jlaw_gtsam.pipelines.pusht import (
     load_episodes,
     load_model,
@@ -66,10 +68,10 @@ from jlaw_gtsam.pipelines.pusht import (
 
 @dataclass
 class SmoothOptions:
-    window: int = 16
+    window: int | str = 16  # frames per window, or "all": one window per episode (and phase)
     mask: str = "none"  # none | random:P | outage:N
     mask_seed: int = 0
-    loops: str = "none"  # none | state
+    loops: str = "none"  # none | state | learned (the checkpoint's loop model, on observed latents)
     landmarks: bool = False
     coupling: bool = False
     couple_weight: float = 3.0
@@ -82,13 +84,15 @@ class SmoothOptions:
     def validate(self) -> SmoothOptions:
         """Every value checked before any work: positive and finite, and each sigma (given or derived from the
         given ones) usable, so that no option fails deep inside the first window."""
-        if int(self.window) < 2:
+        if self.window != "all" and (isinstance(self.window, bool) or not isinstance(self.window, int)):
+            raise JlawError(f"--window must be a number of frames or 'all', got {self.window!r}")
+        if self.window != "all" and int(self.window) < 2:
             raise JlawError(f"--window must be at least 2 frames, got {self.window}")
         if isinstance(self.mask_seed, bool) or not isinstance(self.mask_seed, (int, np.integer)) or self.mask_seed < 0:
             raise JlawError(f"--mask-seed must be an integer >= 0, got {self.mask_seed}")
-        parse_mask(self.mask, self.window, 0)
-        if self.loops not in ("none", "state"):
-            raise JlawError(f"--loops must be none or state, got {self.loops!r}")
+        parse_mask(self.mask, 2 if self.window == "all" else int(self.window), 0)
+        if self.loops not in ("none", "state", "learned"):
+            raise JlawError(f"--loops must be none, state or learned, got {self.loops!r}")
         for name in ("couple_weight", "loop_weight", "loop_cauchy"):
             v = getattr(self, name)
             if not (v > 0 and math.isfinite(v)):
@@ -104,6 +108,11 @@ class SmoothOptions:
         elif self.obs_sigma is not None:
             self.sigmas(1.0, check_pred=False)
         return self
+
+    @property
+    def frames(self) -> int:
+        """Frames per window (``window='all'``: longer than any episode, so each phase chain is one window)."""
+        return WHOLE_EPISODE if self.window == "all" else int(self.window)
 
     def sigmas(self, pred_sigma: float, check_pred: bool = True) -> dict[str, float]:
         """The term sigmas for a transition sigma (given, or estimated from the recording), each checked usable:
@@ -134,6 +143,7 @@ class SmoothOptions:
         return {k: v for k, (v, _) in out.items()}
 
 
+WHOLE_EPISODE = 10**9
 #: a sigma is usable when SIGMA_HEADROOM / sigma^2 is finite (residuals up to 1e6 still whiten finitely)
 SIGMA_HEADROOM = 1e12
 
@@ -203,6 +213,8 @@ def smooth_job(item) -> dict:
     t0 = time.perf_counter()
     model = load_model(item["checkpoint"], item.get("action_stats"))
     w, obs = item["window"], item["observed"]
+    if item.get("loop_model") is not None:  # learned proposals among the observed frames' latents
+        item["loops"] = propose_loops(LoopModel.from_dict(item["loop_model"]), w.targets, obs, min_gap=LOOP_GAP)
     z, rep = solve_window(
         model,
         w,
@@ -246,6 +258,7 @@ def smooth_recording(
     action_stats=None,
     convert_actions: bool = False,
     warn=None,
+    ray_address: str | None = None,
 ) -> dict:
     """Smooth ``input_path`` into ``output_path``; returns a summary dict.
 
@@ -254,6 +267,8 @@ def smooth_recording(
     run fails before its first window is finished.
     ``checkpoint``: a jlaw checkpoint directory (default the shipped one) or a LeWM / stable-worldmodel one.
     ``action_stats``, ``convert_actions``, ``warn``: see `jlaw_gtsam.pipelines.pusht.prepare_actions`.
+    ``ray_address``: solve the windows on Ray (see `jlaw_gtsam.core.parallel.map_windows`) instead of
+    ``workers`` processes.
     """
     say = say or (lambda m: None)
     opts = (options or SmoothOptions()).validate()
@@ -272,7 +287,20 @@ def smooth_recording(
     sidecar = Sidecar(out, "jlaw smooth").acquire()
     try:
         return _smooth_locked(
-            inp, out, sidecar, ckpt, episodes, opts, workers, resume, progress, say, action_stats, convert_actions, warn
+            inp,
+            out,
+            sidecar,
+            ckpt,
+            episodes,
+            opts,
+            workers,
+            resume,
+            progress,
+            say,
+            action_stats,
+            convert_actions,
+            warn,
+            ray_address,
         )
     finally:
         sidecar.release(remove_if_empty=WINDOW_GLOB)
@@ -337,10 +365,23 @@ def _check_sidecar(sidecar: Sidecar, key: dict, plan: list, latent_dim: int, res
 METRICS = ("rmse_all", "rmse_hidden", "iterations", "error", "seconds")
 
 
+def _loop_model(ckpt: Path) -> dict:
+    """The loop-proposal model in a jlaw checkpoint's meta (written by ``jlaw train pusht``)."""
+    try:
+        meta = load_checkpoint(ckpt).meta
+    except JlawError:
+        meta = {}
+    lm = meta.get("loop_model")
+    if not isinstance(lm, dict):
+        raise JlawError(f"checkpoint {ckpt} has no loop model (meta 'loop_model'); train one with 'jlaw train pusht'")
+    return lm
+
+
 def _smooth_locked(
-    inp, out, sidecar, ckpt, episodes, opts, workers, resume, progress, say, action_stats, convert_actions, warn
+    inp, out, sidecar, ckpt, episodes, opts, workers, resume, progress, say, action_stats, convert_actions, warn, ray
 ) -> dict:
     model = load_model(ckpt)
+    loop_model = _loop_model(ckpt) if opts.loops == "learned" else None
     t0 = time.perf_counter()
     with Recording.open(inp, require=("pixels", "action")) as rec:
         eps = list(range(rec.num_episodes)) if episodes is None else sorted({int(e) for e in episodes})
@@ -363,7 +404,7 @@ def _smooth_locked(
                     f"{inp}: episode {e} has {T} steps; smoothing at frameskip {k} needs "
                     f"at least {2 * k} (two frames in every phase)"
                 )
-            plan.extend((e, phi, s, L) for phi, s, L in covering_windows(T, opts.window, k))
+            plan.extend((e, phi, s, L) for phi, s, L in covering_windows(T, opts.frames, k))
         if not plan:  # pragma: no cover - every episode has two frames in every phase
             raise JlawError(f"{inp}: no episode has at least 2 frames at frameskip {k}")
         actions = {
@@ -422,12 +463,13 @@ def _smooth_locked(
                 "prototypes": protos if lmks else None,
                 "coupling": opts.coupling,
                 "max_iterations": opts.max_iterations,
+                "loop_model": loop_model,
                 "sidecar": str(sidecar.path),
                 "index": i,
             }
         )
     say(f"smoothing {len(items)} window(s) of {opts.window} frames (frameskip {k})")
-    map_windows(smooth_job, items, workers=workers, progress=progress)
+    map_windows(smooth_job, items, workers=workers, ray_address=ray, progress=progress)
 
     # assemble
     D = model.latent_dim
