@@ -19,6 +19,7 @@ import torch
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.keys import key_name
 from jlaw_gtsam.core.lie import tangent_directions
+from jlaw_gtsam.factors.jacobians import forward_jacobian
 
 # ---------------------------------------------------------------------------
 # Reading inputs out of a gtsam.Values
@@ -145,11 +146,6 @@ def _reverse_columns(fn, x, directions):
     return torch.einsum("dbn,kbn->kbd", flat_g, flat_v)
 
 
-def _identity_directions(batch: int, dim: int, dtype, device) -> torch.Tensor:
-    eye = torch.eye(dim, dtype=dtype, device=device)
-    return eye[:, None, :].expand(dim, batch, dim)
-
-
 def _to_numpy(t: torch.Tensor) -> np.ndarray:
     return t.detach().to("cpu", torch.float64).numpy()
 
@@ -160,6 +156,32 @@ def _as_tensor(a, dtype, device) -> torch.Tensor:
     return torch.as_tensor(a, dtype=dtype, device=device)
 
 
+def _with_jacobian(network, args: tuple, directions: torch.Tensor, what: str, shapes: str):
+    """network(*args) and its Jacobian w.r.t. args[0] along ``directions`` as (B, D, k).
+
+    ``directions`` is (k, 1, *x.shape[1:]) (the same directions for every sample) or (k, B, *x.shape[1:]).
+    The traced tangent pass of `jlaw_gtsam.factors.jacobians` first, guarded by the network's own forward
+    (which gives the returned value); ``vmap(jvp)`` and its fallbacks for networks it does not support.
+    """
+    x, rest = args[0], args[1:]
+
+    def fn(xx):
+        return network(xx, *rest)
+
+    with torch.no_grad():
+        out = _call(fn, x, what, shapes)
+    if not (isinstance(out, torch.Tensor) and out.ndim == 2 and out.shape[0] == x.shape[0]):
+        return out, None  # check_output reports it
+    try:
+        cols = forward_jacobian(network, args, 0, directions.transpose(0, 1), out)
+    except Exception:  # noqa: BLE001 - the traced pass must never make a solvable problem fail
+        cols = None
+    if cols is None:
+        full = directions.expand(directions.shape[0], x.shape[0], *directions.shape[2:])
+        _, cols = _call(lambda xx: jvp_columns(fn, xx, full), x, what, shapes)
+    return out, cols
+
+
 def predict_latents(
     network, z: np.ndarray, a: np.ndarray, jacobian: bool, what: str = "predictor"
 ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -168,18 +190,14 @@ def predict_latents(
     zt = _as_tensor(z, dtype, device)
     at = _as_tensor(a, dtype, device)
     batch, dim = zt.shape
-
-    def fn(zz):
-        return network(zz, at)
-
     shapes = f"z {tuple(zt.shape)}, a {tuple(at.shape)}"
     if jacobian:
-        out, cols = _call(
-            lambda x: jvp_columns(fn, x, _identity_directions(batch, dim, dtype, device)), zt, what, shapes
-        )
+        # the identity directions are the same for every sample: (k, 1, D) keeps the traced tangent broadcast
+        eye = torch.eye(dim, dtype=dtype, device=device)[:, None, :]
+        out, cols = _with_jacobian(network, (zt, at), eye, what, shapes)
     else:
         with torch.no_grad():
-            out, cols = _call(fn, zt, what, shapes), None
+            out, cols = _call(lambda x: network(x, at), zt, what, shapes), None
     check_output(out, batch, dim, what)
     return _to_numpy(out), (None if cols is None else _to_numpy(cols))
 
@@ -193,7 +211,7 @@ def decode_poses(
     batch = Tt.shape[0]
     shapes = f"T {tuple(Tt.shape)}"
     if jacobian:
-        out, cols = _call(lambda x: jvp_columns(network, x, tangent_directions(x)), Tt, what, shapes)
+        out, cols = _with_jacobian(network, (Tt,), tangent_directions(Tt), what, shapes)
     else:
         with torch.no_grad():
             out, cols = _call(network, Tt, what, shapes), None
