@@ -18,15 +18,16 @@ the same Python object back from ``factor.noiseModel()``.
 from __future__ import annotations
 
 import weakref
-from collections.abc import Hashable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import gtsam
 import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.keys import key_name
+from jlaw_gtsam.factors.batching import network_key
 from jlaw_gtsam.factors.noise import check_noise_model, clone_noise_model
 
 #: Jacobians of one group: a list with one (B, D, n_i) stack per key slot, or None
@@ -53,8 +54,12 @@ class LearnedRecord:
         """Tangent dimension of each key slot (vectors: ``dim``); poses override with 6."""
         return (self.dim,) * len(self.keys)
 
-    def group_key(self) -> Hashable:
-        """Records with equal group keys are evaluated in one batched call (same type, same network)."""
+    def group_key(self, network_key: Callable[[Any], Hashable] = network_key) -> Hashable:
+        """Records with equal group keys are evaluated in one batched call (same type, same network).
+
+        Subclasses with a network include ``network_key(self.network)``: equal for the same object and for
+        wrappers of the same parameters (`jlaw_gtsam.factors.batching`).
+        """
         return (type(self), self.dim)
 
     @classmethod

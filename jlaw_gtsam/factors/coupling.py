@@ -9,9 +9,9 @@ latent as target, in the latent block a prior on ``z_t`` at ``h(x_t)``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import gtsam
 import numpy as np
@@ -20,6 +20,7 @@ import torch
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.validation import check_key, check_vector
 from jlaw_gtsam.factors.base import LearnedFactor, LearnedRecord, describe_batch
+from jlaw_gtsam.factors.batching import memo_network_key, network_key
 from jlaw_gtsam.factors.evaluation import check_network, decode_poses, eye_stack, read_pose_matrices, read_vectors
 from jlaw_gtsam.factors.noise import check_noise_model
 
@@ -41,8 +42,8 @@ class CouplingRecord(LearnedRecord):
     def slot_dims(self) -> tuple[int, ...]:
         return (6,) if self.key_z is None else (6, self.dim)
 
-    def group_key(self) -> tuple:
-        return (type(self), id(self.network), self.dim, self.key_z is None)
+    def group_key(self, network_key: Callable[[Any], Hashable] = network_key) -> tuple:
+        return (type(self), network_key(self.network), self.dim, self.key_z is None)
 
     @property
     def joins_blocks(self) -> bool:
@@ -66,9 +67,10 @@ class CouplingRecord(LearnedRecord):
     def decode(records: Sequence[CouplingRecord], values: gtsam.Values) -> np.ndarray:
         """h(x_t) (B, D) of every record, one batched call per decoder."""
         out = np.empty((len(records), records[0].dim)) if records else np.zeros((0, 0))
-        groups: dict[int, list[int]] = {}
+        groups: dict[Hashable, list[int]] = {}
+        key = memo_network_key()
         for i, r in enumerate(records):
-            groups.setdefault(id(r.network), []).append(i)
+            groups.setdefault(key(r.network), []).append(i)
         for idx in groups.values():
             recs = [records[i] for i in idx]
             T = read_pose_matrices(values, [r.key_pose for r in recs])

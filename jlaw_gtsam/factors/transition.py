@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import gtsam
 import numpy as np
@@ -12,6 +12,7 @@ import torch
 
 from jlaw_gtsam.core.validation import check_key, check_vector
 from jlaw_gtsam.factors.base import LearnedFactor, LearnedRecord, describe_batch
+from jlaw_gtsam.factors.batching import network_key
 from jlaw_gtsam.factors.evaluation import check_network, eye_stack, predict_latents, read_vectors
 from jlaw_gtsam.factors.noise import check_noise_model
 
@@ -28,8 +29,8 @@ class TransitionRecord(LearnedRecord):
     def keys(self) -> tuple[int, int]:
         return (self.key_z, self.key_z_next)
 
-    def group_key(self) -> tuple:
-        return (type(self), id(self.network), self.dim, self.action.shape[0])
+    def group_key(self, network_key: Callable[[Any], Hashable] = network_key) -> tuple:
+        return (type(self), network_key(self.network), self.dim, self.action.shape[0])
 
     @classmethod
     def evaluate(cls, records: Sequence[TransitionRecord], values: gtsam.Values, jacobians: bool):
