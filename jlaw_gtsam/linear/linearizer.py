@@ -11,7 +11,7 @@ Gaussian factor graph that ``graph.linearize(values)`` would give.
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import gtsam
@@ -21,6 +21,7 @@ import torch
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.keys import key_name
 from jlaw_gtsam.factors.base import LearnedRecord, evaluate_records
+from jlaw_gtsam.factors.batching import group_records
 from jlaw_gtsam.factors.graph import records_and_terms
 from jlaw_gtsam.factors.noise import base_gaussian
 
@@ -94,6 +95,61 @@ def jacobian_chunks(group: _Group, values) -> Iterator[tuple]:
         yield records, group.noise[sl], res, jac
 
 
+def check_shapes(records: Sequence[LearnedRecord], res: np.ndarray, jac: list[np.ndarray]) -> None:
+    """Residuals (B, D) and one Jacobian stack (B, D, n_i) per key slot, as GTSAM must get them (it checks nothing)."""
+    first = records[0]
+    dims = first.slot_dims()
+    if res.shape != (len(records), first.dim) or len(jac) != len(dims):
+        raise JlawError(
+            f"{first.describe()}: residuals of shape {res.shape} and {len(jac)} Jacobians, expected "
+            f"({len(records)}, {first.dim}) and {len(dims)}"
+        )
+    for i, (J, n) in enumerate(zip(jac, dims)):
+        if J.shape != (len(records), first.dim, n):
+            raise JlawError(f"{first.describe()}: Jacobian {i} has shape {J.shape[1:]}, expected ({first.dim}, {n})")
+
+
+def jacobian_factors(
+    records: Sequence[LearnedRecord], noise: NoiseBatch, res: np.ndarray, jac: list[np.ndarray], unit
+) -> list[gtsam.JacobianFactor]:
+    """Whitened, robustly reweighted ``JacobianFactor``s of one evaluated chunk of records (in their order)."""
+    check_shapes(records, res, jac)
+    wr = noise.whiten(res)
+    wj = [noise.whiten_jacobian(J) for J in jac]
+    sw = noise.sqrt_weights(wr)
+    if sw is not None:
+        wr = wr * sw[:, None]
+        wj = [J * sw[:, None, None] for J in wj]
+    b = -wr
+    out = []
+    for i, rec in enumerate(records):
+        keys = rec.keys
+        if len(keys) == 1:
+            out.append(gtsam.JacobianFactor(keys[0], wj[0][i], b[i], unit))
+        elif len(keys) == 2:
+            out.append(gtsam.JacobianFactor(keys[0], wj[0][i], keys[1], wj[1][i], b[i], unit))
+        elif len(keys) == 3:
+            out.append(gtsam.JacobianFactor(keys[0], wj[0][i], keys[1], wj[1][i], keys[2], wj[2][i], b[i], unit))
+        else:  # GTSAM's Python constructors stop at three keys
+            raise JlawError(f"{rec.describe()}: learned factors with more than three keys are not supported")
+    return out
+
+
+def linearize_records(records: Sequence[LearnedRecord], values: gtsam.Values) -> list[gtsam.JacobianFactor]:
+    """The whitened ``JacobianFactor`` of every record at ``values``, one batched evaluation per network group
+    (chunked), in the order of ``records``."""
+    out: list = [None] * len(records)
+    pos = {id(r): i for i, r in enumerate(records)}
+    for recs in group_records(records).values():
+        group = _Group(
+            list(recs), "", NoiseBatch([r.noise_model for r in recs]), gtsam.noiseModel.Unit.Create(recs[0].dim)
+        )
+        for chunk, noise, res, jac in jacobian_chunks(group, values):
+            for rec, f in zip(chunk, jacobian_factors(chunk, noise, res, jac, group.unit)):
+                out[pos[id(rec)]] = f
+    return out
+
+
 @dataclass
 class _Group:
     records: list[LearnedRecord]
@@ -110,7 +166,8 @@ class BatchLinearizer:
             raise JlawError(f"expected a gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
         self.native = gtsam.NonlinearFactorGraph()
         self.native_terms: list[str] = []
-        grouped: dict[tuple, list[LearnedRecord]] = defaultdict(list)
+        learned: list[LearnedRecord] = []
+        term_of: dict[int, str] = {}
         self.keys: set[int] = set()
         for _, factor, record, term in records_and_terms(graph, terms):
             self.keys.update(factor.keys())
@@ -118,7 +175,9 @@ class BatchLinearizer:
                 self.native.add(factor)
                 self.native_terms.append(term)
             else:
-                grouped[(record.group_key(), term)].append(record)
+                learned.append(record)
+                term_of[id(record)] = term
+        grouped = group_records(learned, lambda r: term_of[id(r)])
         self.groups = [
             _Group(recs, term, NoiseBatch([r.noise_model for r in recs]), gtsam.noiseModel.Unit.Create(recs[0].dim))
             for (_, term), recs in grouped.items()
@@ -146,20 +205,8 @@ class BatchLinearizer:
         gfg = self.native.linearize(values)
         for group in self.groups:
             for records, noise, res, jac in jacobian_chunks(group, values):
-                wr = noise.whiten(res)
-                wj = [noise.whiten_jacobian(J) for J in jac]
-                sw = noise.sqrt_weights(wr)
-                if sw is not None:
-                    wr = wr * sw[:, None]
-                    wj = [J * sw[:, None, None] for J in wj]
-                b = -wr
-                unit = group.unit
-                for i, rec in enumerate(records):
-                    keys = rec.keys
-                    if len(keys) == 1:
-                        gfg.add(gtsam.JacobianFactor(keys[0], wj[0][i], b[i], unit))
-                    else:
-                        gfg.add(gtsam.JacobianFactor(keys[0], wj[0][i], keys[1], wj[1][i], b[i], unit))
+                for f in jacobian_factors(records, noise, res, jac, group.unit):
+                    gfg.add(f)
         return gfg
 
     def learned_losses(self, values: gtsam.Values) -> list[tuple[str, np.ndarray]]:

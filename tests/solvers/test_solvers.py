@@ -591,8 +591,15 @@ def run_smoother(p: Problem, **kw) -> IncrementalSmoother:
     fed = set()
     for t, (fs, vals) in enumerate(step_batches(p)):
         fed |= set(vals.keys())
-        est = sm.step(fs, vals)
-        assert set(est.keys()) == fed and est.exists(X(t)) and est.exists(Z(t))
+        if t % 3 == 2:  # every variable, on request
+            est = sm.step(fs, vals, estimate="all")
+            assert set(est.keys()) == fed
+        else:  # by default only what is new or was touched in this update
+            est = sm.step(fs, vals)
+            assert set(vals.keys()) <= set(est.keys()) <= fed and est.exists(X(t)) and est.exists(Z(t))
+            full = sm.estimate()
+            for k in est.keys():
+                assert max_change(est, full, [k]) < 1e-12
     assert sm.steps == p.T and len(sm.step_seconds) == p.T
     return sm
 
@@ -672,6 +679,96 @@ def test_incremental_rejects_bad_steps_and_stays_usable(smoothing_problem):
     assert max_change(batch, final) < 1e-5
 
 
+def _plain_isam2(threshold, lag=None):
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(threshold)
+    params.relinearizeSkip = 1
+    return gtsam.ISAM2(params) if lag is None else gtsam.IncrementalFixedLagSmoother(lag, params)
+
+
+def _mirror_error(sm: IncrementalSmoother) -> float:
+    """How far the smoother's copy of iSAM2's linearization point is from iSAM2's own (must be exact)."""
+    lp = sm._isam.getLinearizationPoint()
+    out = 0.0
+    for k, v in sm._theta.items():
+        if is_pose(k):
+            out = max(out, float(np.abs(lp.atPose3(k).matrix() - v.matrix()).max()))
+        else:
+            out = max(out, float(np.abs(lp.atVector(k) - v).max()))
+    return out
+
+
+@pytest.mark.parametrize("lag", [None, 4.0])
+def test_batched_learned_factors_match_gtsam_isam2_calling_them_back(lag):
+    # Poses, latents, landmarks, a pose loop, MLP transitions and pose-latent couplings, robust observations:
+    # plain GTSAM iSAM2 (each learned factor a Python callback) and the smoother (learned factors batched and
+    # swapped as LinearContainerFactors) take the same relinearization decisions, so the newest estimate agrees
+    # to rounding at every step, through many relinearizations (threshold 0.01) and fixed-lag marginalisation.
+    # (fixed lag: no landmark or loop reaching back past the window)
+    p = coupled_problem(seed=11, T=14, outlier_step=5, landmarks=lag is None, loop=lag is None)
+    sm = IncrementalSmoother(relinearize_threshold=0.01, lag=lag)
+    ref = _plain_isam2(0.01, lag)
+    worst = 0.0
+    for t, (fs, vals) in enumerate(step_batches(p)):
+        est = sm.step(fs, vals)
+        if lag is None:
+            ref.update(fs, vals)
+        else:
+            ref.update(fs, vals, {k: float(t) for k in vals.keys()})
+        worst = max(worst, max_change(est, ref.calculateEstimate(), [X(t), Z(t)]))
+        assert _mirror_error(sm) == 0.0
+    print(
+        f"\nlag {lag}: newest estimate vs GTSAM iSAM2 {worst:.1e}; relinearized {sum(sm.relinearized)}, "
+        f"learned factors swapped {sum(sm.swapped)}"
+    )
+    assert sum(sm.relinearized) > 10 and sum(sm.swapped) > 10
+    assert worst < 1e-9
+    if lag is not None:  # the same variables marginalised
+        assert set(sm.estimate().keys()) == set(ref.calculateEstimate().keys())
+
+
+def test_finish_reaches_the_batch_objective_and_the_smoother_goes_on(smoothing_problem):
+    p, batch = smoothing_problem
+    sm = run_smoother(p, relinearize_threshold=0.1)
+    online = p.graph.error(sm.estimate())
+    final = sm.finish()
+    ref = p.graph.error(batch)
+    rel = (p.graph.error(final) - ref) / ref
+    print(f"\nonline objective {online:.8g}, finish {p.graph.error(final):.10g}, batch {ref:.10g} ({rel:+.1e})")
+    assert abs(rel) < 1e-9 and max_change(batch, final) < 1e-5
+    assert max_change(final, sm.estimate()) < 1e-6  # the smoother restarted at the optimum (one GN step on)
+    # and keeps going: one more step with a new latent tied to the last one
+    fs, vals = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    vals.insert(Z(p.T), final.atVector(Z(p.T - 1)))
+    fs.add(jl.TransitionFactor(p.pred, Z(p.T - 1), Z(p.T), np.zeros(2), jl.gaussian(p.D, 0.5)))
+    fs.add(jl.observation_factor(Z(p.T), final.atVector(Z(p.T - 1)), sigma=0.2))
+    est = sm.step(fs, vals)
+    assert est.exists(Z(p.T)) and sm.estimate().size() == final.size() + 1
+
+
+def test_a_learned_factor_joining_an_older_native_only_variable(smoothing_problem):
+    # z_0..z_5 enter with observation priors only; later a transition joins z_5 (iSAM2 may relinearize z_5 in
+    # that very update: the smoother must linearize the new factor at the moved point)
+    p, _ = smoothing_problem
+    sm, ref = IncrementalSmoother(relinearize_threshold=0.01), _plain_isam2(0.01)
+    rng = np.random.default_rng(0)
+    for t in range(6):
+        fs, vals = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        vals.insert(Z(t), rng.normal(size=p.D))
+        fs.add(jl.observation_factor(Z(t), rng.normal(size=p.D), sigma=0.2))
+        if t:
+            fs.add(jl.latent_loop_factor(Z(t - 1), Z(t), p.D, sigma=1.0, cauchy_scale=None))
+        sm.step(fs, vals)
+        ref.update(fs, vals)
+    fs, vals = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    vals.insert(Z(6), rng.normal(size=p.D))
+    fs.add(jl.TransitionFactor(p.pred, Z(5), Z(6), np.zeros(2), jl.gaussian(p.D, 0.5)))
+    est = sm.step(fs, vals)
+    ref.update(fs, vals)
+    assert max_change(est, ref.calculateEstimate(), [Z(5), Z(6)]) < 1e-9
+    assert _mirror_error(sm) == 0.0
+
+
 def test_incremental_parameter_errors():
     with pytest.raises(jl.JlawError, match="relinearize_threshold"):
         IncrementalSmoother(relinearize_threshold=-1)
@@ -695,13 +792,13 @@ def test_fixed_lag_tracks_the_batch_latest_step():
     worst = 0.0
     last = p.T - 1
     for t, (fs, vals) in enumerate(step_batches(p)):
-        est = lagged.step(fs, vals)
-        ref = full.step(fs, vals)
+        est = lagged.step(fs, vals, estimate="all")
+        ref = full.step(fs, vals, estimate="all")
         assert est.size() == 2 * min(t + 1, 6)  # steps t-5..t are kept, older ones marginalised
         worst = max(worst, max_change(est, ref, [X(t), Z(t)]))
     off_now = max_change(batch, est, [X(last), Z(last)])
     for _ in range(5):
-        est = lagged.step(gtsam.NonlinearFactorGraph(), gtsam.Values())
+        est = lagged.step(gtsam.NonlinearFactorGraph(), gtsam.Values(), estimate="all")
     assert lagged.finish().size() == 12
     off_later = max_change(batch, est, [X(last), Z(last)])
     init_off = max_change(batch, p.initial, [X(last), Z(last)])
