@@ -94,7 +94,7 @@ def study(T: int, D: int, repeats: int = 3, budget_s: float = 30.0) -> list[Solv
         "GTSAM multifrontal, natural ordering": lambda: _stack(damped.optimize(natural), T),
         "GTSAM multifrontal, COLAMD, QR": lambda: _stack(damped.optimize(colamd, gtsam.EliminateQR), T),
         "GTSAM over per-step HessianFactors (COLAMD)": lambda: _stack(hessians.optimize(h_colamd), T),
-        "block-tridiagonal Cholesky (torch, this package)": lambda: chain.solve(eq, LAMBDA)[:, :D],
+        "block-tridiagonal Cholesky (torch, this package)": lambda: chain.solve(eq, LAMBDA)[0][:, :D],
     }
     timings = interleaved({k: with_cpu(k, f) for k, f in ways.items()}, repeats, budget_s=budget_s)
 

@@ -43,6 +43,8 @@ class LearnedRecord:
     """
 
     term: ClassVar[str] = "learned"
+    #: key slots whose Jacobian is the identity (+z): a hint for the linear solver's cost model
+    identity_slots: ClassVar[tuple[int, ...]] = ()
     noise_model: gtsam.noiseModel.Base
     dim: int
 
@@ -92,6 +94,11 @@ def describe_batch(records: Sequence[LearnedRecord], role: str) -> str:
 
 
 def check_finite(arr: np.ndarray, records: Sequence[LearnedRecord], what: str) -> None:
+    if arr.ndim and arr.shape[0] and arr.strides[0] == 0:
+        arr = arr[:1]  # a broadcast stack (an identity block): one copy to check
+    with np.errstate(all="ignore"):
+        if np.isfinite(np.sum(arr)):  # one pass, no temporary; an overflow to inf is re-checked exactly
+            return
     if not np.all(np.isfinite(arr)):
         bad = np.unique(np.nonzero(~np.isfinite(arr.reshape(arr.shape[0], -1)))[0])
         names = ", ".join(records[i].describe() for i in bad[:5])

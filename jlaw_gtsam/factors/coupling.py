@@ -42,6 +42,10 @@ class CouplingRecord(LearnedRecord):
     def slot_dims(self) -> tuple[int, ...]:
         return (6,) if self.key_z is None else (6, self.dim)
 
+    @property
+    def identity_slots(self) -> tuple[int, ...]:  # type: ignore[override]
+        return () if self.key_z is None else (1,)
+
     def group_key(self, network_key: Callable[[Any], Hashable] = network_key) -> tuple:
         return (type(self), network_key(self.network), self.dim, self.key_z is None)
 

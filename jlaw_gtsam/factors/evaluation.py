@@ -39,6 +39,12 @@ def read_vector(values: gtsam.Values, key: int, dim: int) -> np.ndarray:
 
 def read_vectors(values: gtsam.Values, keys: Sequence[int], dim: int) -> np.ndarray:
     """(B, dim) stacked vectors of ``keys``."""
+    try:  # one call per key; any problem is re-checked key by key below, for the message
+        out = np.stack([values.atVector(k) for k in keys])
+        if out.shape == (len(keys), dim):
+            return out
+    except (RuntimeError, ValueError, TypeError):
+        pass
     return np.stack([read_vector(values, k, dim) for k in keys])
 
 
@@ -183,9 +189,10 @@ def _with_jacobian(network, args: tuple, directions: torch.Tensor, what: str, sh
 
 
 def predict_latents(
-    network, z: np.ndarray, a: np.ndarray, jacobian: bool, what: str = "predictor"
+    network, z: np.ndarray, a: np.ndarray, jacobian: bool, what: str = "predictor", jacobian_sign: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """P(z, a) for a batch, and dP/dz as (B, D, D) when asked."""
+    """P(z, a) for a batch, and dP/dz as (B, D, D) when asked (times ``jacobian_sign``: -1 gives -dP/dz at no
+    cost, the directions being negated exactly)."""
     dtype, device = network_dtype(network), network_device(network)
     zt = _as_tensor(z, dtype, device)
     at = _as_tensor(a, dtype, device)
@@ -194,6 +201,8 @@ def predict_latents(
     if jacobian:
         # the identity directions are the same for every sample: (k, 1, D) keeps the traced tangent broadcast
         eye = torch.eye(dim, dtype=dtype, device=device)[:, None, :]
+        if jacobian_sign != 1.0:
+            eye = eye * jacobian_sign
         out, cols = _with_jacobian(network, (zt, at), eye, what, shapes)
     else:
         with torch.no_grad():

@@ -25,6 +25,7 @@ class LatentTargetRecord(LearnedRecord):
     """z - target with a constant target decoded by a network."""
 
     term: ClassVar[str] = "couple"
+    identity_slots: ClassVar[tuple[int, ...]] = (0,)
     key_z: int = 0
     target: np.ndarray = field(default_factory=lambda: np.zeros(0))
 

@@ -20,6 +20,7 @@ from jlaw_gtsam.factors.noise import check_noise_model
 @dataclass(eq=False)
 class TransitionRecord(LearnedRecord):
     term: ClassVar[str] = "pred"
+    identity_slots: ClassVar[tuple[int, ...]] = (1,)
     network: torch.nn.Module = None
     key_z: int = 0
     key_z_next: int = 0
@@ -38,8 +39,9 @@ class TransitionRecord(LearnedRecord):
         z = read_vectors(values, [r.key_z for r in records], dim)
         zn = read_vectors(values, [r.key_z_next for r in records], dim)
         a = np.stack([r.action for r in records])
-        pred, J = predict_latents(first.network, z, a, jacobians, describe_batch(records, "predictor"))
-        return zn - pred, (None if J is None else [-J, eye_stack(len(records), dim)])
+        # -dP/dz directly (the tangent directions negated): no negated copy of the Jacobian stack
+        pred, mJ = predict_latents(first.network, z, a, jacobians, describe_batch(records, "predictor"), -1.0)
+        return zn - pred, (None if mJ is None else [mJ, eye_stack(len(records), dim)])
 
 
 class TransitionFactor(LearnedFactor):

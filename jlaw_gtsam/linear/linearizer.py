@@ -85,6 +85,12 @@ def chunk_size(dim: int) -> int:
     return int(min(1024, max(64, 2**19 // max(dim * dim, 1))))
 
 
+def chunk_count(group: _Group) -> int:
+    """How many batched calls `jacobian_chunks` makes for a group."""
+    c = chunk_size(group.records[0].dim)
+    return -(-len(group.records) // c)
+
+
 def jacobian_chunks(group: _Group, values) -> Iterator[tuple]:
     """(records, noise, residuals, Jacobians) for consecutive chunks of a group's records."""
     c = chunk_size(group.records[0].dim)

@@ -142,7 +142,9 @@ class IncrementalSmoother:
         self._slot_by_id: dict[int, _Slot] = {}
         self._theta: dict[int, object] = {}  # iSAM2's linearization point of every variable of a learned factor
         self._dims: dict[int, int] = {}
-        self._learned_keys: list[int] | None = None  # the keys of _theta as a list (rebuilt after removals)
+        self._learned_keys: list[int] | None = None  # the keys of _theta, sorted (rebuilt when they change)
+        self._layout_dims = np.zeros(0, dtype=np.int64)
+        self._common_dim: int | None = None
 
     def _isam2(self):
         return self._isam if self.lag is None else self._isam.getISAM2()
@@ -176,21 +178,42 @@ class IncrementalSmoother:
         return new_keys
 
     # ------------------------------------------------------------------------------------------ the engine
+    def _mirror(self, key: int, value) -> None:
+        """Start mirroring iSAM2's linearization point of ``key`` (a variable a learned factor uses)."""
+        d = _dim(value)
+        self._theta[key], self._dims[key] = value, d
+        keys = self._learned_keys
+        if keys is not None and (not keys or key > keys[-1]):
+            keys.append(key)  # the usual case: a new variable sorts last
+            self._layout_dims = np.append(self._layout_dims, d)
+            self._common_dim = d if len(keys) == 1 or self._common_dim == d else None
+        else:
+            self._learned_keys = None
+
+    def _layout(self) -> tuple[list[int], np.ndarray, int | None]:
+        """The mirrored keys in sorted order (the order of iSAM2's delta vector), their dims, the common dim."""
+        if self._learned_keys is None:
+            keys = sorted(self._theta)
+            dims = np.array([self._dims[k] for k in keys], dtype=np.int64)
+            common = int(dims[0]) if dims.size and np.all(dims == dims[0]) else None
+            self._learned_keys, self._layout_dims, self._common_dim = keys, dims, common
+        return self._learned_keys, self._layout_dims, self._common_dim
+
     def _relinearized(self, count: int, force: bool) -> dict[int, np.ndarray]:
         """The variables of learned factors iSAM2 will relinearize in an update with this count, and their deltas."""
         if not self._theta or not (force or count % self._skip == 0):
             return {}
-        if self._learned_keys is None:
-            self._learned_keys = list(self._theta)
-        keys = self._learned_keys
+        keys, dims, common = self._layout()
         delta = self._isam.getDelta()  # also runs iSAM2's pending back-substitution (the update would, first)
-        flat = np.asarray(delta.vector(keys)).ravel()
-        dims = [self._dims[k] for k in keys]
-        out: dict[int, np.ndarray] = {}
+        if delta.size() == len(keys):  # every variable is mirrored: the whole vector, in sorted-key order
+            flat = np.asarray(delta.vector()).ravel()
+        else:
+            flat = np.asarray(delta.vector(keys)).ravel()
         threshold = 0.0 if force else self._threshold
-        if len(set(dims)) == 1:
-            M = flat.reshape(len(keys), dims[0])
-            for i in np.nonzero(np.abs(M).max(axis=1) >= threshold)[0] if dims[0] else []:
+        out: dict[int, np.ndarray] = {}
+        if common is not None:
+            M = flat.reshape(len(keys), common)
+            for i in np.nonzero(np.abs(M).max(axis=1) >= threshold)[0] if common else []:
                 out[keys[i]] = M[i].copy()
         else:
             off = 0
@@ -220,15 +243,14 @@ class IncrementalSmoother:
         """One iSAM2 update with learned factors batched; returns iSAM2's result. Raises before touching iSAM2
         when a learned factor fails to evaluate; leaves the smoother dirty when iSAM2 itself fails."""
         count = self._count + 1
+        force = force and self.lag is None  # the fixed-lag smoother has no forced relinearization
         # older variables that a learned factor joins for the first time (they had only native factors): mirror
         # their linearization point now (one copy of iSAM2's), so that this update's check covers them too
         fresh = {k for s in new_slots for k in s.record.keys if k not in self._theta and not new_values.exists(k)}
         if fresh:
             held = self._isam.getLinearizationPoint()
             for k in fresh:
-                self._theta[k] = _read_value(held, k)[0]
-                self._dims[k] = _dim(self._theta[k])
-            self._learned_keys = None
+                self._mirror(k, _read_value(held, k)[0])
         relin = self._relinearized(count, force)
         theta_new = {k: _retract(self._theta[k], d) for k, d in relin.items()}
         affected_ids: set[int] = set()
@@ -279,9 +301,7 @@ class IncrementalSmoother:
             for k in s.record.keys:
                 self._by_key[k].add(id(s))
                 if k not in self._theta:
-                    self._theta[k] = _read_value(lp, k)[0]
-                    self._dims[k] = _dim(self._theta[k])
-                    self._learned_keys = None
+                    self._mirror(k, _read_value(lp, k)[0])
         self._theta.update(theta_new)
         self.relinearized.append(len(relin))
         self.swapped.append(len(affected))

@@ -24,6 +24,7 @@ import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.linear.chain import ChainSystem
+from jlaw_gtsam.linear.cost import chain_seconds, choose_solver
 from jlaw_gtsam.linear.linearizer import BatchLinearizer
 from jlaw_gtsam.solvers.checks import check_constrained, check_unused
 from jlaw_gtsam.solvers.report import SolveReport
@@ -107,7 +108,7 @@ class _GtsamSteps:
 
 
 class _ChainSteps:
-    """Damped steps by the block-tridiagonal Cholesky of `ChainSystem`."""
+    """Damped steps by the block-tridiagonal (plus border) Cholesky of `ChainSystem`."""
 
     name = "chain"
 
@@ -123,23 +124,23 @@ class _ChainSteps:
             x = self.system.solve(self.eq, lam)
         except np.linalg.LinAlgError:
             return None, -np.inf  # not positive definite at this damping: rejected, lambda grows (as in GTSAM)
-        return self.system.vector_values(x), self.eq.model_decrease(x)
-
-
-#: "auto" uses the block-tridiagonal solve from this block size (variables per time step) up. Measured here
-#: (docs/benchmarks.md): at D=192 it makes a whole LM solve 1.2-1.5x faster; at D=64 its faster linear
-#: solve is eaten by the cost of summing the normal equations in numpy, and GTSAM's path is as fast or faster.
-AUTO_CHAIN_MIN_BLOCK = 128
+        return self.system.vector_values(x), self.eq.decrease_from_solution(x, lam)
 
 
 def _stepper(lin, values, keys_dims, solver):
-    if solver != "gtsam":
-        system, reason = ChainSystem.build(lin, values)
-        if system is not None and (solver == "chain" or system.n >= AUTO_CHAIN_MIN_BLOCK):
-            return _ChainSteps(system)
-        if solver == "chain":
+    """The linear solver: GTSAM's, or the chain solve (forced, or chosen by the cost model for "auto")."""
+    if solver == "gtsam":
+        return _GtsamSteps(lin, keys_dims), None
+    layouts, reason = ChainSystem.candidates(lin, values)
+    if solver == "chain":
+        if not layouts:
             raise JlawError(f"linear_solver='chain' needs a chain-structured graph: {reason}")
-    return _GtsamSteps(lin, keys_dims)
+        best = min(layouts, key=lambda lay: chain_seconds(lin, lay))
+        return _ChainSteps(ChainSystem(lin, best)), None
+    choice = choose_solver(lin, layouts)
+    if choice.layout is None:
+        return _GtsamSteps(lin, keys_dims), choice
+    return _ChainSteps(ChainSystem(lin, choice.layout)), choice
 
 
 def optimize(
@@ -182,7 +183,7 @@ def optimize(
         raise JlawError(f"the objective at the initial values is not finite ({error})")
     history = [error]
     lam = params.lambda_initial
-    steps = _stepper(lin, values, keys_dims, params.linear_solver)
+    steps, choice = _stepper(lin, values, keys_dims, params.linear_solver)
     converged = error <= params.error_tolerance
     iterations = 0
     eps = np.finfo(float).eps
@@ -234,6 +235,7 @@ def optimize(
         converged=converged,
         terms=lin.term_errors(values),
         history=history,
-        details={"lambda": lam, "linear_solver": steps.name},
+        details={"lambda": lam, "linear_solver": steps.name}
+        | ({} if choice is None else {"solver_choice": choice.describe()}),
     )
     return values, report

@@ -104,15 +104,26 @@ def test_chain_system_handles_uneven_steps_and_mixed_layouts():
         np.testing.assert_allclose(vv.at(k), ref.at(k), rtol=1e-9, atol=1e-11)
 
 
-def test_non_chain_graph_falls_back_or_refuses():
-    graph, values, _ = nets.mixed_graph(seed=1)  # loops and landmarks: not block-tridiagonal
-    lin = BatchLinearizer(graph)
-    chain, why = ChainSystem.build(lin, values)
-    assert chain is None and "non-adjacent" in why
-    _, rep = jl.optimize(graph, values, jl.LMParams(linear_solver="auto"))
-    assert rep.details["linear_solver"] == "gtsam"
-    with pytest.raises(jl.JlawError, match="chain-structured"):
-        jl.optimize(graph, values, jl.LMParams(linear_solver="chain"))
+def test_loops_and_landmarks_get_a_border_or_levels_and_solve_as_gtsam():
+    graph, values, _ = nets.mixed_graph(seed=1)  # loops and landmarks: not block-tridiagonal by key index
+    lam = 1e-2
+    lin, linear, ref = _damped_reference(graph, values, lam)
+    layouts, why = ChainSystem.candidates(lin, values)
+    assert {lay.how for lay in layouts} == {"index", "levels"}, why
+    index = next(lay for lay in layouts if lay.how == "index")
+    assert index.m > 0  # landmarks and loop ends moved to the border
+    zero = values.zeroVectors()
+    for lay in layouts:
+        chain = ChainSystem(lin, lay)
+        eq = chain.assemble(values)
+        x = chain.solve(eq, lam)
+        vv = chain.vector_values(x)
+        scale = max(np.abs(ref.at(k)).max() for k in lin.keys)
+        assert max(np.abs(vv.at(k) - ref.at(k)).max() for k in lin.keys) <= 1e-9 * scale, lay.how
+        assert eq.half_bb == pytest.approx(linear.error(zero), rel=1e-12)
+        exact = linear.error(zero) - linear.error(vv)
+        assert eq.model_decrease(x) == pytest.approx(exact, rel=1e-9)
+        assert eq.decrease_from_solution(x, lam) == pytest.approx(exact, rel=1e-9)
     with pytest.raises(jl.JlawError, match="linear_solver"):
         jl.optimize(graph, values, jl.LMParams(linear_solver="cholmod"))
 
