@@ -12,17 +12,19 @@ Methods (the issue's letters):
 - ``c``: ``gtsam.LevenbergMarquardtOptimizer`` over the same sparsity built
   from native factors (the floor);
 - ``d``: torch L-BFGS (strong Wolfe) run until it reaches (a)'s objective;
-- ``e``: Theseus LM, only detected here (not installable on this machine).
+- ``e``: Theseus 0.2.3 LM (CHOLMOD, ``vmap(jacrev)``) on the same objective
+  (`jlaw_gtsam.bench.theseus`; latent chains only), when Theseus is installed
+  (the ``[peers]`` extra).
 """
 
 from __future__ import annotations
 
-import importlib.util
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 
+from jlaw_gtsam.bench import theseus
 from jlaw_gtsam.bench.problems import ChainSpec, make_problem
 from jlaw_gtsam.bench.timing import interleaved
 from jlaw_gtsam.solvers.baselines import lbfgs
@@ -35,16 +37,13 @@ METHOD_LABELS = {
     "b": "GTSAM LM over CustomFactors",
     "c": "GTSAM LM, native factors (floor)",
     "d": "torch L-BFGS to (a)'s objective",
-    "e": "Theseus LM",
+    "e": "Theseus 0.2.3 LM (CHOLMOD, vmap autodiff)",
 }
 
 #: relative slack on (a)'s objective that counts as "reached" for L-BFGS (LM itself stops at 1e-5 relative)
 LBFGS_TARGET_SLACK = 1e-6
 
-THESEUS_NOTE = (
-    "not installed (needs libsuitesparse; not installed here by design): not measured. Context only, "
-    "from NOTES.md on another run: Theseus 0.2.3 LM took 5.7 s for 10 iterations at T=256, D=64"
-)
+THESEUS_NOTE = "not installed, not measured: " + theseus.INSTALL_HINT
 
 
 @dataclass
@@ -89,7 +88,7 @@ class SolveCase:
 
 
 def theseus_available() -> bool:
-    return importlib.util.find_spec("theseus") is not None
+    return theseus.available()
 
 
 def _gtsam_lm(graph, initial, max_iterations: int | None):
@@ -137,6 +136,11 @@ def bench_solve(
         fns["b"] = lambda: _gtsam_lm(graph, initial, b_max_iterations)
     if "d" in methods:
         fns["d"] = lambda: lbfgs(graph, initial, max_iterations=lbfgs_max_iterations, target_error=target)
+    th_chain = None
+    if "e" in methods and theseus_available() and not spec.poses:
+        th_chain = theseus.TheseusChain(problem)
+        th_chain.solve()  # warm-up: its first vectorization and CHOLMOD's symbolic analysis stay untimed
+        fns["e"] = th_chain.solve
     timings = interleaved(fns, repeats, budget_s=budget_s)
     rows: dict[str, SolveRow] = {}
     init_err = float(graph.error(initial))
@@ -199,13 +203,20 @@ def bench_solve(
                 + f" (a)'s objective (+{LBFGS_TARGET_SLACK:g} rel.)"
             ),
         )
-    if "e" in methods:
+    if "e" in timings:
+        t = timings["e"]
+        its, status = t.result
         rows["e"] = SolveRow(
             case,
             "e",
-            float("nan"),
-            note=THESEUS_NOTE
-            if not theseus_available()
-            else "theseus is importable, but this version of the benchmark has no Theseus runner",
+            t.median,
+            t.runs,
+            its,
+            init_err,
+            float(graph.error(th_chain.solution())),
+            note=f"status {status}; fixed damping 1e-3 (Theseus's CHOLMOD LM has no adaptive damping); "
+            "scored by GTSAM's graph.error",
         )
+    elif "e" in methods:
+        rows["e"] = SolveRow(case, "e", float("nan"), note=THESEUS_NOTE if not spec.poses else "latent chains only")
     return SolveCase(spec, rows)

@@ -4,13 +4,14 @@ The same iteration as ``gtsam.LevenbergMarquardtOptimizer`` with its default
 parameters (identity damping ``lambda * I`` added as prior factors, lambda
 divided / multiplied by 10 on success / failure, model-fidelity acceptance,
 relative and absolute error tolerances of 1e-5), but each linearization is
-one `BatchLinearizer.linearize` call instead of one Python callback per
-factor. The linear solves are GTSAM's (multifrontal Cholesky, COLAMD order
-computed once) by default; ``LMParams(linear_solver="chain")`` solves
-chain-structured graphs (every factor within one time step or between two
-consecutive ones) with a block-tridiagonal Cholesky instead, which gives the
-same steps to rounding and solves dense latent blocks 2-3x faster;
-``"auto"`` picks it for chains with large blocks (see docs/benchmarks.md).
+one batched evaluation per network instead of one Python callback per
+factor. Two linear solvers give the same steps to rounding: GTSAM's
+(multifrontal Cholesky, COLAMD order computed once) and the block-tridiagonal
+Cholesky of `jlaw_gtsam.linear.chain` (stages by key index with a border for
+loop closures and landmarks, or by breadth-first levels), which sums the
+normal equations in batch and keeps identity blocks diagonal. The default,
+``linear_solver="auto"``, picks the cheaper by a cost model measured on the
+benchmark machine (`jlaw_gtsam.linear.cost`); the report says which and why.
 """
 
 from __future__ import annotations
@@ -43,9 +44,10 @@ class LMParams:
     lambda_upper_bound: float = 1e5
     lambda_lower_bound: float = 0.0
     min_model_fidelity: float = 1e-3
-    #: "gtsam" (GTSAM's multifrontal solve), "chain" (block-tridiagonal Cholesky; the graph must be a chain)
-    #: or "auto" (chain when the graph is one and its steps hold >= AUTO_CHAIN_MIN_BLOCK dims, else GTSAM)
-    linear_solver: str = "gtsam"
+    #: "auto" (default: the cheaper of the two by the measured cost model of `jlaw_gtsam.linear.cost`),
+    #: "gtsam" (GTSAM's multifrontal solve) or "chain" (block-tridiagonal Cholesky with a border, in the
+    #: cheapest chain layout of the graph)
+    linear_solver: str = "auto"
 
     def validate(self) -> LMParams:
         if int(self.max_iterations) < 0:
