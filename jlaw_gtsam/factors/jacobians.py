@@ -137,9 +137,38 @@ _SHAPE_METHODS = ("reshape", "view", "flatten", "contiguous")
 # Tangent algebra. The tangent of a value v of shape (B, *s) is None (zero) or a tensor (Bt, K, *s), Bt in {1, B}.
 
 
+class _Scaled:
+    """The tangent ``d[:, None, :] * base`` of an elementwise op on a broadcast tangent ``base`` (1, K, H),
+    left unmaterialized: a Linear after it computes ``d @ Q`` with ``Q[h, (k, j)] = base[k, h] W[j, h]``, one
+    GEMM without the (B, K, H) temporary (the first hidden layer of an MLP with identity directions)."""
+
+    __slots__ = ("d", "base")
+
+    def __init__(self, d: torch.Tensor, base: torch.Tensor):
+        self.d, self.base = d, base
+
+    def materialize(self) -> torch.Tensor:
+        return self.d.unsqueeze(1) * self.base
+
+    def linear(self, weight: torch.Tensor) -> torch.Tensor:
+        K, H = self.base.shape[1], self.base.shape[2]
+        Q = self.base[0][:, None, :] * weight[None, :, :]  # (K, out, H)
+        return (self.d @ Q.reshape(K * weight.shape[0], H).T).reshape(self.d.shape[0], K, weight.shape[0])
+
+
 def _scale(t, d):
     """Tangent of an elementwise op with derivative d (shape of the value)."""
-    return None if t is None else d.unsqueeze(1) * t
+    if t is None:
+        return None
+    if isinstance(t, _Scaled):
+        t = t.materialize()
+    if t.shape[0] == 1 and d.ndim == 2 and d.shape[0] > 1 and t.ndim == 3:
+        return _Scaled(d, t)
+    return d.unsqueeze(1) * t
+
+
+def _mat(t):
+    return t.materialize() if isinstance(t, _Scaled) else t
 
 
 def _add(t1, t2):
@@ -313,7 +342,16 @@ class TangentTracer:
         def val(a):
             return env[a][0] if isinstance(a, torch.fx.Node) else _map(a, val)
 
-        def tan(a):
+        def tan(a):  # materialized (what every rule but Linear's expects)
+            if not isinstance(a, torch.fx.Node):
+                return None
+            t = env[a][1]
+            if isinstance(t, _Scaled):
+                t = t.materialize()
+                env[a] = (env[a][0], t)
+            return t
+
+        def tan_raw(a):
             return env[a][1] if isinstance(a, torch.fx.Node) else None
 
         with torch.no_grad():
@@ -329,9 +367,13 @@ class TangentTracer:
                         obj = getattr(obj, part)
                     env[n] = (obj, None)
                 elif op == "call_module":
-                    env[n] = self._module(self.modules[n.target], val(a[0]), tan(a[0]))
+                    m = self.modules[n.target]
+                    tx = tan_raw(a[0]) if isinstance(m, nn.Linear) else tan(a[0])
+                    env[n] = self._module(m, val(a[0]), tx)
                 elif op == "call_method":
                     env[n] = self._method(n, val, tan, batch)
+                elif n.target is F.linear:
+                    env[n] = self._function(n, val, tan_raw, batch)
                 else:
                     env[n] = self._function(n, val, tan, batch)
         raise Unsupported("no output node")
@@ -339,7 +381,7 @@ class TangentTracer:
     @staticmethod
     def _module(m, x, tx):
         if isinstance(m, nn.Linear):
-            return F.linear(x, m.weight, m.bias), (None if tx is None else torch.matmul(tx, m.weight.mT))
+            return F.linear(x, m.weight, m.bias), _linear_tangent(tx, m.weight)
         if isinstance(m, nn.Flatten):
             y = torch.flatten(x, 1, m.end_dim)
             return y, _reshape_tangent(x, y, tx)
@@ -399,7 +441,7 @@ class TangentTracer:
             b = val(a[2]) if len(a) > 2 else val(n.kwargs.get("bias"))
             if tan(a[1]) is not None or (len(a) > 2 and tan(a[2]) is not None):
                 raise Unsupported("linear with a variable weight")
-            return F.linear(x, w, b), (None if tx is None else torch.matmul(tx, w.mT))
+            return F.linear(x, w, b), _linear_tangent(tx, w)
         if target is getattr:
             return getattr(val(a[0]), a[1]), None
         if target is operator.getitem:
@@ -413,6 +455,16 @@ class TangentTracer:
             y = torch.flatten(x, *(val(v) for v in a[1:]), **{k: val(v) for k, v in n.kwargs.items()})
             return y, _reshape_tangent(x, y, tx)
         raise Unsupported(str(target))
+
+
+def _linear_tangent(tx, weight: torch.Tensor):
+    if tx is None:
+        return None
+    if isinstance(tx, _Scaled):
+        if tx.d.shape[0] >= weight.shape[0]:  # Q (K, out, H) is no larger than the (B, K, H) it replaces
+            return tx.linear(weight)
+        tx = tx.materialize()
+    return torch.matmul(tx, weight.mT)
 
 
 def _same(out, ref) -> bool:

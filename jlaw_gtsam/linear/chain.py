@@ -597,7 +597,7 @@ class _Work:
         if self.shape != (S, n, r):
             self.shape = (S, n, r)
             self.W = torch.empty((S, n, n + r), dtype=torch.float64)
-            self.L = torch.empty((S, n, n), dtype=torch.float64)
+            self.L = torch.empty((S, n, n), dtype=torch.float64).mT  # column-major: LAPACK's layout, no copies
             self.PQ = torch.empty((S, n, n + r), dtype=torch.float64)
             self.info = torch.zeros(S, dtype=torch.int32)
         return self.W, self.L, self.PQ, self.info
@@ -633,9 +633,11 @@ def solve_block_tridiagonal(
     W[-1, :, :n] = 0.0
     W[:, :, n:] = torch.from_numpy(np.ascontiguousarray(g, dtype=np.float64)).reshape(S, n, r)
     info.zero_()
-    Wl, Wn, Wr = W.unbind(0), W[:, :, :n].unbind(0), W[:, :, n:].unbind(0)
+    Wl, Wn = W.unbind(0), W[:, :, :n].unbind(0)
+    Wr = W[:, :, n].unbind(0) if r == 1 else W[:, :, n:].unbind(0)  # one rhs: vectors (addmv is cheaper)
     Dl, Ll, il = D.unbind(0), L.unbind(0), info.unbind(0)
-    chol, solve, addmm = torch.linalg.cholesky_ex, torch.linalg.solve_triangular, torch.addmm
+    chol, solve, addmm, addmv = torch.linalg.cholesky_ex, torch.linalg.solve_triangular, torch.addmm, torch.addmv
+    update = addmv if r == 1 else addmm
     try:
         if lam:
             diag.add_(lam)
@@ -643,7 +645,7 @@ def solve_block_tridiagonal(
             if s:
                 Wp = Wn[s - 1]
                 M = addmm(Dl[s], Wp.mT, Wp, alpha=-1.0)
-                addmm(Wr[s], Wp.mT, Wr[s - 1], alpha=-1.0, out=Wr[s])
+                update(Wr[s], Wp.mT, Wr[s - 1], alpha=-1.0, out=Wr[s])
             else:
                 M = Dl[0]
             chol(M, out=(Ll[s], il[s]))
@@ -658,10 +660,14 @@ def solve_block_tridiagonal(
     # then one small multiply-add per stage
     solve(L.mT, W, upper=True, out=PQ)  # (S, n, n + r) = [P_s | q_s]
     X = torch.empty((S, n, r), dtype=torch.float64)
-    Xl, Pn, Pr = X.unbind(0), PQ[:, :, :n].unbind(0), PQ[:, :, n:].unbind(0)
+    Pn = PQ[:, :, :n].unbind(0)
+    if r == 1:
+        Xl, Pr = X[:, :, 0].unbind(0), PQ[:, :, n].unbind(0)
+    else:
+        Xl, Pr = X.unbind(0), PQ[:, :, n:].unbind(0)
     Xl[S - 1].copy_(Pr[S - 1])
     for s in range(S - 2, -1, -1):
-        addmm(Pr[s], Pn[s], Xl[s + 1], alpha=-1.0, out=Xl[s])
+        update(Pr[s], Pn[s], Xl[s + 1], alpha=-1.0, out=Xl[s])
     x = X.numpy()
     return x[:, :, 0] if single else x
 

@@ -79,10 +79,11 @@ class NoiseBatch:
 def chunk_size(dim: int) -> int:
     """Records per batched Jacobian call: forward-mode tangents of ~dim x chunk x width stay in cache.
 
-    Measured here (MLP 66-128-64, 2,047 factors): chunks of 128 took 0.36 s against 0.95 s for
-    one batch of 2,047 at D=64, and 3.5 s against 10.3 s at D=192, with bitwise equal Jacobians.
+    Measured here (MLP 66-128-64, 2,047 factors) with ``vmap(jvp)``: chunks of 128 took 0.36 s against
+    0.95 s for one batch of 2,047 at D=64, and 3.5 s against 10.3 s at D=192. With the traced tangent pass
+    (`jlaw_gtsam.factors.jacobians`) at D=64: 85 ms in chunks of 256, 105 ms in chunks of 128, 102 ms in one.
     """
-    return int(min(1024, max(64, 2**19 // max(dim * dim, 1))))
+    return int(min(1024, max(64, 2**20 // max(dim * dim, 1))))
 
 
 def chunk_count(group: _Group) -> int:
