@@ -1,10 +1,13 @@
 """Per-step latency and memory of `IncrementalSmoother` (iSAM2, optionally fixed-lag) on a latent chain.
 
 Each step adds one latent z_t with its robust observation prior and the MLP
-transition factor from z_{t-1}: a `TransitionFactor`, i.e. a
-``gtsam.CustomFactor`` whose Jacobian torch computes per factor (iSAM2 calls
-it once per (re)linearization). The new latent starts at the prediction from
-the previous estimate, computed outside the timed step.
+transition factor from z_{t-1} (a `TransitionFactor`: the smoother linearizes
+it in batch and hands it to iSAM2 as a linear container, swapped when iSAM2
+relinearizes one of its variables). ``step`` returns what is new or changed
+(its default); the new latent starts at the prediction from the previous
+estimate, computed outside the timed step. At the end, `finish` solves the
+whole chain to the batch optimum (timed) and its objective is compared with
+batch LM's.
 """
 
 from __future__ import annotations
@@ -16,23 +19,27 @@ import gtsam
 import numpy as np
 
 from jlaw_gtsam.bench.problems import ChainSpec, make_problem
-from jlaw_gtsam.bench.timing import RssSampler, percentile
+from jlaw_gtsam.bench.timing import RssSampler, current_rss_bytes, percentile
 from jlaw_gtsam.core.keys import Z
 from jlaw_gtsam.factors.evaluation import predict_latents
-from jlaw_gtsam.solvers.incremental import IncrementalSmoother
+from jlaw_gtsam.solvers.incremental import DEFAULT_RELINEARIZE_THRESHOLD, IncrementalSmoother
 from jlaw_gtsam.solvers.lm import LMParams, optimize
+
+#: the steps the issue's latency target is about
+TARGET_WINDOW = (900, 1000)
 
 
 @dataclass
 class SmootherConfig:
     lag: float | None = None
-    relinearize_threshold: float = 0.01
+    relinearize_threshold: float = DEFAULT_RELINEARIZE_THRESHOLD
     relinearize_skip: int = 1
 
     @property
     def name(self) -> str:
         mode = "iSAM2" if self.lag is None else f"fixed-lag {self.lag:g}"
-        return f"{mode}, relin. threshold {self.relinearize_threshold:g}, skip {self.relinearize_skip}"
+        default = " (default)" if self.relinearize_threshold == DEFAULT_RELINEARIZE_THRESHOLD else ""
+        return f"{mode}, relin. threshold {self.relinearize_threshold:g}{default}, skip {self.relinearize_skip}"
 
 
 @dataclass
@@ -41,13 +48,28 @@ class SmootherRun:
     spec: ChainSpec
     step_seconds: np.ndarray
     peak_mb: float
+    step_cpu: np.ndarray = field(default_factory=lambda: np.zeros(0))
     checkpoints: dict[int, tuple[float, float]] = field(default_factory=dict)  # T -> (median s, p95 s)
-    final_error: float | None = None  # objective of the whole graph at the smoother's estimate (no lag only)
+    cpu_checkpoints: dict[int, tuple[float, float]] = field(default_factory=dict)  # the same in CPU seconds
+    rss_mb: dict[int, float] = field(default_factory=dict)  # T -> resident memory above the start, MB
+    relinearized_per_step: float = 0.0
+    swapped_per_step: float = 0.0
+    online_error: float | None = None  # objective at the online estimate (no lag only)
+    final_error: float | None = None  # objective after finish() (no lag only)
+    finish_seconds: float | None = None
     batch_error: float | None = None  # the batch LM optimum of the same graph
 
     @property
     def total_seconds(self) -> float:
         return float(self.step_seconds.sum())
+
+    def window(self, lo: int, hi: int, cpu: bool = False) -> tuple[float, float] | None:
+        """(median, p95) of steps lo..hi-1, or None when the run is shorter."""
+        xs = self.step_cpu if cpu else self.step_seconds
+        if len(xs) < hi:
+            return None
+        w = xs[lo:hi]
+        return float(np.median(w)), percentile(w, 95)
 
     def growth_ms_per_1000_steps(self) -> float:
         """Slope of a straight line through the per-step latency (ms per 1,000 steps): ~0 when flat."""
@@ -76,8 +98,9 @@ def run_smoother(
         relinearize_threshold=config.relinearize_threshold, relinearize_skip=config.relinearize_skip, lag=config.lag
     )
     sampler = RssSampler()
-    lat = np.zeros(T)
-    est = None
+    lat, cpu = np.zeros(T), np.zeros(T)
+    rss: dict[int, float] = {}
+    prev = None
     for t in range(T):
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         factors.add(graph.at(t))
@@ -85,23 +108,31 @@ def run_smoother(
             guess = problem.targets[0]
         else:
             factors.add(graph.at(T + t - 1))
-            guess = predict_latents(
-                problem.predictor, est.atVector(Z(t - 1))[None], problem.actions[t - 1][None], False
-            )[0][0]
+            guess = predict_latents(problem.predictor, prev[None], problem.actions[t - 1][None], False)[0][0]
         values.insert(Z(t), guess)
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         est = smoother.step(factors, values)
-        lat[t] = time.perf_counter() - t0
+        lat[t], cpu[t] = time.perf_counter() - t0, time.process_time() - c0
+        prev = est.atVector(Z(t))
         sampler.sample()
-    run = SmootherRun(config, spec, lat, sampler.peak_increase_mb)
+        if t + 1 in checkpoints:
+            rss[t + 1] = (current_rss_bytes() - sampler.baseline) / 2**20
+    run = SmootherRun(config, spec, lat, sampler.peak_increase_mb, step_cpu=cpu, rss_mb=rss)
+    run.relinearized_per_step = float(np.mean(smoother.relinearized)) if smoother.relinearized else 0.0
+    run.swapped_per_step = float(np.mean(smoother.swapped)) if smoother.swapped else 0.0
     for c in checkpoints:
         if c <= T:
-            w = lat[window(T, c)]
-            run.checkpoints[c] = (float(np.median(w)), percentile(w, 95))
+            w = window(T, c)
+            run.checkpoints[c] = (float(np.median(lat[w])), percentile(lat[w], 95))
+            run.cpu_checkpoints[c] = (float(np.median(cpu[w])), percentile(cpu[w], 95))
     if config.lag is None:
-        run.final_error = float(graph.error(est))
+        run.online_error = float(graph.error(smoother.estimate()))
+        t0 = time.perf_counter()
+        final = smoother.finish()
+        run.finish_seconds = time.perf_counter() - t0
+        run.final_error = float(graph.error(final))
         if batch_reference:
-            _, rep = optimize(graph, problem.initial, LMParams(linear_solver="auto"))
+            _, rep = optimize(graph, problem.initial, LMParams())
             run.batch_error = rep.final_error
     return run
 

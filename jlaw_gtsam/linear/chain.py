@@ -656,18 +656,17 @@ def solve_block_tridiagonal(
     bad = torch.nonzero(info).flatten()
     if bad.numel():
         raise np.linalg.LinAlgError(f"block {int(bad[0])} of the block-tridiagonal system is not positive definite")
-    # back substitution x_s = L_s^{-T} y_s - (L_s^{-T} W_{s+1}) x_{s+1}: both products in one batched solve,
-    # then one small multiply-add per stage
-    solve(L.mT, W, upper=True, out=PQ)  # (S, n, n + r) = [P_s | q_s]
-    X = torch.empty((S, n, r), dtype=torch.float64)
-    Pn = PQ[:, :, :n].unbind(0)
-    if r == 1:
-        Xl, Pr = X[:, :, 0].unbind(0), PQ[:, :, n].unbind(0)
-    else:
-        Xl, Pr = X.unbind(0), PQ[:, :, n:].unbind(0)
-    Xl[S - 1].copy_(Pr[S - 1])
+    # back substitution x_s = L_s^{-T} (y_s - W_{s+1} x_{s+1}), one multiply-add and one triangular solve per
+    # stage, in place in the y columns of W
+    Y = W[:, :, n:]
+    Yl = Y.unbind(0)
+    Yv = W[:, :, n].unbind(0) if r == 1 else Yl
+    Ut = L.mT.unbind(0)  # L_s^T, upper
+    solve(Ut[S - 1], Yl[S - 1], upper=True, out=Yl[S - 1])
     for s in range(S - 2, -1, -1):
-        update(Pr[s], Pn[s], Xl[s + 1], alpha=-1.0, out=Xl[s])
+        update(Yv[s], Wn[s], Yv[s + 1], alpha=-1.0, out=Yv[s])
+        solve(Ut[s], Yl[s], upper=True, out=Yl[s])
+    X = Y.clone()
     x = X.numpy()
     return x[:, :, 0] if single else x
 

@@ -200,9 +200,11 @@ def test_smoother_runs_report_per_step_figures():
     assert set(full.checkpoints) == {30, 60}
     assert all(m > 0 and p95 >= m for m, p95 in full.checkpoints.values())
     assert len(full.step_seconds) == 60 and full.peak_mb >= 0
-    # iSAM2 with threshold 0 ends near the batch optimum of the same graph (it does not iterate to it)
-    assert full.final_error == pytest.approx(full.batch_error, rel=1e-2)
-    assert full.final_error >= full.batch_error * (1 - 1e-9)
+    # online, iSAM2 ends near the batch optimum of the same graph (it does not iterate to it); finish() gets there
+    assert full.online_error == pytest.approx(full.batch_error, rel=1e-2)
+    assert full.online_error >= full.batch_error * (1 - 1e-9)
+    assert full.final_error == pytest.approx(full.batch_error, rel=1e-6) and full.finish_seconds > 0
+    assert full.cpu_checkpoints.keys() == full.checkpoints.keys() and set(full.rss_mb) == {30, 60}
     lag = run_smoother(spec, SmootherConfig(lag=10, relinearize_threshold=0.5), checkpoints=(60,))
     assert lag.final_error is None and np.isfinite(lag.growth_ms_per_1000_steps())
 
