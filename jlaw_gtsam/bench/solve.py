@@ -59,6 +59,7 @@ class SolveRow:
     extrapolated: bool = False
     reached: bool | None = None  # L-BFGS: reached (a)'s objective
     note: str = ""
+    cpu_seconds: float = float("nan")  # median CPU seconds of one solve (measured runs only)
 
     @property
     def label(self) -> str:
@@ -79,6 +80,14 @@ class SolveCase:
         if a is None or b is None or not np.isfinite(a.seconds) or not np.isfinite(b.seconds) or b.seconds <= 0:
             return None
         return a.seconds / b.seconds
+
+    def cpu_ratio(self, num: str, den: str) -> float | None:
+        a, b = self.rows.get(num), self.rows.get(den)
+        if a is None or b is None or not np.isfinite(a.cpu_seconds) or not np.isfinite(b.cpu_seconds):
+            return None
+        if a.extrapolated or b.extrapolated or b.cpu_seconds <= 0:
+            return None
+        return a.cpu_seconds / b.cpu_seconds
 
     def ratio_per_iteration(self, num: str, den: str) -> float | None:
         a, b = self.rows.get(num), self.rows.get(den)
@@ -144,6 +153,7 @@ def bench_solve(
     timings = interleaved(fns, repeats, budget_s=budget_s)
     rows: dict[str, SolveRow] = {}
     init_err = float(graph.error(initial))
+    case_rows = rows
     for m in ("a", "a_gtsam", "a_chain"):
         if m in timings:
             t = timings[m]
@@ -219,4 +229,7 @@ def bench_solve(
         )
     elif "e" in methods:
         rows["e"] = SolveRow(case, "e", float("nan"), note=THESEUS_NOTE if not spec.poses else "latent chains only")
+    for m, row in case_rows.items():
+        if m in timings:
+            row.cpu_seconds = timings[m].cpu_median
     return SolveCase(spec, rows)

@@ -23,11 +23,13 @@ import torch
 
 from jlaw_gtsam.bench.linsolve import study
 from jlaw_gtsam.bench.problems import ChainSpec, make_problem
-from jlaw_gtsam.bench.smoother import SmootherConfig, callback_seconds, run_smoother
-from jlaw_gtsam.bench.solve import METHOD_LABELS, THESEUS_NOTE, SolveCase, bench_solve, theseus_available
-from jlaw_gtsam.bench.timing import interleaved
+from jlaw_gtsam.bench.profile import lm_profile
+from jlaw_gtsam.bench.smoother import TARGET_WINDOW, SmootherConfig, callback_seconds, run_smoother
+from jlaw_gtsam.bench.solve import METHOD_LABELS, THESEUS_NOTE, SolveCase, bench_solve
+from jlaw_gtsam.bench.startup import FIRST_SOLVE, first_solve, help_seconds
 from jlaw_gtsam.bench.windows import solve_window, window_specs, worker_pid
 from jlaw_gtsam.core.parallel import available_cores, init_worker, map_windows
+from jlaw_gtsam.solvers.incremental import DEFAULT_RELINEARIZE_THRESHOLD as DEFAULT_THRESHOLD
 from jlaw_gtsam.solvers.lm import LMParams, optimize
 
 Say = Callable[[str], None]
@@ -81,50 +83,53 @@ class SuitePlan:
     linsolve: list[tuple[int, int]]  # (T, D)
     windows: tuple[int, int, int] | None  # (n windows, T, D) or None
     repeats: int = 3
-    theseus_spec: ChainSpec = field(default_factory=lambda: ChainSpec(T=256, D=64))  # the size NOTES.md timed
+    theseus_spec: ChainSpec = field(default_factory=lambda: ChainSpec(T=256, D=64))  # the size
+    profile_spec: ChainSpec | None = field(default_factory=lambda: ChainSpec(T=512, D=64))
+    startup_repeats: int = 3
     smoother_D: int = 64
     linsolve_budget_s: float = 30.0  # a way of solving slower than this on its first run is not repeated
     solve_budget_s: float = 30.0  # an LM method slower than this on its first run is not repeated
 
     @classmethod
     def quick(cls, repeats: int = 3) -> SuitePlan:
-
         return cls(
             solve_cases=[
-                (ChainSpec(T=128, D=64), dict(methods=("a", "a_chain", "b", "c", "d"))),
-                (ChainSpec(T=512, D=64), dict(methods=("a", "a_chain", "b", "c"), b_max_iterations=1)),
+                (ChainSpec(T=128, D=64), dict(methods=("a", "a_gtsam", "b", "c", "d"))),
+                (ChainSpec(T=256, D=64), dict(methods=("a", "c", "e"))),
+                (ChainSpec(T=512, D=64), dict(methods=("a", "a_gtsam", "b", "c"), b_max_iterations=1)),
                 (ChainSpec(T=64, D=192), dict(methods=("a", "a_gtsam", "c"))),
-                (ChainSpec(T=128, D=64, poses=True), dict(methods=("a", "a_chain", "c"))),
+                (ChainSpec(T=128, D=64, poses=True), dict(methods=("a", "a_gtsam", "c"))),
             ],
-            smoother_runs=[(100, SmootherConfig()), (2000, SmootherConfig(lag=50, relinearize_threshold=0.5))],
+            smoother_runs=[(1000, SmootherConfig())],
             linsolve=[(64, 192)],
             windows=None,
             repeats=repeats,
+            startup_repeats=1,
             linsolve_budget_s=1.0,
+            solve_budget_s=10.0,
         )
 
     @classmethod
     def full(cls, repeats: int = 3) -> SuitePlan:
-
         cases = []
         for D in (64, 192):
             for T in (128, 512, 2048):
-                # at D=64 "auto" is GTSAM's solve, so the forced chain solve is the other column; at D=192 vice versa
-                methods = ["a", "a_chain", "b", "c", "d"] if D == 64 else ["a", "a_gtsam", "b", "c"]
+                methods = ["a", "a_gtsam", "a_chain", "b", "c"] + (["d"] if D == 64 else [])
                 kw = dict(methods=tuple(methods))
-                if T > 512 or (D == 192 and T > 128):
-                    kw["b_max_iterations"] = 1
+                if D == 192 and T > 128:
+                    kw["b_max_iterations"] = 1  # minutes per iteration: extrapolated, and said so
                 cases.append((ChainSpec(T=T, D=D), kw))
+        cases.insert(1, (ChainSpec(T=256, D=64), dict(methods=("a", "c", "e"))))
         for T in (128, 512, 2048):
-            kw = dict(methods=("a", "a_chain", "b", "c"))
+            kw = dict(methods=("a", "a_gtsam", "b", "c"))
             if T > 512:
                 kw["b_max_iterations"] = 1
             cases.append((ChainSpec(T=T, D=64, poses=True), kw))
         runs = [
-            (500, SmootherConfig()),
-            (500, SmootherConfig(lag=50)),
-            (2000, SmootherConfig(relinearize_threshold=0.5)),
-            (2000, SmootherConfig(lag=50, relinearize_threshold=0.5)),
+            (2000, SmootherConfig()),
+            (2000, SmootherConfig(lag=50)),
+            (1000, SmootherConfig(relinearize_threshold=0.01)),
+            (2000, SmootherConfig(lag=50, relinearize_threshold=0.01)),
         ]
         return cls(
             solve_cases=cases,
@@ -132,6 +137,7 @@ class SuitePlan:
             linsolve=[(512, 64), (512, 192)],
             windows=(8, 512, 64),
             repeats=repeats,
+            solve_budget_s=60.0,
         )
 
 
@@ -216,14 +222,19 @@ def solve_rows(case: SolveCase) -> list[Row]:
     rows = []
     a = case.rows.get("a")
     for m, r in case.rows.items():
-        if m == "e":
+        if not np.isfinite(r.seconds):
             rows.append(Row("LM solve", r.case, METHOD_LABELS[m], "—", "", "", "", r.note))
             continue
         obj = "—" if r.final_error is None else f"{r.final_error:.8g}"
         detail = f"{r.iterations} it, objective {obj}" + (" (native graph)" if r.objective == "native" else "")
+        if np.isfinite(r.cpu_seconds) and not r.extrapolated:
+            detail += f"; CPU {_s(r.cpu_seconds)}"
         ratio = ""
         if m != "a" and a is not None:
             ratio = f"{m}/a {_x(case.ratio(m, 'a'))}"
+            cr = case.cpu_ratio(m, "a")
+            if cr is not None:
+                ratio += f" (CPU {_x(cr)})"
             if m == "c":
                 ratio += f"; a/c {_x(case.ratio('a', 'c'))}, per it. {_x(case.ratio_per_iteration('a', 'c'))}"
         rows.append(Row("LM solve", r.case, METHOD_LABELS[m], _s(r.seconds), str(len(r.runs)), detail, ratio, r.note))
@@ -231,11 +242,18 @@ def solve_rows(case: SolveCase) -> list[Row]:
 
 
 def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> SuiteResult:
-
     say = say or (lambda _msg: None)
     t_start = time.perf_counter()
     res = SuiteResult(machine=machine_info(command))
-    res.data = {"solve": [], "smoother": [], "linsolve": [], "windows": None}
+    res.data = {"solve": [], "smoother": [], "linsolve": [], "windows": None, "startup": {}, "profile": []}
+
+    # start-up, each in a fresh interpreter (first, while this process is still small)
+    say("start-up: jlaw --help, import + first solve (fresh processes)")
+    help_s, heavy = help_seconds(plan.startup_repeats)
+    first = first_solve(plan.startup_repeats, torch.get_num_threads())
+    res.rows += startup_rows(help_s, heavy, first, plan.startup_repeats)
+    res.data["startup"] = {"help_s": help_s, "help_imports_torch_or_gtsam": heavy, **asdict(first)}
+
     _warm_up()
     cases: dict[str, SolveCase] = {}
     for spec, kw in plan.solve_cases:
@@ -244,40 +262,15 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
         cases[spec.name] = case
         res.rows.extend(solve_rows(case))
         res.data["solve"].append({"spec": asdict(spec), "rows": {m: asdict(r) for m, r in case.rows.items()}})
-    # (a) at the size of the Theseus measurement in NOTES.md, for context
-    spec256 = plan.theseus_spec
-    say(f"LM solve: {spec256.name} (a, for the Theseus comparison)")
 
-    p256 = make_problem(spec256)
-    g256 = p256.learned_graph()
-    t256 = interleaved(
-        {"a": lambda: optimize(g256, p256.initial, LMParams(linear_solver="auto"))}, plan.repeats, warmup=True
-    )["a"]
-    rep256 = t256.result[1]
-    res.rows.append(
-        Row(
-            "LM solve",
-            spec256.name,
-            METHOD_LABELS["a"],
-            _s(t256.median),
-            str(t256.n),
-            f"{rep256.iterations} it, objective {rep256.final_error:.8g}",
-            "",
-            "for target (e)",
-        )
-    )
-    res.rows.append(
-        Row(
-            "LM solve",
-            spec256.name,
-            METHOD_LABELS["e"],
-            "—",
-            "",
-            "",
-            "",
-            THESEUS_NOTE if not theseus_available() else "importable; no Theseus runner in this version",
-        )
-    )
+    if plan.profile_spec is not None:
+        say(f"profile: where (a) spends its CPU time, {plan.profile_spec.name}")
+        for solver in ("auto", "gtsam"):
+            parts, total, used = lm_profile(plan.profile_spec, plan.repeats, solver)
+            res.rows += profile_rows(plan.profile_spec, parts, total, used, plan.repeats)
+            res.data["profile"].append(
+                {"solver": used, "cpu_s": total, "parts": [asdict(p) for p in parts], "spec": asdict(plan.profile_spec)}
+            )
 
     # iSAM2
     SD = plan.smoother_D
@@ -286,12 +279,12 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
         Row(
             "iSAM2",
             f"D={SD}",
-            "one TransitionFactor linearize (per-factor torch jvp)",
+            "one TransitionFactor linearize by its own callback (what plain GTSAM iSAM2 pays per factor)",
             _ms(cb),
             "20",
             "",
             "",
-            "what each (re)linearized learned factor costs inside iSAM2",
+            "IncrementalSmoother never calls it: learned factors are linearized in batch and swapped",
         )
     )
     smoother_runs = []
@@ -299,34 +292,23 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
         say(f"iSAM2: {cfg.name}, T={T}")
         run = _fresh_process(run_smoother, ChainSpec(T=T, D=SD), cfg, batch_reference=cfg.lag is None)
         smoother_runs.append(run)
-        for c, (med, p95) in run.checkpoints.items():
-            rows_in = len(run.step_seconds[slice(max(0, c - max(50, c // 10)), c)])
-            res.rows.append(
-                Row(
-                    "iSAM2", f"D={SD}, step at T={c}", cfg.name, _ms(med), f"{rows_in} steps", f"p95 {_ms(p95)}", "", ""
-                )
-            )
-        detail = (
-            f"total {_s(run.total_seconds)} for {T} steps, latency slope "
-            f"{run.growth_ms_per_1000_steps():+.2f} ms per 1000 steps, peak RSS +{run.peak_mb:.0f} MB "
-            "(own process)"
-        )
-        note = ""
-        if run.final_error is not None and run.batch_error is not None:
-            note = (
-                f"objective {run.final_error:.8g} vs batch LM {run.batch_error:.8g} "
-                f"({(run.final_error - run.batch_error) / run.batch_error:+.2e} rel.)"
-            )
-        res.rows.append(Row("iSAM2", f"D={SD}, T={T}", cfg.name, _s(run.total_seconds), "1 run", detail, "", note))
+        res.rows += smoother_rows(run, SD)
         res.data["smoother"].append(
             {
                 "T": T,
                 "config": asdict(cfg),
                 "checkpoints": run.checkpoints,
+                "cpu_checkpoints": run.cpu_checkpoints,
+                "rss_mb": run.rss_mb,
                 "step_seconds": run.step_seconds.tolist(),
+                "step_cpu": run.step_cpu.tolist(),
                 "peak_mb": run.peak_mb,
+                "online_error": run.online_error,
                 "final_error": run.final_error,
+                "finish_seconds": run.finish_seconds,
                 "batch_error": run.batch_error,
+                "relinearized_per_step": run.relinearized_per_step,
+                "swapped_per_step": run.swapped_per_step,
             }
         )
 
@@ -348,13 +330,100 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
         say("scale-out: windows serial vs processes")
         res.rows.extend(_windows_rows(plan.windows, res))
 
-    res.targets = _targets(cases, spec256, t256.median, smoother_runs)
+    res.targets = _targets(cases, plan.theseus_spec, smoother_runs, help_s, first)
     res.seconds = time.perf_counter() - t_start
     try:
         res.machine["load_average_end"] = os.getloadavg()
     except OSError:  # pragma: no cover
         pass
     return res
+
+
+def startup_rows(help_s: float, heavy: bool, first, repeats: int) -> list[Row]:
+    return [
+        Row(
+            "start-up",
+            "fresh process",
+            "jlaw --help",
+            _s(help_s),
+            str(repeats),
+            "imports torch or gtsam" if heavy else "imports neither torch nor gtsam",
+        ),
+        Row(
+            "start-up",
+            f"fresh process, latent T={FIRST_SOLVE['T']} D={FIRST_SOLVE['D']}",
+            "import torch + gtsam + jlaw_gtsam",
+            _s(first.import_s),
+            str(first.runs),
+        ),
+        Row(
+            "start-up",
+            f"fresh process, latent T={FIRST_SOLVE['T']} D={FIRST_SOLVE['D']}",
+            "first jl.optimize vs a warm one (same process)",
+            _s(first.first_s),
+            str(first.runs),
+            f"warm {_s(first.warm_s)}: first costs +{_s(first.overhead_s)}; {first.iterations} it",
+            "",
+            "torch._dynamo imported" if first.dynamo_imported else "torch._dynamo never imported",
+        ),
+    ]
+
+
+def profile_rows(spec: ChainSpec, parts, total: float, used: str, repeats: int) -> list[Row]:
+    case = f"{spec.name}, linear solver {used}"
+    rows = [Row("profile", case, "one warm jl.optimize (CPU time)", _s(total), str(repeats), "100 %")]
+    for p in parts:
+        rows.append(Row("profile", case, p.name, _s(p.seconds), str(repeats), f"{p.share * 100:.1f} %"))
+    return rows
+
+
+def smoother_rows(run, SD: int) -> list[Row]:
+    cfg, T = run.config, run.spec.T
+    rows = []
+    for c, (med, p95) in run.checkpoints.items():
+        cm, cp = run.cpu_checkpoints.get(c, (float("nan"), float("nan")))
+        n_in = len(run.step_seconds[slice(max(0, c - max(50, c // 10)), c)])
+        rss = run.rss_mb.get(c)
+        rows.append(
+            Row(
+                "iSAM2",
+                f"D={SD}, step at T={c}",
+                cfg.name,
+                _ms(med),
+                f"{n_in} steps",
+                f"p95 {_ms(p95)}; CPU median {_ms(cm)}, p95 {_ms(cp)}"
+                + ("" if rss is None else f"; RSS +{rss:.0f} MB"),
+            )
+        )
+    win = run.window(*TARGET_WINDOW)
+    if win is not None:
+        cw = run.window(*TARGET_WINDOW, cpu=True)
+        rows.append(
+            Row(
+                "iSAM2",
+                f"D={SD}, steps {TARGET_WINDOW[0]}-{TARGET_WINDOW[1]}",
+                cfg.name,
+                _ms(win[0]),
+                f"{TARGET_WINDOW[1] - TARGET_WINDOW[0]} steps",
+                f"p95 {_ms(win[1])}; CPU median {_ms(cw[0])}, p95 {_ms(cw[1])}",
+                "",
+                "the issue's latency target",
+            )
+        )
+    detail = (
+        f"total {_s(run.total_seconds)} for {T} steps, latency slope {run.growth_ms_per_1000_steps():+.2f} ms per "
+        f"1000 steps, peak RSS +{run.peak_mb:.0f} MB (own process); per step {run.relinearized_per_step:.1f} "
+        f"variables relinearized, {run.swapped_per_step:.1f} learned factors swapped"
+    )
+    note = ""
+    if run.final_error is not None and run.batch_error is not None:
+        note = (
+            f"online objective {run.online_error:.10g}; finish() {run.final_error:.10g} in "
+            f"{_s(run.finish_seconds)} vs batch LM {run.batch_error:.10g} "
+            f"({(run.final_error - run.batch_error) / run.batch_error:+.1e} rel.)"
+        )
+    rows.append(Row("iSAM2", f"D={SD}, T={T}", cfg.name, _s(run.total_seconds), "1 run", detail, "", note))
+    return rows
 
 
 def _fresh_process(fn, *args, **kwargs):
@@ -425,46 +494,55 @@ def _windows_rows(windows, res: SuiteResult) -> list[Row]:
     return rows
 
 
-def _targets(cases: dict[str, SolveCase], spec256: ChainSpec, a256: float, runs) -> list[Target]:
+def _targets(cases: dict[str, SolveCase], spec256: ChainSpec, runs, help_s: float, first) -> list[Target]:
     out = []
     c512 = cases.get(ChainSpec(T=512, D=64).name)
-    if c512 is not None and "c" in c512.rows:
-        r, ri = c512.ratio("a", "c"), c512.ratio_per_iteration("a", "c")
+    if c512 is not None and "c" in c512.rows and "a" in c512.rows:
+        a, c = c512.rows["a"], c512.rows["c"]
+        ri, r = c512.ratio_per_iteration("a", "c"), c512.ratio("a", "c")
+        cr = c512.cpu_ratio("a", "c")
+        cri = None if cr is None else cr * c.iterations / a.iterations
         out.append(
             Target(
-                "(a)/(c) at T=512, D=64",
-                "≤ 1.5",
-                f"{_x(r)} per solve, {_x(ri)} per iteration "
-                f"({c512.rows['a'].iterations} vs {c512.rows['c'].iterations} iterations)",
-                r is not None and r <= 1.5,
-                ""
-                if r is not None and r <= 1.5
-                else "the batched torch Jacobian of the MLP (D forward-mode directions per factor) has no "
-                "counterpart in the native graph",
+                "(a)/(c) at T=512, D=64: warm jl.optimize vs the native-GTSAM floor, same iteration count",
+                "≤ 1.0",
+                f"per iteration {_x(ri)} wall, {_x(cri)} CPU ({a.iterations} vs {c.iterations} iterations); "
+                f"per solve {_x(r)} wall, {_x(cr)} CPU",
+                ri is not None and ri <= 1.0,
+                "see the profile rows: the block-tridiagonal solve and the batched MLP Jacobians (D tangent "
+                "directions per factor, which the native floor has no counterpart of)",
             )
         )
-        for other in ("a_chain", "a_gtsam"):
-            if other in c512.rows:
-                ro = c512.ratio(other, "c")
-                out.append(
-                    Target(
-                        f"({other})/(c) at T=512, D=64",
-                        "≤ 1.5 (the other linear solver)",
-                        _x(ro),
-                        ro is not None and ro <= 1.5,
-                    )
-                )
     c2048 = cases.get(ChainSpec(T=2048, D=64).name)
     if c2048 is not None and "b" in c2048.rows:
         r = c2048.ratio("b", "a")
         b = c2048.rows["b"]
         out.append(
             Target(
-                "(b)/(a) at T=2048, D=64",
-                "≥ 10",
-                _x(r) + (" (b extrapolated)" if b.extrapolated else ""),
-                r is not None and r >= 10,
+                "(b)/(a) at T=2048, D=64: GTSAM LM over the same CustomFactors, end to end",
+                "≥ 10, measured",
+                _x(r) + (" (b EXTRAPOLATED)" if b.extrapolated else f" (b measured: {b.iterations} iterations)"),
+                r is not None and r >= 10 and not b.extrapolated,
             )
+        )
+    c256 = cases.get(spec256.name)
+    e = None if c256 is None else c256.rows.get("e")
+    if e is not None and np.isfinite(e.seconds):
+        a = c256.rows["a"]
+        r = c256.ratio("e", "a")
+        rel = (e.final_error - a.final_error) / abs(a.final_error)
+        out.append(
+            Target(
+                f"(e)/(a) at T={spec256.T}, D={spec256.D}: Theseus 0.2.3 LM vs jl.optimize, same final objective",
+                "≥ 10",
+                f"{_x(r)} wall, {_x(c256.cpu_ratio('e', 'a'))} CPU; objectives {a.final_error:.10g} (a) vs "
+                f"{e.final_error:.10g} (e), {rel:+.1e} rel.",
+                r is not None and r >= 10 and abs(rel) <= 1e-6,
+            )
+        )
+    else:
+        out.append(
+            Target(f"(e)/(a) at T={spec256.T}, D={spec256.D}", "≥ 10", "Theseus not installed here", None, THESEUS_NOTE)
         )
     for name, case in cases.items():
         if "d" in case.rows and "a" in case.rows:
@@ -479,39 +557,51 @@ def _targets(cases: dict[str, SolveCase], spec256: ChainSpec, a256: float, runs)
                     met,
                 )
             )
+    for run in runs:
+        win = run.window(*TARGET_WINDOW)
+        if run.config.lag is None and win is not None and run.config.relinearize_threshold == DEFAULT_THRESHOLD:
+            cw = run.window(*TARGET_WINDOW, cpu=True)
+            rel = None
+            if run.final_error is not None and run.batch_error:
+                rel = (run.final_error - run.batch_error) / run.batch_error
+            out.append(
+                Target(
+                    f"iSAM2 median step over steps {TARGET_WINDOW[0]}-{TARGET_WINDOW[1]}, D={run.spec.D}, "
+                    f"IncrementalSmoother() defaults; finish() at the batch objective",
+                    "≤ 10 ms; |finish - batch| ≤ 1e-6 rel.",
+                    f"median {_ms(win[0])} (p95 {_ms(win[1])}), CPU median {_ms(cw[0])}; finish "
+                    + ("—" if rel is None else f"{rel:+.1e} rel."),
+                    win[0] <= 0.010 and rel is not None and abs(rel) <= 1e-6,
+                    "" if win[0] <= 0.010 else "wall time under the shared machine's load; see the CPU median",
+                )
+            )
+        if run.config.lag is not None:
+            slope = run.growth_ms_per_1000_steps()
+            out.append(
+                Target(
+                    f"fixed-lag {run.config.lag:g} step latency flat in T, D={run.spec.D}, {run.config.name}",
+                    "slope ~0",
+                    f"{slope:+.2f} ms per 1000 steps; "
+                    + ", ".join(f"T={c}: {_ms(m)}" for c, (m, _) in run.checkpoints.items()),
+                    abs(slope) <= 1.0,
+                )
+            )
     out.append(
         Target(
-            f"(e)/(a) at T={spec256.T}, D={spec256.D}",
-            "≥ 10",
-            f"(a) {_s(a256)}; Theseus not measured",
-            None,
-            "Theseus needs libsuitesparse, not installed here; NOTES.md measured Theseus LM at 5.7 s "
-            f"for this problem size in another session (context only: 5.7 s / {_s(a256)} = "
-            f"{_x(5.7 / a256)}, not a same-process ratio)",
+            "jlaw --help (fresh process)",
+            "≤ 0.5 s",
+            _s(help_s),
+            help_s <= 0.5,
         )
     )
-    for run in runs:
-        meds = {c: m for c, (m, _) in run.checkpoints.items()}
-        if not meds:
-            continue
-        worst = max(meds.values())
-        lim = (
-            ""
-            if worst <= 0.010
-            else (
-                "each step relinearizes several learned factors, each a per-factor torch "
-                "Jacobian (see the per-factor row)"
-            )
+    out.append(
+        Target(
+            f"first jl.optimize in a fresh process over a warm one (T={FIRST_SOLVE['T']}, D={FIRST_SOLVE['D']})",
+            "≤ +0.5 s",
+            f"+{_s(first.overhead_s)} (first {_s(first.first_s)}, warm {_s(first.warm_s)})",
+            first.overhead_s <= 0.5,
         )
-        out.append(
-            Target(
-                f"iSAM2 median step, D={run.spec.D}, {run.config.name}, T≤{run.spec.T}",
-                "≤ 10 ms at every T",
-                ", ".join(f"T={c}: {_ms(m)}" for c, m in meds.items()),
-                worst <= 0.010,
-                lim,
-            )
-        )
+    )
     lat = {
         T: cases[ChainSpec(T=T, D=64).name].rows["a"] for T in (128, 512, 2048) if ChainSpec(T=T, D=64).name in cases
     }

@@ -20,14 +20,20 @@ import numpy as np
 
 @dataclass
 class Timing:
-    """Wall-clock seconds of each run, and what the last run returned."""
+    """Wall-clock (and CPU) seconds of each run, and what the last run returned."""
 
     runs: list[float] = field(default_factory=list)
     result: Any = None
+    cpu_runs: list[float] = field(default_factory=list)
 
     @property
     def median(self) -> float:
         return float(np.median(self.runs)) if self.runs else float("nan")
+
+    @property
+    def cpu_median(self) -> float:
+        """CPU seconds of this process (all threads): on a shared machine, less noisy than wall time."""
+        return float(np.median(self.cpu_runs)) if self.cpu_runs else float("nan")
 
     @property
     def n(self) -> int:
@@ -60,7 +66,9 @@ def interleaved(
             t = out[name]
             if r and t.runs and t.runs[0] > budget_s:
                 continue
+            c0 = time.process_time()
             seconds, t.result = time_call(fn)
+            t.cpu_runs.append(time.process_time() - c0)
             t.runs.append(seconds)
     return out
 

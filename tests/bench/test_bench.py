@@ -15,6 +15,7 @@ import pytest
 import jlaw_gtsam as jl
 from jlaw_gtsam.bench.linsolve import study
 from jlaw_gtsam.bench.problems import ChainSpec, make_problem
+from jlaw_gtsam.bench import theseus
 from jlaw_gtsam.bench.smoother import SmootherConfig, run_smoother
 from jlaw_gtsam.bench.solve import bench_solve
 from jlaw_gtsam.bench.suite import SuitePlan, format_table, run_suite
@@ -225,6 +226,8 @@ def test_suite_on_a_tiny_plan_prints_one_table():
         windows=None,
         repeats=1,
         theseus_spec=ChainSpec(T=12, D=4, **TINY),
+        profile_spec=ChainSpec(T=16, D=4, **TINY),
+        startup_repeats=1,
         smoother_D=4,
     )
     res = run_suite(plan)
@@ -232,9 +235,15 @@ def test_suite_on_a_tiny_plan_prints_one_table():
     lines = table.splitlines()
     assert lines[0].startswith("| section |") and all(line.startswith("|") for line in lines)
     assert len(lines) == 2 + len(res.rows) + len(res.targets)
-    assert any(t.met is None and "Theseus" in t.limit for t in res.targets)
+    if not theseus.available():
+        assert any(t.met is None and "Theseus" in t.limit for t in res.targets)
     assert any(t.name.startswith("(a) vs (d)") for t in res.targets)
-    assert res.to_json()["rows"][0]["section"] == "LM solve"
+    sections = [r["section"] for r in res.to_json()["rows"]]
+    assert sections[0] == "start-up" and {"LM solve", "profile", "iSAM2", "linear solve"} <= set(sections)
+    help_target = next(t for t in res.targets if t.name.startswith("jlaw --help"))
+    assert help_target.met is not None
+    shares = [r for r in res.rows if r.section == "profile" and r.method != "one warm jl.optimize (CPU time)"]
+    assert shares and all(r.detail.endswith("%") for r in shares)
 
 
 def test_cli_bench_rejects_bad_arguments(capsys, tmp_path):
