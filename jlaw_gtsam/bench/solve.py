@@ -2,11 +2,11 @@
 
 Methods (the issue's letters):
 
-- ``a``: `jlaw_gtsam.optimize` with ``linear_solver="auto"`` (batched torch
-  linearization; block-tridiagonal solve on chains with blocks of >= 128
-  dims, GTSAM's solve otherwise);
+- ``a``: `jlaw_gtsam.optimize` with its default ``linear_solver="auto"``
+  (batched torch linearization; the cost model of `jlaw_gtsam.linear.cost`
+  picks the block-tridiagonal chain solve or GTSAM's);
 - ``a_chain``: the same with ``linear_solver="chain"`` forced;
-- ``a_gtsam``: `jlaw_gtsam.optimize` with its default GTSAM linear solver;
+- ``a_gtsam``: `jlaw_gtsam.optimize` with GTSAM's linear solver forced;
 - ``b``: ``gtsam.LevenbergMarquardtOptimizer`` over the same CustomFactors
   (one Python callback per factor, each receiving a copy of the Values);
 - ``c``: ``gtsam.LevenbergMarquardtOptimizer`` over the same sparsity built
@@ -136,7 +136,7 @@ def bench_solve(
     if "a" in methods:
         fns["a"] = lambda: optimize(graph, initial, auto)
     if "a_gtsam" in methods:
-        fns["a_gtsam"] = lambda: optimize(graph, initial)
+        fns["a_gtsam"] = lambda: optimize(graph, initial, LMParams(linear_solver="gtsam"))
     if "a_chain" in methods:
         fns["a_chain"] = lambda: optimize(graph, initial, LMParams(linear_solver="chain"))
     if "c" in methods:

@@ -119,7 +119,7 @@ class SuitePlan:
                 if D == 192 and T > 128:
                     kw["b_max_iterations"] = 1  # minutes per iteration: extrapolated, and said so
                 cases.append((ChainSpec(T=T, D=D), kw))
-        cases.insert(1, (ChainSpec(T=256, D=64), dict(methods=("a", "c", "e"))))
+        cases.insert(1, (ChainSpec(T=256, D=64), dict(methods=("a", "c", "e"), repeats=max(repeats, 5))))
         for T in (128, 512, 2048):
             kw = dict(methods=("a", "a_gtsam", "b", "c"))
             if T > 512:
@@ -258,7 +258,8 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
     cases: dict[str, SolveCase] = {}
     for spec, kw in plan.solve_cases:
         say(f"LM solve: {spec.name} ({', '.join(kw['methods'])})")
-        case = bench_solve(spec, repeats=plan.repeats, budget_s=plan.solve_budget_s, **kw)
+        kw = {"repeats": plan.repeats, **kw}
+        case = bench_solve(spec, budget_s=plan.solve_budget_s, **kw)
         cases[spec.name] = case
         res.rows.extend(solve_rows(case))
         res.data["solve"].append({"spec": asdict(spec), "rows": {m: asdict(r) for m, r in case.rows.items()}})
