@@ -27,20 +27,22 @@ import gtsam
 from jlaw_gtsam.linear.chain import ChainLayout
 from jlaw_gtsam.linear.linearizer import BatchLinearizer, chunk_count
 
-#: seconds per unit of each term (fit by benchmarks/cost_model.py; see docs/benchmarks.md)
+#: seconds per unit of each term: the non-negative least-squares fit of benchmarks/cost_model.py on the benchmark
+#: machine (2-core shared Xeon, torch 2.13 CPU with 1 thread, gtsam 4.3.0; 28 chains of block size 2..192, with
+#: poses, with landmarks and loops; the fitted model picked the measured-faster path in 28 of 28)
 GTSAM_COST = {
-    "factors": 2.0e-5,  # per factor: JacobianFactor construction / linearization, conversion, bookkeeping
-    "hessian_flops": 4.0e-10,  # per multiply-add of A^T A over each factor's dense [A | b]
-    "variables": 1.0e-5,  # per variable eliminated
-    "elimination_flops": 2.5e-10,  # per multiply-add of the elimination (chain order)
+    "factors": 3.23e-06,  # per factor: JacobianFactor construction / linearization, conversion, bookkeeping
+    "hessian_flops": 1.92e-10,  # per multiply-add of A^T A over each factor's dense [A | b]
+    "variables": 3.52e-06,  # per variable eliminated
+    "elimination_flops": 9.7e-11,  # per multiply-add of the elimination (chain order)
 }
 CHAIN_COST = {
-    "groups": 4.0e-4,  # per group of rows summed in batch (learned chunks, vector factor groups, sparse natives)
-    "gram_flops": 5.0e-11,  # per multiply-add of the dense products A_i^T A_j
-    "sparse_natives": 1.5e-5,  # per native factor linearized by GTSAM and read back as nonzeros
-    "stages": 6.0e-5,  # per stage of the recursion (torch call overhead)
-    "recursion_flops": 1.2e-10,  # per multiply-add of the recursion
-    "border_flops": 1.0e-10,  # per multiply-add of the border's Schur complement
+    "groups": 6.25e-04,  # per group of rows summed in batch (learned chunks, vector factor groups, sparse natives)
+    "gram_flops": 1.37e-10,  # per multiply-add of the dense products A_i^T A_j
+    "sparse_natives": 1.11e-05,  # per native factor linearized by GTSAM and read back as nonzeros
+    "stages": 2.7e-05,  # per stage of the recursion (torch call overhead)
+    "recursion_flops": 8.7e-11,  # per multiply-add of the recursion
+    "border_flops": 9.89e-11,  # per multiply-add of the border's Schur complement
 }
 
 
