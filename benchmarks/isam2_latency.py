@@ -4,34 +4,17 @@ import bench_args
 
 from jlaw_gtsam.bench.problems import ChainSpec
 from jlaw_gtsam.bench.smoother import SmootherConfig, run_smoother
-from jlaw_gtsam.bench.suite import Row
+from jlaw_gtsam.bench.suite import smoother_rows
 
 if __name__ == "__main__":
     p = bench_args.parser(__doc__)
     p.add_argument("--T", type=int, default=2000)
     p.add_argument("--D", type=int, default=64)
     p.add_argument("--lag", type=float, default=None, help="fixed-lag window in steps (default: full iSAM2)")
-    p.add_argument("--threshold", type=float, default=0.01, help="iSAM2 relinearization threshold")
+    p.add_argument("--threshold", type=float, default=0.1, help="iSAM2 relinearization threshold (default 0.1)")
     p.add_argument("--skip", type=int, default=1, help="iSAM2 relinearizeSkip")
     args = p.parse_args()
     bench_args.setup(args)
     cfg = SmootherConfig(lag=args.lag, relinearize_threshold=args.threshold, relinearize_skip=args.skip)
     run = run_smoother(ChainSpec(T=args.T, D=args.D), cfg, batch_reference=args.lag is None)
-    rows = [
-        Row("iSAM2", f"D={args.D}, step at T={c}", cfg.name, f"{m * 1e3:.2f} ms", "", f"p95 {q * 1e3:.2f} ms")
-        for c, (m, q) in run.checkpoints.items()
-    ]
-    note = "" if run.batch_error is None else f"objective {run.final_error:.8g} vs batch {run.batch_error:.8g}"
-    rows.append(
-        Row(
-            "iSAM2",
-            f"D={args.D}, T={args.T}",
-            cfg.name,
-            f"{run.total_seconds:.2f} s",
-            "1 run",
-            f"slope {run.growth_ms_per_1000_steps():+.2f} ms/1000 steps, peak RSS +{run.peak_mb:.0f} MB",
-            "",
-            note,
-        )
-    )
-    bench_args.print_rows(rows)
+    bench_args.print_rows(smoother_rows(run, args.D))
