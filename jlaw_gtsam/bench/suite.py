@@ -94,10 +94,10 @@ class SuitePlan:
     def quick(cls, repeats: int = 3) -> SuitePlan:
         return cls(
             solve_cases=[
-                (ChainSpec(T=128, D=64), dict(methods=("a", "a_gtsam", "b", "c", "d"))),
+                (ChainSpec(T=128, D=64), dict(methods=("a", "a_gtsam", "b", "c"))),
                 (ChainSpec(T=256, D=64), dict(methods=("a", "c", "e"))),
                 (ChainSpec(T=512, D=64), dict(methods=("a", "a_gtsam", "b", "c"), b_max_iterations=1)),
-                (ChainSpec(T=64, D=192), dict(methods=("a", "a_gtsam", "c"))),
+                (ChainSpec(T=64, D=192), dict(methods=("a", "c"))),
                 (ChainSpec(T=128, D=64, poses=True), dict(methods=("a", "a_gtsam", "c"))),
             ],
             smoother_runs=[(1000, SmootherConfig())],

@@ -94,23 +94,20 @@ def _learned_rows(records, noise: NoiseBatch, res: np.ndarray, jac: list[np.ndar
 
 def _diagonal_model(model) -> bool:
     base = model.noise() if isinstance(model, gtsam.noiseModel.Robust) else model
-    if not isinstance(base, gtsam.noiseModel.Diagonal):
-        return False
-    s = np.asarray(base.sigmas())
-    return bool(np.all(np.isfinite(s)) and np.all(s > 0))
+    return isinstance(base, gtsam.noiseModel.Diagonal)
 
 
 class NativeVectorGroup:
     """``PriorFactorVector``s (``x - mu``) or ``BetweenFactorVector``s (``x_j - x_i - mu``) of one dimension with
     diagonal (optionally robust) noise: residuals, whitening and robust weights in numpy, as GTSAM computes them."""
 
-    def __init__(self, kind: str, factors: list):
+    def __init__(self, kind: str, factors: list, noise: NoiseBatch | None = None):
         self.kind = kind
         self.keys = np.array([list(f.keys()) for f in factors], dtype=np.int64)
         self._cols = [self.keys[:, i].tolist() for i in range(self.keys.shape[1])]
         measured = [f.prior() if kind == "prior" else f.measured() for f in factors]
         self.mu = np.stack([np.asarray(m, dtype=np.float64) for m in measured])
-        self.noise = NoiseBatch([f.noiseModel() for f in factors])
+        self.noise = noise if noise is not None else NoiseBatch([f.noiseModel() for f in factors])
         self.dim = self.mu.shape[1]
 
     @staticmethod
@@ -128,7 +125,20 @@ class NativeVectorGroup:
                 buckets[("between", f.dim())].append(f)
             else:
                 rest.add(f)
-        return [NativeVectorGroup(kind, fs) for (kind, _), fs in buckets.items()], rest
+        groups = []
+        for (kind, _), fs in buckets.items():
+            with np.errstate(divide="ignore"):
+                noise = NoiseBatch([f.noiseModel() for f in fs])
+            ok = np.all(np.isfinite(noise.inv_sigma), axis=1)  # constrained (sigma 0) rows stay with GTSAM
+            if not np.all(ok):
+                for f in (f for f, good in zip(fs, ok) if not good):
+                    rest.add(f)
+                fs = [f for f, good in zip(fs, ok) if good]
+                if not fs:
+                    continue
+                noise = NoiseBatch([f.noiseModel() for f in fs])
+            groups.append(NativeVectorGroup(kind, fs, noise))
+        return groups, rest
 
     def rows(self, values: gtsam.Values) -> WhitenedRows:
         if self.kind == "prior":
@@ -203,6 +213,8 @@ class ChainLayout:
         lay, reason = _index_layout(keys, dims, factor_keys)
         if lay is not None:
             out.append(cls._from_stages(keys, dims, lay, "index"))
+            if out[0].m == 0 and np.all(out[0].used == out[0].n):
+                return out, ""  # a clean chain by key index: levels cannot do better
         else:
             why.append(reason)
         lev, reason = _level_layout(keys, factor_keys)

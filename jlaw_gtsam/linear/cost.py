@@ -151,9 +151,17 @@ def choose_solver(lin: BatchLinearizer, layouts: list[ChainLayout]) -> SolverCho
     """The cheaper of GTSAM's solver and the chain solve in its cheapest layout, by the model."""
     if not layouts:
         return SolverChoice(None, gtsam_seconds(lin), None)
-    best = min(layouts, key=lambda lay: chain_seconds(lin, lay))
-    c = chain_seconds(lin, best)
-    g = gtsam_seconds(lin, best)
+    priced = []
+    for lay in layouts:
+        g_terms, c_terms = terms(lin, lay, _dims(lin, lay))
+        priced.append(
+            (
+                sum(CHAIN_COST[k] * v for k, v in c_terms.items()),
+                sum(GTSAM_COST[k] * v for k, v in g_terms.items()),
+                lay,
+            )
+        )
+    c, g, best = min(priced, key=lambda x: x[0])
     return SolverChoice(best if c < g else None, g, c)
 
 

@@ -229,8 +229,12 @@ class BatchLinearizer:
 
     def term_errors(self, values: gtsam.Values) -> dict[str, float]:
         out: dict[str, float] = defaultdict(float)
-        for i in range(self.native.size()):
-            out[self.native_terms[i]] += self.native.at(i).error(values)
+        if self._native_by_term is None:  # one graph per term: one GTSAM call each, not one per factor
+            self._native_by_term = defaultdict(gtsam.NonlinearFactorGraph)
+            for i in range(self.native.size()):
+                self._native_by_term[self.native_terms[i]].add(self.native.at(i))
+        for term, graph in self._native_by_term.items():
+            out[term] += graph.error(values)
         for term, losses in self.learned_losses(values):
             out[term] += float(losses.sum())
         return dict(out)

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import jlaw_gtsam as jl
+from jlaw_gtsam.bench import theseus
 from jlaw_gtsam.bench.linsolve import study
 from jlaw_gtsam.bench.problems import ChainSpec, make_problem
-from jlaw_gtsam.bench import theseus
 from jlaw_gtsam.bench.smoother import SmootherConfig, run_smoother
 from jlaw_gtsam.bench.solve import bench_solve
 from jlaw_gtsam.bench.suite import SuitePlan, format_table, run_suite

@@ -166,3 +166,11 @@ def test_pose_chain_with_a_pose_loop_uses_a_border_and_matches_gtsam():
         scale = max(np.abs(ref.at(k)).max() for k in lin.keys)
         assert max(np.abs(vv.at(k) - ref.at(k)).max() for k in lin.keys) <= 1e-9 * scale
     assert any(X(4) in {int(k) for k, s in zip(lay.keys, lay.stage) if s < 0} or lay.how == "levels" for lay in layouts)
+
+
+def test_constrained_native_vector_factors_stay_with_gtsam():
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorVector(Z(0), np.zeros(2), gtsam.noiseModel.Constrained.All(2)))
+    g.add(gtsam.PriorFactorVector(Z(1), np.ones(2), gtsam.noiseModel.Isotropic.Sigma(2, 0.5)))
+    groups, rest = NativeVectorGroup.split(g)
+    assert [len(grp.keys) for grp in groups] == [1] and rest.size() == 1
