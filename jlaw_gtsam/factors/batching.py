@@ -18,6 +18,7 @@ with the fix.
 from __future__ import annotations
 
 import functools
+import inspect
 import types
 import warnings
 from collections import defaultdict
@@ -115,13 +116,23 @@ def memo_network_key() -> Callable[[Any], Hashable]:
     return key
 
 
+@functools.cache
+def _takes_network_key(cls: type) -> bool:
+    """Whether ``cls.group_key`` accepts the ``network_key`` argument (record types written before it did not)."""
+    try:
+        return len(inspect.signature(cls.group_key).parameters) >= 2
+    except (TypeError, ValueError):  # pragma: no cover - a builtin or an odd descriptor
+        return False
+
+
 def group_records(records: Sequence, extra: Callable[[Any], Hashable] | None = None) -> dict[Hashable, list]:
     """Records by ``(record.group_key(network_key), extra(record))``, insertion-ordered; warns once per record type
     when most of its factors could not be batched together."""
     key = memo_network_key()
     out: dict[Hashable, list] = defaultdict(list)
     for r in records:
-        out[(r.group_key(key), None if extra is None else extra(r))].append(r)
+        gk = r.group_key(key) if _takes_network_key(type(r)) else r.group_key()
+        out[(gk, None if extra is None else extra(r))].append(r)
     _warn_if_unbatched(out)
     return dict(out)
 

@@ -298,3 +298,19 @@ def test_pose_coupling_wrappers_are_batched():
     lin = BatchLinearizer(g)
     assert len(lin.groups) == 1
     assert abs(lin.error(v) - g.error(v)) < 1e-9
+
+
+def test_a_record_type_with_the_old_group_key_signature_still_groups():
+    from dataclasses import dataclass
+
+    from jlaw_gtsam.factors.transition import TransitionRecord
+
+    @dataclass(eq=False)
+    class OldStyle(TransitionRecord):
+        def group_key(self) -> tuple:  # written before group_key took network_key
+            return (type(self), id(self.network), self.dim)
+
+    net = MLPPredictor(nn.Tanh()).eval()
+    recs = [OldStyle(jl.gaussian(D, 0.3), D, net, Z(t), Z(t + 1), np.zeros(A)) for t in range(3)]
+    groups = batching.group_records(recs)
+    assert len(groups) == 1 and len(next(iter(groups.values()))) == 3
