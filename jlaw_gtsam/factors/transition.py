@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import gtsam
 import numpy as np
@@ -12,6 +12,7 @@ import torch
 
 from jlaw_gtsam.core.validation import check_key, check_vector
 from jlaw_gtsam.factors.base import LearnedFactor, LearnedRecord, describe_batch
+from jlaw_gtsam.factors.batching import network_key
 from jlaw_gtsam.factors.evaluation import check_network, eye_stack, predict_latents, read_vectors
 from jlaw_gtsam.factors.noise import check_noise_model
 
@@ -19,6 +20,7 @@ from jlaw_gtsam.factors.noise import check_noise_model
 @dataclass(eq=False)
 class TransitionRecord(LearnedRecord):
     term: ClassVar[str] = "pred"
+    identity_slots: ClassVar[tuple[int, ...]] = (1,)
     network: torch.nn.Module = None
     key_z: int = 0
     key_z_next: int = 0
@@ -28,8 +30,8 @@ class TransitionRecord(LearnedRecord):
     def keys(self) -> tuple[int, int]:
         return (self.key_z, self.key_z_next)
 
-    def group_key(self) -> tuple:
-        return (type(self), id(self.network), self.dim, self.action.shape[0])
+    def group_key(self, network_key: Callable[[Any], Hashable] = network_key) -> tuple:
+        return (type(self), network_key(self.network), self.dim, self.action.shape[0])
 
     @classmethod
     def evaluate(cls, records: Sequence[TransitionRecord], values: gtsam.Values, jacobians: bool):
@@ -37,8 +39,9 @@ class TransitionRecord(LearnedRecord):
         z = read_vectors(values, [r.key_z for r in records], dim)
         zn = read_vectors(values, [r.key_z_next for r in records], dim)
         a = np.stack([r.action for r in records])
-        pred, J = predict_latents(first.network, z, a, jacobians, describe_batch(records, "predictor"))
-        return zn - pred, (None if J is None else [-J, eye_stack(len(records), dim)])
+        # -dP/dz directly (the tangent directions negated): no negated copy of the Jacobian stack
+        pred, mJ = predict_latents(first.network, z, a, jacobians, describe_batch(records, "predictor"), -1.0)
+        return zn - pred, (None if mJ is None else [mJ, eye_stack(len(records), dim)])
 
 
 class TransitionFactor(LearnedFactor):

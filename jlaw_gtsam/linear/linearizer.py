@@ -11,7 +11,7 @@ Gaussian factor graph that ``graph.linearize(values)`` would give.
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import gtsam
@@ -21,6 +21,7 @@ import torch
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.keys import key_name
 from jlaw_gtsam.factors.base import LearnedRecord, evaluate_records
+from jlaw_gtsam.factors.batching import group_records
 from jlaw_gtsam.factors.graph import records_and_terms
 from jlaw_gtsam.factors.noise import base_gaussian
 
@@ -78,10 +79,17 @@ class NoiseBatch:
 def chunk_size(dim: int) -> int:
     """Records per batched Jacobian call: forward-mode tangents of ~dim x chunk x width stay in cache.
 
-    Measured here (MLP 66-128-64, 2,047 factors): chunks of 128 took 0.36 s against 0.95 s for
-    one batch of 2,047 at D=64, and 3.5 s against 10.3 s at D=192, with bitwise equal Jacobians.
+    Measured here (MLP 66-128-64, 2,047 factors) with ``vmap(jvp)``: chunks of 128 took 0.36 s against
+    0.95 s for one batch of 2,047 at D=64, and 3.5 s against 10.3 s at D=192. With the traced tangent pass
+    (`jlaw_gtsam.factors.jacobians`) at D=64: 85 ms in chunks of 256, 105 ms in chunks of 128, 102 ms in one.
     """
-    return int(min(1024, max(64, 2**19 // max(dim * dim, 1))))
+    return int(min(1024, max(64, 2**20 // max(dim * dim, 1))))
+
+
+def chunk_count(group: _Group) -> int:
+    """How many batched calls `jacobian_chunks` makes for a group."""
+    c = chunk_size(group.records[0].dim)
+    return -(-len(group.records) // c)
 
 
 def jacobian_chunks(group: _Group, values) -> Iterator[tuple]:
@@ -92,6 +100,61 @@ def jacobian_chunks(group: _Group, values) -> Iterator[tuple]:
         records = group.records[sl]
         res, jac = evaluate_records(records, values, True)
         yield records, group.noise[sl], res, jac
+
+
+def check_shapes(records: Sequence[LearnedRecord], res: np.ndarray, jac: list[np.ndarray]) -> None:
+    """Residuals (B, D) and one Jacobian stack (B, D, n_i) per key slot, as GTSAM must get them (it checks nothing)."""
+    first = records[0]
+    dims = first.slot_dims()
+    if res.shape != (len(records), first.dim) or len(jac) != len(dims):
+        raise JlawError(
+            f"{first.describe()}: residuals of shape {res.shape} and {len(jac)} Jacobians, expected "
+            f"({len(records)}, {first.dim}) and {len(dims)}"
+        )
+    for i, (J, n) in enumerate(zip(jac, dims)):
+        if J.shape != (len(records), first.dim, n):
+            raise JlawError(f"{first.describe()}: Jacobian {i} has shape {J.shape[1:]}, expected ({first.dim}, {n})")
+
+
+def jacobian_factors(
+    records: Sequence[LearnedRecord], noise: NoiseBatch, res: np.ndarray, jac: list[np.ndarray], unit
+) -> list[gtsam.JacobianFactor]:
+    """Whitened, robustly reweighted ``JacobianFactor``s of one evaluated chunk of records (in their order)."""
+    check_shapes(records, res, jac)
+    wr = noise.whiten(res)
+    wj = [noise.whiten_jacobian(J) for J in jac]
+    sw = noise.sqrt_weights(wr)
+    if sw is not None:
+        wr = wr * sw[:, None]
+        wj = [J * sw[:, None, None] for J in wj]
+    b = -wr
+    out = []
+    for i, rec in enumerate(records):
+        keys = rec.keys
+        if len(keys) == 1:
+            out.append(gtsam.JacobianFactor(keys[0], wj[0][i], b[i], unit))
+        elif len(keys) == 2:
+            out.append(gtsam.JacobianFactor(keys[0], wj[0][i], keys[1], wj[1][i], b[i], unit))
+        elif len(keys) == 3:
+            out.append(gtsam.JacobianFactor(keys[0], wj[0][i], keys[1], wj[1][i], keys[2], wj[2][i], b[i], unit))
+        else:  # GTSAM's Python constructors stop at three keys
+            raise JlawError(f"{rec.describe()}: learned factors with more than three keys are not supported")
+    return out
+
+
+def linearize_records(records: Sequence[LearnedRecord], values: gtsam.Values) -> list[gtsam.JacobianFactor]:
+    """The whitened ``JacobianFactor`` of every record at ``values``, one batched evaluation per network group
+    (chunked), in the order of ``records``."""
+    out: list = [None] * len(records)
+    pos = {id(r): i for i, r in enumerate(records)}
+    for recs in group_records(records).values():
+        group = _Group(
+            list(recs), "", NoiseBatch([r.noise_model for r in recs]), gtsam.noiseModel.Unit.Create(recs[0].dim)
+        )
+        for chunk, noise, res, jac in jacobian_chunks(group, values):
+            for rec, f in zip(chunk, jacobian_factors(chunk, noise, res, jac, group.unit)):
+                out[pos[id(rec)]] = f
+    return out
 
 
 @dataclass
@@ -110,7 +173,8 @@ class BatchLinearizer:
             raise JlawError(f"expected a gtsam.NonlinearFactorGraph, got {type(graph).__name__}")
         self.native = gtsam.NonlinearFactorGraph()
         self.native_terms: list[str] = []
-        grouped: dict[tuple, list[LearnedRecord]] = defaultdict(list)
+        learned: list[LearnedRecord] = []
+        term_of: dict[int, str] = {}
         self.keys: set[int] = set()
         for _, factor, record, term in records_and_terms(graph, terms):
             self.keys.update(factor.keys())
@@ -118,7 +182,9 @@ class BatchLinearizer:
                 self.native.add(factor)
                 self.native_terms.append(term)
             else:
-                grouped[(record.group_key(), term)].append(record)
+                learned.append(record)
+                term_of[id(record)] = term
+        grouped = group_records(learned, lambda r: term_of[id(r)])
         self.groups = [
             _Group(recs, term, NoiseBatch([r.noise_model for r in recs]), gtsam.noiseModel.Unit.Create(recs[0].dim))
             for (_, term), recs in grouped.items()
@@ -146,20 +212,8 @@ class BatchLinearizer:
         gfg = self.native.linearize(values)
         for group in self.groups:
             for records, noise, res, jac in jacobian_chunks(group, values):
-                wr = noise.whiten(res)
-                wj = [noise.whiten_jacobian(J) for J in jac]
-                sw = noise.sqrt_weights(wr)
-                if sw is not None:
-                    wr = wr * sw[:, None]
-                    wj = [J * sw[:, None, None] for J in wj]
-                b = -wr
-                unit = group.unit
-                for i, rec in enumerate(records):
-                    keys = rec.keys
-                    if len(keys) == 1:
-                        gfg.add(gtsam.JacobianFactor(keys[0], wj[0][i], b[i], unit))
-                    else:
-                        gfg.add(gtsam.JacobianFactor(keys[0], wj[0][i], keys[1], wj[1][i], b[i], unit))
+                for f in jacobian_factors(records, noise, res, jac, group.unit):
+                    gfg.add(f)
         return gfg
 
     def learned_losses(self, values: gtsam.Values) -> list[tuple[str, np.ndarray]]:
@@ -175,8 +229,12 @@ class BatchLinearizer:
 
     def term_errors(self, values: gtsam.Values) -> dict[str, float]:
         out: dict[str, float] = defaultdict(float)
-        for i in range(self.native.size()):
-            out[self.native_terms[i]] += self.native.at(i).error(values)
+        if self._native_by_term is None:  # one graph per term: one GTSAM call each, not one per factor
+            self._native_by_term = defaultdict(gtsam.NonlinearFactorGraph)
+            for i in range(self.native.size()):
+                self._native_by_term[self.native_terms[i]].add(self.native.at(i))
+        for term, graph in self._native_by_term.items():
+            out[term] += graph.error(values)
         for term, losses in self.learned_losses(values):
             out[term] += float(losses.sum())
         return dict(out)

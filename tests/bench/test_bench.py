@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import jlaw_gtsam as jl
+from jlaw_gtsam.bench import theseus
 from jlaw_gtsam.bench.linsolve import study
 from jlaw_gtsam.bench.problems import ChainSpec, make_problem
 from jlaw_gtsam.bench.smoother import SmootherConfig, run_smoother
@@ -104,15 +105,26 @@ def test_chain_system_handles_uneven_steps_and_mixed_layouts():
         np.testing.assert_allclose(vv.at(k), ref.at(k), rtol=1e-9, atol=1e-11)
 
 
-def test_non_chain_graph_falls_back_or_refuses():
-    graph, values, _ = nets.mixed_graph(seed=1)  # loops and landmarks: not block-tridiagonal
-    lin = BatchLinearizer(graph)
-    chain, why = ChainSystem.build(lin, values)
-    assert chain is None and "non-adjacent" in why
-    _, rep = jl.optimize(graph, values, jl.LMParams(linear_solver="auto"))
-    assert rep.details["linear_solver"] == "gtsam"
-    with pytest.raises(jl.JlawError, match="chain-structured"):
-        jl.optimize(graph, values, jl.LMParams(linear_solver="chain"))
+def test_loops_and_landmarks_get_a_border_or_levels_and_solve_as_gtsam():
+    graph, values, _ = nets.mixed_graph(seed=1)  # loops and landmarks: not block-tridiagonal by key index
+    lam = 1e-2
+    lin, linear, ref = _damped_reference(graph, values, lam)
+    layouts, why = ChainSystem.candidates(lin, values)
+    assert {lay.how for lay in layouts} == {"index", "levels"}, why
+    index = next(lay for lay in layouts if lay.how == "index")
+    assert index.m > 0  # landmarks and loop ends moved to the border
+    zero = values.zeroVectors()
+    for lay in layouts:
+        chain = ChainSystem(lin, lay)
+        eq = chain.assemble(values)
+        x = chain.solve(eq, lam)
+        vv = chain.vector_values(x)
+        scale = max(np.abs(ref.at(k)).max() for k in lin.keys)
+        assert max(np.abs(vv.at(k) - ref.at(k)).max() for k in lin.keys) <= 1e-9 * scale, lay.how
+        assert eq.half_bb == pytest.approx(linear.error(zero), rel=1e-12)
+        exact = linear.error(zero) - linear.error(vv)
+        assert eq.model_decrease(x) == pytest.approx(exact, rel=1e-9)
+        assert eq.decrease_from_solution(x, lam) == pytest.approx(exact, rel=1e-9)
     with pytest.raises(jl.JlawError, match="linear_solver"):
         jl.optimize(graph, values, jl.LMParams(linear_solver="cholmod"))
 
@@ -189,9 +201,11 @@ def test_smoother_runs_report_per_step_figures():
     assert set(full.checkpoints) == {30, 60}
     assert all(m > 0 and p95 >= m for m, p95 in full.checkpoints.values())
     assert len(full.step_seconds) == 60 and full.peak_mb >= 0
-    # iSAM2 with threshold 0 ends near the batch optimum of the same graph (it does not iterate to it)
-    assert full.final_error == pytest.approx(full.batch_error, rel=1e-2)
-    assert full.final_error >= full.batch_error * (1 - 1e-9)
+    # online, iSAM2 ends near the batch optimum of the same graph (it does not iterate to it); finish() gets there
+    assert full.online_error == pytest.approx(full.batch_error, rel=1e-2)
+    assert full.online_error >= full.batch_error * (1 - 1e-9)
+    assert full.final_error == pytest.approx(full.batch_error, rel=1e-6) and full.finish_seconds > 0
+    assert full.cpu_checkpoints.keys() == full.checkpoints.keys() and set(full.rss_mb) == {30, 60}
     lag = run_smoother(spec, SmootherConfig(lag=10, relinearize_threshold=0.5), checkpoints=(60,))
     assert lag.final_error is None and np.isfinite(lag.growth_ms_per_1000_steps())
 
@@ -212,6 +226,8 @@ def test_suite_on_a_tiny_plan_prints_one_table():
         windows=None,
         repeats=1,
         theseus_spec=ChainSpec(T=12, D=4, **TINY),
+        profile_spec=ChainSpec(T=16, D=4, **TINY),
+        startup_repeats=1,
         smoother_D=4,
     )
     res = run_suite(plan)
@@ -219,9 +235,15 @@ def test_suite_on_a_tiny_plan_prints_one_table():
     lines = table.splitlines()
     assert lines[0].startswith("| section |") and all(line.startswith("|") for line in lines)
     assert len(lines) == 2 + len(res.rows) + len(res.targets)
-    assert any(t.met is None and "Theseus" in t.limit for t in res.targets)
+    if not theseus.available():
+        assert any(t.met is None and "Theseus" in t.limit for t in res.targets)
     assert any(t.name.startswith("(a) vs (d)") for t in res.targets)
-    assert res.to_json()["rows"][0]["section"] == "LM solve"
+    sections = [r["section"] for r in res.to_json()["rows"]]
+    assert sections[0] == "start-up" and {"LM solve", "profile", "iSAM2", "linear solve"} <= set(sections)
+    help_target = next(t for t in res.targets if t.name.startswith("jlaw --help"))
+    assert help_target.met is not None
+    shares = [r for r in res.rows if r.section == "profile" and r.method != "one warm jl.optimize (CPU time)"]
+    assert shares and all(r.detail.endswith("%") for r in shares)
 
 
 def test_cli_bench_rejects_bad_arguments(capsys, tmp_path):
