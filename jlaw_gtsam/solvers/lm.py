@@ -4,13 +4,14 @@ The same iteration as ``gtsam.LevenbergMarquardtOptimizer`` with its default
 parameters (identity damping ``lambda * I`` added as prior factors, lambda
 divided / multiplied by 10 on success / failure, model-fidelity acceptance,
 relative and absolute error tolerances of 1e-5), but each linearization is
-one `BatchLinearizer.linearize` call instead of one Python callback per
-factor. The linear solves are GTSAM's (multifrontal Cholesky, COLAMD order
-computed once) by default; ``LMParams(linear_solver="chain")`` solves
-chain-structured graphs (every factor within one time step or between two
-consecutive ones) with a block-tridiagonal Cholesky instead, which gives the
-same steps to rounding and solves dense latent blocks 2-3x faster;
-``"auto"`` picks it for chains with large blocks (see docs/benchmarks.md).
+one batched evaluation per network instead of one Python callback per
+factor. Two linear solvers give the same steps to rounding: GTSAM's
+(multifrontal Cholesky, COLAMD order computed once) and the block-tridiagonal
+Cholesky of `jlaw_gtsam.linear.chain` (stages by key index with a border for
+loop closures and landmarks, or by breadth-first levels), which sums the
+normal equations in batch and keeps identity blocks diagonal. The default,
+``linear_solver="auto"``, picks the cheaper by a cost model measured on the
+benchmark machine (`jlaw_gtsam.linear.cost`); the report says which and why.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.linear.chain import ChainSystem
+from jlaw_gtsam.linear.cost import chain_seconds, choose_solver
 from jlaw_gtsam.linear.linearizer import BatchLinearizer
 from jlaw_gtsam.solvers.checks import check_constrained, check_unused
 from jlaw_gtsam.solvers.report import SolveReport
@@ -42,9 +44,10 @@ class LMParams:
     lambda_upper_bound: float = 1e5
     lambda_lower_bound: float = 0.0
     min_model_fidelity: float = 1e-3
-    #: "gtsam" (GTSAM's multifrontal solve), "chain" (block-tridiagonal Cholesky; the graph must be a chain)
-    #: or "auto" (chain when the graph is one and its steps hold >= AUTO_CHAIN_MIN_BLOCK dims, else GTSAM)
-    linear_solver: str = "gtsam"
+    #: "auto" (default: the cheaper of the two by the measured cost model of `jlaw_gtsam.linear.cost`),
+    #: "gtsam" (GTSAM's multifrontal solve) or "chain" (block-tridiagonal Cholesky with a border, in the
+    #: cheapest chain layout of the graph)
+    linear_solver: str = "auto"
 
     def validate(self) -> LMParams:
         if int(self.max_iterations) < 0:
@@ -107,7 +110,7 @@ class _GtsamSteps:
 
 
 class _ChainSteps:
-    """Damped steps by the block-tridiagonal Cholesky of `ChainSystem`."""
+    """Damped steps by the block-tridiagonal (plus border) Cholesky of `ChainSystem`."""
 
     name = "chain"
 
@@ -123,23 +126,23 @@ class _ChainSteps:
             x = self.system.solve(self.eq, lam)
         except np.linalg.LinAlgError:
             return None, -np.inf  # not positive definite at this damping: rejected, lambda grows (as in GTSAM)
-        return self.system.vector_values(x), self.eq.model_decrease(x)
-
-
-#: "auto" uses the block-tridiagonal solve from this block size (variables per time step) up. Measured here
-#: (docs/benchmarks.md): at D=192 it makes a whole LM solve 1.2-1.5x faster; at D=64 its faster linear
-#: solve is eaten by the cost of summing the normal equations in numpy, and GTSAM's path is as fast or faster.
-AUTO_CHAIN_MIN_BLOCK = 128
+        return self.system.vector_values(x), self.eq.decrease_from_solution(x, lam)
 
 
 def _stepper(lin, values, keys_dims, solver):
-    if solver != "gtsam":
-        system, reason = ChainSystem.build(lin, values)
-        if system is not None and (solver == "chain" or system.n >= AUTO_CHAIN_MIN_BLOCK):
-            return _ChainSteps(system)
-        if solver == "chain":
+    """The linear solver: GTSAM's, or the chain solve (forced, or chosen by the cost model for "auto")."""
+    if solver == "gtsam":
+        return _GtsamSteps(lin, keys_dims), None
+    layouts, reason = ChainSystem.candidates(lin, values)
+    if solver == "chain":
+        if not layouts:
             raise JlawError(f"linear_solver='chain' needs a chain-structured graph: {reason}")
-    return _GtsamSteps(lin, keys_dims)
+        best = min(layouts, key=lambda lay: chain_seconds(lin, lay))
+        return _ChainSteps(ChainSystem(lin, best)), None
+    choice = choose_solver(lin, layouts)
+    if choice.layout is None:
+        return _GtsamSteps(lin, keys_dims), choice
+    return _ChainSteps(ChainSystem(lin, choice.layout)), choice
 
 
 def optimize(
@@ -182,7 +185,7 @@ def optimize(
         raise JlawError(f"the objective at the initial values is not finite ({error})")
     history = [error]
     lam = params.lambda_initial
-    steps = _stepper(lin, values, keys_dims, params.linear_solver)
+    steps, choice = _stepper(lin, values, keys_dims, params.linear_solver)
     converged = error <= params.error_tolerance
     iterations = 0
     eps = np.finfo(float).eps
@@ -234,6 +237,7 @@ def optimize(
         converged=converged,
         terms=lin.term_errors(values),
         history=history,
-        details={"lambda": lam, "linear_solver": steps.name},
+        details={"lambda": lam, "linear_solver": steps.name}
+        | ({} if choice is None else {"solver_choice": choice.describe()}),
     )
     return values, report
