@@ -4,8 +4,8 @@ Odometry only (dead reckoning), the classical pose graph (prior + odometry + loo
 revisits with noisy measured relative poses; this is also the pose-only row of Table IV), and J-LAW
 coupled (alternating, fixed and IRLS coupling, and joint LM) on the same graph plus the latent terms; the
 ``/heldout-sigma`` rows use the coupling sigma of h on a train scene left out of its fit (leave one
-scene out) instead of its train RMS; the ``/scene-h`` rows use h(x) fine-tuned on the window's observed frames
-(see `jlaw_gtsam.pipelines.se3`).
+scene out) instead of its train RMS; the ``/scene-h-oracle`` rows are **oracle** rows: h(x) fine-tuned on the
+window's observed frames with their ground-truth poses (see `jlaw_gtsam.pipelines.se3`).
 """
 
 from __future__ import annotations
@@ -21,11 +21,14 @@ METHODS = (
     "alternating",
     "alternating+irls",
     "joint",
+    "joint-lbfgs",
+    "alternating-lbfgs",
+    "alternating+irls-lbfgs",
     "alternating/heldout-sigma",
     "alternating+irls/heldout-sigma",
     "joint/heldout-sigma",
-    "pose-only/scene-h",
-    "alternating/scene-h",
+    "pose-only/scene-h-oracle",
+    "alternating/scene-h-oracle",
 )
 LABELS = {
     "odometry": "odometry only",
@@ -33,11 +36,14 @@ LABELS = {
     "alternating": "J-LAW coupled (alternating)",
     "alternating+irls": "J-LAW coupled (alt.+IRLS)",
     "joint": "J-LAW coupled (joint LM)",
+    "joint-lbfgs": "J-LAW coupled (joint L-BFGS)",
+    "alternating-lbfgs": "J-LAW coupled (alternating, L-BFGS blocks)",
+    "alternating+irls-lbfgs": "J-LAW coupled (alt.+IRLS, L-BFGS blocks)",
     "alternating/heldout-sigma": "J-LAW coupled (alternating), held-out coupling sigma",
     "alternating+irls/heldout-sigma": "J-LAW coupled (alt.+IRLS), held-out coupling sigma",
     "joint/heldout-sigma": "J-LAW coupled (joint LM), held-out coupling sigma",
-    "pose-only/scene-h": "pose graph, z = h_scene(x)",
-    "alternating/scene-h": "J-LAW coupled, h fit on the window's observed frames",
+    "pose-only/scene-h-oracle": "oracle: pose graph, z = h_scene(x), h fit on the window's GT poses",
+    "alternating/scene-h-oracle": "oracle: J-LAW coupled, h fit on the window's GT poses",
 }
 METRICS = ("ate", "rpe_trans", "rpe_rot_deg", "pose_rmse", "latent_rmse", "loops")
 
@@ -68,7 +74,8 @@ def plot(result: dict, path: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for m, style in zip(METHODS, ("k:", "k--", "o-", "^-", "s-", "o:", "^:", "s:", "c--", "d-")):
+    styles = ("k:", "k--", "o-", "^-", "s-", "s-.", "o-.", "^-.", "o:", "^:", "s:", "c--", "d-")
+    for m, style in zip(METHODS, styles):
         sel = [s for s in result["summary"] if s["method"] == m]
         for ax, key, label in ((axes[0], "ate", "ATE [m]"), (axes[1], "latent_rmse", "latent RMSE (hidden)")):
             ax.errorbar(

@@ -13,7 +13,13 @@ import torch
 from jlaw_gtsam.core.validation import check_key, check_vector
 from jlaw_gtsam.factors.base import LearnedFactor, LearnedRecord, describe_batch
 from jlaw_gtsam.factors.batching import network_key
-from jlaw_gtsam.factors.evaluation import check_network, eye_stack, predict_latents, read_vectors
+from jlaw_gtsam.factors.evaluation import (
+    check_network,
+    eye_stack,
+    predict_latents,
+    predict_latents_pullback,
+    read_vectors,
+)
 from jlaw_gtsam.factors.noise import check_noise_model
 
 
@@ -42,6 +48,15 @@ class TransitionRecord(LearnedRecord):
         # -dP/dz directly (the tangent directions negated): no negated copy of the Jacobian stack
         pred, mJ = predict_latents(first.network, z, a, jacobians, describe_batch(records, "predictor"), -1.0)
         return zn - pred, (None if mJ is None else [mJ, eye_stack(len(records), dim)])
+
+    @classmethod
+    def evaluate_pullback(cls, records: Sequence[TransitionRecord], values: gtsam.Values):
+        first, dim = records[0], records[0].dim
+        z = read_vectors(values, [r.key_z for r in records], dim)
+        zn = read_vectors(values, [r.key_z_next for r in records], dim)
+        a = np.stack([r.action for r in records])
+        pred, pull = predict_latents_pullback(first.network, z, a, describe_batch(records, "predictor"))
+        return zn - pred, lambda c: [-pull(c), np.asarray(c, float)]
 
 
 class TransitionFactor(LearnedFactor):

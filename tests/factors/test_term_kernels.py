@@ -23,32 +23,45 @@ def cauchy_loss(e, c):
 # ============================================================== 1. the robust kernels of build_graph's terms
 
 
-def test_build_graph_terms_carry_their_cauchy_kernel():
+def paper_loss(r_norm, sigma, c):
+    """The paper's robust term in GTSAM's scale: (1/sigma^2) c^2/2 log(1 + |r|^2/c^2), c on the raw residual."""
+    return cauchy_loss(r_norm, c) / sigma**2
+
+
+@pytest.mark.parametrize("kernel", ["paper", "inside"])
+def test_build_graph_terms_carry_their_cauchy_kernel(kernel):
     rng = np.random.default_rng(0)
     T, D = 6, 3
     targets = rng.normal(size=(T, D))
     Z0 = targets + rng.normal(0, 2.0, size=(T, D))  # far from the targets: large residuals, where kernels matter
     loops = [(0, 5), (1, 4)]
-    w = jl.TermWeights(obs_sigma=0.3, obs_cauchy=0.7, loop_sigma=0.2, loop_cauchy=0.5)
+    w = jl.TermWeights(obs_sigma=0.3, obs_cauchy=0.7, loop_sigma=0.2, loop_cauchy=0.5, kernel=kernel)
     built = jl.build_graph(steps=T, targets=targets, latent_loops=loops, weights=w, initial_latents=Z0)
     v = built.initial
     seen = {"obs": 0, "loop": 0}
+
+    def want_of(r, sigma, c):
+        if kernel == "paper":
+            return paper_loss(np.linalg.norm(r), sigma, c)
+        return cauchy_loss(np.linalg.norm(r / sigma), c)  # GTSAM's own: c on the whitened norm
+
     for i, term in enumerate(built.terms):
         f = built.graph.at(i)
         keys = [int(k) for k in f.keys()]
         if term == "obs":
             t = [s for s in range(T) if Z(s) == keys[0]][0]
-            e = np.linalg.norm((Z0[t] - targets[t]) / w.obs_sigma)
-            want = cauchy_loss(e, w.obs_cauchy)
+            r, sigma, c = Z0[t] - targets[t], w.obs_sigma, w.obs_cauchy
         elif term == "loop":
             a, b = (next(s for s in range(T) if Z(s) == k) for k in keys)
-            e = np.linalg.norm((Z0[a] - Z0[b]) / w.loop_sigma)
-            want = cauchy_loss(e, w.loop_cauchy)
+            r, sigma, c = Z0[a] - Z0[b], w.loop_sigma, w.loop_cauchy
         else:
             continue
+        e = np.linalg.norm(r / sigma)
+        want = want_of(r, sigma, c)
         seen[term] += 1
         assert f.error(v) == pytest.approx(want, rel=1e-9), (
-            f"{term} factor {i}: error {f.error(v):.6g}, Cauchy(c) closed form {want:.6g} (Gaussian: {0.5 * e * e:.6g})"
+            f"{term} factor {i}: error {f.error(v):.6g}, {kernel} Cauchy closed form {want:.6g} "
+            f"(Gaussian: {0.5 * e * e:.6g})"
         )
     assert seen == {"obs": T, "loop": len(loops)}
     # and a Gaussian term (cauchy None) is plain 0.5 e^2
