@@ -34,6 +34,32 @@ def register(sub) -> None:
     q.add_argument(
         "--seed", type=int, default=0, help="seed of initial states and policy noise, 0 to 2**32 - 1 (default 0)"
     )
+    q.add_argument(
+        "--policy",
+        metavar="MIX",
+        help="a mixture of policy families, e.g. contact:0.45,wander:0.25,scripted:0.30 (families: contact, "
+        "wander, scripted, goal, jab, spline; jlaw_gtsam.data.policies): each episode draws its family by "
+        "weight; its length, reset seed and policy seed come from --seed. Default: the scripted pusher of "
+        "the description with --steps steps per episode",
+    )
+    q.add_argument(
+        "--lengths",
+        metavar="LO:HI",
+        help="with --policy: episode lengths drawn uniformly from LO..HI steps (default --steps for all)",
+    )
+    q.add_argument(
+        "--heldout-layout",
+        action="store_true",
+        help="with --policy: 10 episodes of 150-220 steps and 40 of 90-130 (the layout of issue 9's held-out "
+        "recordings; --episodes and --lengths are ignored)",
+    )
+    q.add_argument(
+        "--shard",
+        metavar="I/N",
+        default="0/1",
+        help="with --policy: record every N-th planned episode from the I-th, so N processes can record one "
+        "plan into N files (default 0/1)",
+    )
     q.add_argument("--image-size", type=int, default=96, help="side of the square RGB frames in pixels (default 96)")
     q.add_argument("--state-only", action="store_true", help="record no pixels (several times faster)")
     q.add_argument(
@@ -67,6 +93,13 @@ def run_pusht(args) -> int:
         raise JlawError(f"--seed must be between 0 and 2**32 - 1, got {args.seed}")
     if not 8 <= args.image_size <= 1024:
         raise JlawError(f"--image-size must be between 8 and 1024, got {args.image_size}")
+    lengths, shard = _lengths(args.lengths), _shard(args.shard)
+    if args.policy is None and (lengths is not None or args.heldout_layout or shard != (0, 1)):
+        raise JlawError("--lengths, --heldout-layout and --shard need --policy")
+    if args.policy is not None:
+        from jlaw_gtsam.data.policies import parse_mixture
+
+        parse_mixture(args.policy)  # a bad mixture fails before any recording
     if out.suffix not in (".h5", ".hdf5"):
         raise JlawError(f"-o {out}: the output must end in .h5 or .hdf5")
     if not out.resolve().parent.is_dir():
@@ -91,13 +124,22 @@ def run_pusht(args) -> int:
         compression=None if args.compression == "none" else args.compression,
         progress=not args.quiet,
         relative_actions=args.relative_actions,
+        policy=args.policy,
+        lengths=lengths,
+        heldout_layout=args.heldout_layout,
+        shard=shard,
     )
     if not args.quiet:
         with Recording.open(out, require=("action", "proprio", "state")) as rec:
             revisits = find_state_revisits(rec)
-        per = revisits.within_episode().per_episode(args.episodes)
+        per = revisits.within_episode().per_episode(info.episodes)
+        shape = (
+            f"{info.episodes} episodes x {info.steps} steps"
+            if info.lengths is None
+            else f"{info.episodes} episodes of {min(info.lengths)}-{max(info.lengths)} steps"
+        )
         print(
-            f"wrote {out}: {info.episodes} episodes x {info.steps} steps ({info.total_steps} steps) in "
+            f"wrote {out}: {shape} ({info.total_steps} steps) in "
             f"{info.seconds:.1f} s, {info.steps_per_second:.0f} steps/s, {info.file_bytes / 1e6:.2f} MB "
             f"({info.bytes_per_1000_steps / 1e6:.2f} MB per 1000 steps)",
             file=sys.stderr,
@@ -109,3 +151,27 @@ def run_pusht(args) -> int:
             file=sys.stderr,
         )
     return 0
+
+
+def _lengths(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    lo, sep, hi = text.partition(":")
+    try:
+        pair = (int(lo), int(hi if sep else lo))
+    except ValueError:
+        raise JlawError(f"--lengths must be LO:HI (two integers), got {text!r}") from None
+    if pair[0] < 2 or pair[1] < pair[0]:
+        raise JlawError(f"--lengths must be LO:HI with 2 <= LO <= HI, got {text!r}")
+    return pair
+
+
+def _shard(text: str) -> tuple[int, int]:
+    i, sep, n = text.partition("/")
+    try:
+        pair = (int(i), int(n))
+    except ValueError:
+        raise JlawError(f"--shard must be I/N (two integers), got {text!r}") from None
+    if not sep or pair[1] < 1 or not 0 <= pair[0] < pair[1]:
+        raise JlawError(f"--shard must be I/N with 0 <= I < N, got {text!r}")
+    return pair

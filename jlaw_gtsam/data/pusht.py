@@ -241,13 +241,14 @@ class PushTRecordingInfo:
 
     path: Path
     episodes: int
-    steps: int
+    steps: int  # steps per episode (the longest episode's, when lengths vary)
     seconds: float
     file_bytes: int
+    lengths: tuple[int, ...] | None = None  # every episode's length, when they vary (a policy mixture)
 
     @property
     def total_steps(self) -> int:
-        return self.episodes * self.steps
+        return int(sum(self.lengths)) if self.lengths is not None else self.episodes * self.steps
 
     @property
     def steps_per_second(self) -> float:
@@ -275,6 +276,10 @@ def record_pusht(
     progress: bool | Callable[[int], None] = True,
     policy_factory: Callable[[int], Callable] | None = None,
     relative_actions: bool = False,
+    policy: str | None = None,
+    lengths: tuple[int, int] | None = None,
+    heldout_layout: bool = False,
+    shard: tuple[int, int] = (0, 1),
 ) -> PushTRecordingInfo:
     """Record ``episodes`` PushT episodes of ``steps`` steps each into ``path`` (HDF5, written atomically).
 
@@ -286,6 +291,13 @@ def record_pusht(
     ``write_recording`` (gzip: about 0.6 MB per 1000 steps of 96 x 96 frames).
     ``relative_actions``: store ``(target - agent_xy) / 100`` (stable-worldmodel's PushT convention) instead
     of the absolute target; the environment is driven by the same targets either way.
+
+    ``policy``: a mixture of the families of `jlaw_gtsam.data.policies` (``"contact:0.45,wander:0.25,
+    scripted:0.30"``, or one name); every episode's family, length (uniform in ``lengths``, inclusive; default
+    ``steps`` for all), environment seed and policy seed are then drawn from ``seed`` by
+    `jlaw_gtsam.data.policies.plan_episodes` (``heldout_layout``: 10 episodes of 150-220 steps and 40 of
+    90-130). ``shard=(i, n)`` records every n-th planned episode from the i-th (so n processes can record one
+    plan). The families are stored in the attribute ``episode_family`` (comma-separated).
     """
     for name, value, low in (("episodes", episodes, 1), ("steps", steps, 2), ("image_size", image_size, 8)):
         if int(value) != value or value < low:
@@ -297,9 +309,36 @@ def record_pusht(
     from jlaw_gtsam.data.actions import ABSOLUTE, RELATIVE, SWM_PUSHT_SCALE
     from jlaw_gtsam.data.recording import RecordingWriter
 
-    make_policy = policy_factory or (lambda s: ScriptedPusher(seed=s))
-    seeds = episode_seeds(seed, episodes)
-    env = make_env(obs_type, image_size, max_episode_steps=steps + 1)
+    planned = policy is not None
+    if not planned and (lengths is not None or heldout_layout or tuple(shard) != (0, 1)):
+        raise JlawError("episode lengths, the held-out layout and shards need a policy mixture (policy=...)")
+    if planned and policy_factory is not None:
+        raise JlawError("give a policy mixture or a policy_factory, not both")
+    i_shard, n_shard = (int(v) for v in shard)
+    if n_shard < 1 or not 0 <= i_shard < n_shard:
+        raise JlawError(f"shard must be (i, n) with 0 <= i < n, got {tuple(shard)}")
+    families: list[str] | None = None
+    if planned:
+        from jlaw_gtsam.data.policies import format_mixture, make_policy, parse_mixture, plan_episodes
+
+        mix = parse_mixture(policy)
+        lens, fams, env_seeds, pol_seeds = plan_episodes(
+            mix, episodes, lengths or (steps, steps), seed, heldout_layout=heldout_layout
+        )
+        keep = np.arange(len(lens))[i_shard::n_shard]
+        if not len(keep):
+            raise JlawError(f"shard {i_shard}/{n_shard} of {len(lens)} planned episodes holds none")
+        ep_steps = [int(lens[i]) for i in keep]
+        seeds = env_seeds[keep].astype(np.int64)
+        families = [fams[i] for i in keep]
+        policy_seeds = pol_seeds[keep].astype(np.int64)
+        factories = [lambda _s, f=families[k], ps=int(policy_seeds[k]): make_policy(f, ps) for k in range(len(keep))]
+    else:
+        make_one = policy_factory or (lambda s: ScriptedPusher(seed=s))
+        seeds = episode_seeds(seed, episodes)
+        ep_steps = [int(steps)] * int(episodes)
+        factories = [make_one] * int(episodes)
+    env = make_env(obs_type, image_size, max_episode_steps=max(ep_steps) + 1)
     attrs = {
         "source": ENV_ID,
         "env_package": f"gym-pusht {_version('gym-pusht')}",
@@ -308,7 +347,13 @@ def record_pusht(
         "seed": int(seed),
         "obs_type": obs_type,
         "image_size": int(image_size) if obs_type != "state" else 0,
-        "policy": "jlaw ScriptedPusher (push / orbit / push back / orbit)" if policy_factory is None else "custom",
+        "policy": (
+            f"mixture {format_mixture(mix)}"
+            if planned
+            else "jlaw ScriptedPusher (push / orbit / push back / orbit)"
+            if policy_factory is None
+            else "custom"
+        ),
         "action_space": (
             f"agent target xy relative to the agent, (target - agent_xy) / {SWM_PUSHT_SCALE:g}, PD control"
             if relative_actions
@@ -321,18 +366,20 @@ def record_pusht(
         "episode_seeds": seeds,
         "created_by": f"jlaw_gtsam {_version('jlaw_gtsam')}",
     }
+    if families is not None:
+        attrs.update(episode_family=",".join(families), policy_seeds=policy_seeds, shard=f"{i_shard}/{n_shard}")
     require = ("action", "proprio", "state") + (("pixels",) if obs_type != "state" else ())
     bar = None
     if progress is True:
         from tqdm import tqdm
 
-        bar = tqdm(total=episodes * steps, unit="step", desc=f"PushT -> {Path(path).name}", dynamic_ncols=True)
+        bar = tqdm(total=sum(ep_steps), unit="step", desc=f"PushT -> {Path(path).name}", dynamic_ncols=True)
     t0 = time.perf_counter()
     try:
         with RecordingWriter(path, compression=compression, attrs=attrs, require=require) as writer:
-            for e in range(episodes):
-                policy = make_policy(int(seeds[e]))
-                ep = rollout(env, _Counted(policy, bar, progress), steps, int(seeds[e]), obs_type)
+            for e, n_steps in enumerate(ep_steps):
+                ep_policy = factories[e](int(seeds[e]))
+                ep = rollout(env, _Counted(ep_policy, bar, progress), n_steps, int(seeds[e]), obs_type)
                 if relative_actions:  # the targets the environment was driven with, relative to the agent
                     ep["action"] = ((ep["action"] - ep["state"][:, :2]) / SWM_PUSHT_SCALE).astype(np.float32)
                 writer.add_episode(ep)
@@ -341,7 +388,14 @@ def record_pusht(
             bar.close()
         env.close()
     seconds = time.perf_counter() - t0
-    return PushTRecordingInfo(Path(path), int(episodes), int(steps), seconds, Path(path).stat().st_size)
+    return PushTRecordingInfo(
+        Path(path),
+        len(ep_steps),
+        max(ep_steps),
+        seconds,
+        Path(path).stat().st_size,
+        tuple(ep_steps) if planned else None,
+    )
 
 
 def _version(package: str) -> str:

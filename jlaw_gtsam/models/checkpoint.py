@@ -190,8 +190,13 @@ def _dtype_of(mod: nn.Module) -> str:
 # Save
 
 
-def save_checkpoint(path, model, meta: Mapping[str, Any] | None = None, overwrite: bool = True) -> Path:
+def save_checkpoint(
+    path, model, meta: Mapping[str, Any] | None = None, overwrite: bool = True, frameskip: int | None = None
+) -> Path:
     """Write ``model`` (a WorldModel, one network, or a dict name -> network) as a checkpoint directory.
+
+    ``frameskip``: written at the top level of ``config.json`` (a WorldModel's own is written anyway), where
+    ``Checkpoint.frameskip`` looks first.
 
     Returns the path. An existing checkpoint directory at ``path`` is replaced
     atomically when ``overwrite``; a non-checkpoint directory or file there is
@@ -201,6 +206,10 @@ def save_checkpoint(path, model, meta: Mapping[str, Any] | None = None, overwrit
 
     path = Path(path)
     comps, extra = _components_of(model)
+    if frameskip is not None:
+        if isinstance(frameskip, bool) or int(frameskip) != frameskip or int(frameskip) < 1:
+            raise JlawError(f"frameskip must be an integer >= 1, got {frameskip!r}")
+        extra["frameskip"] = int(frameskip)
     config: dict[str, Any] = {
         "format": FORMAT,
         "version": VERSION,
@@ -295,9 +304,11 @@ class Checkpoint:
 
     @property
     def frameskip(self) -> int:
-        """Raw steps per model step: the config's ``frameskip`` (written by `save_checkpoint` for a WorldModel)
-        or, for checkpoints that keep it in their meta (``jlaw train``), the meta's; 1 when neither has one."""
-        for where, source in (("config", self.config), ("meta", self.meta)):
+        """Raw steps per model step, from the first of: the config's ``frameskip`` (written by `save_checkpoint`
+        for a WorldModel or with ``frameskip=``), the meta's (``jlaw train pusht`` keeps it there), the meta's
+        ``train`` record; 1 when none has one."""
+        train = self.meta.get("train") if isinstance(self.meta.get("train"), Mapping) else {}
+        for where, source in (("config", self.config), ("meta", self.meta), ("meta.train", train)):
             if "frameskip" in source:
                 value = source["frameskip"]
                 if (

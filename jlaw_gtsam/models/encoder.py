@@ -1,10 +1,13 @@
 """Visual encoders ``E(o_t)``: pixels in, one latent vector per image out.
 
-Two architectures share one interface (``encoder(pixels) -> (B, latent_dim)``):
+Three architectures share one interface (``encoder(pixels) -> (B, latent_dim)``):
 
 - ``CNNEncoder`` (the default, ``kind="cnn"``): four strided convolutions at
   64 px and a projector MLP (Linear, BatchNorm, GELU, Linear) to a 64-d
   latent. Small enough to train on two CPU cores.
+- ``KeypointEncoder`` (``kind="keypoint"``): the PushT world model's encoder
+  (96 px, small convolutions, spatial soft-argmax keypoints, a linear head;
+  docs/pusht.md "World model"). Keeps positions: the 2 px agent survives.
 - ``ViTEncoder`` (``kind="vit"``): the LeWM encoder. A ViT-tiny (patch 14 at
   224 px, width 192, 12 pre-norm blocks with 3 heads) whose CLS token goes
   through the projector MLP 192 -> 2048 (BatchNorm, GELU) -> 192.
@@ -281,10 +284,165 @@ class ViTEncoder(nn.Module):
 
 
 # ---------------------------------------------------------------------------
+# Keypoint encoder (PushT world model, docs/pusht.md "World model")
+
+
+class SpatialSoftArgmax(nn.Module):
+    """(B, K, H, W) logits -> expected (x, y) in [-1, 1] of each map under ``softmax(logits * exp(log_temp))``.
+
+    ``normalize``: standardise maps over space before the softmax (each keypoint then follows its strongest
+    response: sharp, good for the small agent); ``sharp`` (with ``normalize``): only the first ``sharp`` maps
+    are standardised (-1: all), the others stay soft (weighted centroids, good for the large block).
+    ``moments``: also return the second spatial moments (var x, cov xy, var y, times 4) of the soft maps;
+    the output is then the flat vector ``[mu of all K maps (2K) | moments (3 per soft map)]``, else (B, K, 2).
+    """
+
+    def __init__(
+        self,
+        height: int,
+        width: int,
+        init_temperature: float = 1.0,
+        normalize: bool = False,
+        sharp: int = -1,
+        moments: bool = False,
+    ):
+        super().__init__()
+        self.normalize, self.sharp, self.moments = bool(normalize), int(sharp), bool(moments)
+        ys = torch.linspace(-1.0, 1.0, height)
+        xs = torch.linspace(-1.0, 1.0, width)
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        self.register_buffer("grid", torch.stack([gx.reshape(-1), gy.reshape(-1)], -1), persistent=False)
+        self.log_temp = nn.Parameter(torch.tensor(float(init_temperature)).log())
+
+    def forward(self, logits: torch.Tensor) -> torch.Tensor:
+        B, K = logits.shape[:2]
+        logits = logits.reshape(B, K, -1)
+        n = (K if self.sharp < 0 else self.sharp) if self.normalize else 0
+        if n:
+            ls = logits[:, :n]
+            ls = (ls - ls.mean(-1, keepdim=True)) / (ls.std(-1, keepdim=True) + 1e-4)
+            logits = torch.cat([ls, logits[:, n:]], 1) if n < K else ls
+        p = torch.softmax(logits * self.log_temp.exp(), dim=-1)
+        mu = p @ self.grid  # (B, K, 2)
+        if not self.moments:
+            return mu
+        ps, ms, g = p[:, n:], mu[:, n:], self.grid
+        exx = ps @ (g[:, 0] * g[:, 0]) - ms[..., 0] ** 2
+        exy = ps @ (g[:, 0] * g[:, 1]) - ms[..., 0] * ms[..., 1]
+        eyy = ps @ (g[:, 1] * g[:, 1]) - ms[..., 1] ** 2
+        return torch.cat([mu.flatten(1), 4.0 * torch.stack([exx, exy, eyy], -1).flatten(1)], 1)
+
+
+class KeypointEncoder(nn.Module):
+    """Small convolutions -> ``num_keypoints`` heatmaps -> spatial soft-argmax -> linear head to the latent.
+
+    Position-keeping: no pooling before the soft-argmax, so a 2 px agent survives at 96 px. Convolutions
+    ``channels`` / ``strides`` / ``kernels`` / ``dilations`` with GELU, a 1x1 convolution to the heatmaps, a
+    learned temperature (``init_temperature``). ``normalize_heatmaps`` + ``sharp_keypoints``: see
+    ``SpatialSoftArgmax``; ``moments``: the soft maps' second moments as extra features. ``split_heads``: the
+    latent is two parts, ``[linear(sharp coordinates) | linear(soft coordinates + moments)]`` (``parts``
+    lists their index ranges; the recipe's SIGReg tests each part on its own). ``head_hidden`` > 0: an MLP
+    head instead of the linear one (not with ``split_heads``).
+    """
+
+    kind = "keypoint"
+
+    def __init__(
+        self,
+        image_size: int = 96,
+        latent_dim: int = 64,
+        channels=(16, 32, 32),
+        strides=(2, 2, 1),
+        kernels=(5, 3, 3),
+        dilations=None,
+        num_keypoints: int = 32,
+        head_hidden: int = 0,
+        init_temperature: float = 1.0,
+        normalize_heatmaps: bool = False,
+        sharp_keypoints: int = -1,
+        moments: bool = False,
+        split_heads: bool = False,
+        mean=IMAGENET_MEAN,
+        std=IMAGENET_STD,
+    ):
+        super().__init__()
+        channels, strides, kernels = [int(c) for c in channels], [int(s) for s in strides], [int(k) for k in kernels]
+        dilations = [1] * len(channels) if dilations is None else [int(d) for d in dilations]
+        if not (len(channels) == len(strides) == len(kernels) == len(dilations)) or not channels:
+            raise JlawError("KeypointEncoder needs channels, strides, kernels (and dilations) of one non-zero length")
+        K, D = int(num_keypoints), int(latent_dim)
+        if K < 1 or D < 1:
+            raise JlawError(f"KeypointEncoder needs num_keypoints and latent_dim >= 1, got {K} and {D}")
+        self._cfg = dict(
+            image_size=int(image_size),
+            latent_dim=D,
+            channels=channels,
+            strides=strides,
+            kernels=kernels,
+            dilations=dilations,
+            num_keypoints=K,
+            head_hidden=int(head_hidden),
+            init_temperature=float(init_temperature),
+            normalize_heatmaps=bool(normalize_heatmaps),
+            sharp_keypoints=int(sharp_keypoints),
+            moments=bool(moments),
+            split_heads=bool(split_heads),
+            mean=list(mean),
+            std=list(std),
+        )
+        self.image_size, self.latent_dim = int(image_size), D
+        self.preprocess = PixelPreprocess(image_size, mean, std)
+        layers: list[nn.Module] = []
+        c_in, size = 3, int(image_size)
+        for c, s, k, d in zip(channels, strides, kernels, dilations):
+            layers += [nn.Conv2d(c_in, c, kernel_size=k, stride=s, padding=d * (k // 2), dilation=d), nn.GELU()]
+            c_in, size = c, (size + 2 * d * (k // 2) - d * (k - 1) - 1) // s + 1
+        if size < 1:
+            raise JlawError(f"image_size {image_size} is too small for the KeypointEncoder's convolutions")
+        self.convs = nn.Sequential(*layers)
+        self.heat = nn.Conv2d(c_in, K, kernel_size=1)
+        self.softargmax = SpatialSoftArgmax(size, size, init_temperature, normalize_heatmaps, sharp_keypoints, moments)
+        self.feature_size = size
+        n_sharp = (K if sharp_keypoints < 0 else int(sharp_keypoints)) if normalize_heatmaps else 0
+        d_kp = 2 * K + (3 * (K - n_sharp) if moments else 0)
+        self.split_heads, self.n_sharp = bool(split_heads), n_sharp
+        if self.split_heads:
+            if not (normalize_heatmaps and 0 < n_sharp < K) or head_hidden > 0 or D < 2:
+                raise JlawError(
+                    "split_heads needs normalize_heatmaps with 0 < sharp_keypoints < num_keypoints, head_hidden 0 "
+                    f"and latent_dim >= 2 (got sharp_keypoints {sharp_keypoints}, num_keypoints {K}, "
+                    f"head_hidden {head_hidden}, latent_dim {D})"
+                )
+            half = D // 2
+            self.head_a = nn.Linear(2 * n_sharp, half)
+            self.head_b = nn.Linear(d_kp - 2 * n_sharp, D - half)
+            self.parts = [(0, half), (half, D)]
+        else:
+            if head_hidden > 0:
+                self.head = nn.Sequential(nn.Linear(d_kp, int(head_hidden)), nn.GELU(), nn.Linear(int(head_hidden), D))
+            else:
+                self.head = nn.Linear(d_kp, D)
+            self.parts = [(0, D)]
+
+    def config(self) -> dict[str, Any]:
+        return {"kind": self.kind, **self._cfg}
+
+    def keypoints(self, pixels) -> torch.Tensor:
+        """(B, K, 2) keypoints in [-1, 1] (x right, y down); with ``moments`` the flat feature vector."""
+        return self.softargmax(self.heat(self.convs(self.preprocess(pixels))))
+
+    def forward(self, pixels) -> torch.Tensor:
+        kp = self.keypoints(pixels).flatten(1)
+        if self.split_heads:  # features: [mu of all K maps | moments of the soft maps]; the sharp maps come first
+            return torch.cat([self.head_a(kp[:, : 2 * self.n_sharp]), self.head_b(kp[:, 2 * self.n_sharp :])], -1)
+        return self.head(kp)
+
+
+# ---------------------------------------------------------------------------
 # Construction from a config dict
 
 
-ENCODERS = {"cnn": CNNEncoder, "vit": ViTEncoder}
+ENCODERS = {"cnn": CNNEncoder, "vit": ViTEncoder, "keypoint": KeypointEncoder}
 
 
 def lewm_encoder_config() -> dict[str, Any]:
@@ -384,6 +542,8 @@ def encode(encoder: nn.Module, pixels, batch_size: int = 256, device=None) -> np
 __all__ = [
     "CNNEncoder",
     "ViTEncoder",
+    "KeypointEncoder",
+    "SpatialSoftArgmax",
     "ProjectorMLP",
     "PixelPreprocess",
     "build_encoder",

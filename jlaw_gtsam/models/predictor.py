@@ -10,6 +10,9 @@ so in the checkpoint's ``config.json``).
   with the last layer initialised to zero (so it starts as the identity).
   History 1. Works under ``torch.func.vmap(torch.func.jvp(...))``, which is how
   the graph computes its Jacobians.
+- ``ResMLPPredictor`` (``kind="resmlp"``): ``P(z, a) = z + head(...)`` over
+  residual LayerNorm-MLP blocks (width 512, depth 3), ordinary initialisation;
+  the PushT world model's predictor (docs/pusht.md "World model").
 - ``TransformerPredictor`` (``kind="transformer"``): the LeWM predictor. A
   causal transformer over a history of ``history`` frames (3 in LeWM, 6
   blocks, 16 heads of 64), each frame's action injected into its token by
@@ -137,6 +140,70 @@ class MLPPredictor(nn.Module):
     def forward_sequence(self, z_seq: torch.Tensor, a_seq: torch.Tensor) -> torch.Tensor:
         """(B, T, D), (B, T, A) -> (B, T, D): output t predicts frame t + 1 from frame t alone."""
         return self(z_seq, a_seq)  # the MLP acts on the last axis, any leading axes
+
+
+class ResMLPPredictor(nn.Module):
+    """P(z, a) = z + head(GELU(LN(blocks(inp([z, (a - mean) / std]))))); history 1.
+
+    ``depth`` residual blocks ``h + W2 GELU(W1 LN(h))`` of width ``hidden``. The head starts from torch's
+    ordinary initialisation (``zero_init=False``, the default) and the recipe puts no weight decay on it, so
+    nothing pulls the model towards the identity (the PushT world model, docs/pusht.md "World model").
+    """
+
+    kind = "resmlp"
+    history = 1
+
+    def __init__(
+        self,
+        latent_dim: int,
+        action_dim: int,
+        hidden: int = 512,
+        depth: int = 3,
+        zero_init: bool = False,
+        action_mean=None,
+        action_std=None,
+    ):
+        super().__init__()
+        if depth < 0:
+            raise JlawError(f"ResMLPPredictor depth must be >= 0, got {depth}")
+        self.latent_dim, self.action_dim = int(latent_dim), int(action_dim)
+        self._cfg = dict(
+            latent_dim=self.latent_dim,
+            action_dim=self.action_dim,
+            hidden=int(hidden),
+            depth=int(depth),
+            zero_init=bool(zero_init),
+        )
+        self.action_norm = _Standardize(action_dim, action_mean, action_std, "action")
+        H = int(hidden)
+        self.inp = nn.Linear(self.latent_dim + self.action_dim, H)
+        self.blocks = nn.ModuleList(
+            [nn.Sequential(nn.LayerNorm(H), nn.Linear(H, H), nn.GELU(), nn.Linear(H, H)) for _ in range(int(depth))]
+        )
+        self.out_norm = nn.LayerNorm(H)
+        self.head = nn.Linear(H, self.latent_dim)
+        if zero_init:
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
+
+    def config(self) -> dict[str, Any]:
+        return {"kind": self.kind, **self._cfg, **self.action_norm.stats()}
+
+    def set_action_stats(self, mean, std) -> None:
+        self.action_norm.set(mean, std)
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        _check_last_dim(z, self.latent_dim, "latent z")
+        _check_last_dim(a, self.action_dim, "action a")
+        a = self.action_norm(a.to(z.dtype))
+        h = self.inp(torch.cat([z, a], dim=-1))
+        for blk in self.blocks:
+            h = h + blk(h)
+        return z + self.head(F.gelu(self.out_norm(h)))
+
+    def forward_sequence(self, z_seq: torch.Tensor, a_seq: torch.Tensor) -> torch.Tensor:
+        """(B, T, D), (B, T, A) -> (B, T, D): output t predicts frame t + 1 from frame t alone."""
+        return self(z_seq, a_seq)
 
 
 # ---------------------------------------------------------------------------
@@ -369,7 +436,12 @@ class MLPDecoder(nn.Module):
 # ---------------------------------------------------------------------------
 # Construction from config dicts
 
-PREDICTORS = {"mlp": MLPPredictor, "transformer": TransformerPredictor, ResidualMLPPredictor.kind: ResidualMLPPredictor}
+PREDICTORS = {
+    "mlp": MLPPredictor,
+    "resmlp": ResMLPPredictor,
+    "transformer": TransformerPredictor,
+    ResidualMLPPredictor.kind: ResidualMLPPredictor,
+}
 DECODERS = {"mlp_decoder": MLPDecoder, PoseDecoder.kind: PoseDecoder, MeasurementDecoder.kind: MeasurementDecoder}
 
 
@@ -411,6 +483,7 @@ def build_decoder(config: dict[str, Any] | None = None, **overrides) -> nn.Modul
 
 __all__ = [
     "MLPPredictor",
+    "ResMLPPredictor",
     "TransformerPredictor",
     "SingleStepPredictor",
     "MLPDecoder",
