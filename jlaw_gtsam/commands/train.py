@@ -21,26 +21,85 @@ def register(sub) -> None:
     q = envs.add_parser(
         "pusht",
         help="PushT: JEPA encoder + predictor (Phase 1), then the proprio decoder h(s_t) (Phase 2)",
-        description="Phase 1 trains a small CNN encoder (64 px input, D = 64) and an MLP predictor with the "
-        "JEPA loss + SIGReg on frames --frameskip raw steps apart (LeWM: 5, the predictor sees the 5 "
-        "raw actions concatenated, 10 inputs). Phase 2 freezes the encoder and fits h(proprio) ~ "
-        "E(o_t). Episodes of the split's train part only are used for fitting (the split is the "
-        "one the PushT experiments use: jlaw_gtsam.data.windows.split_episodes with --split-seed). "
-        "Writes a checkpoint directory (config.json + safetensors) readable by "
-        "jlaw_gtsam.models.checkpoint.load_checkpoint.",
+        description="Default (--encoder keypoint): the world-model recipe of docs/pusht.md ('World model'), "
+        "which made the shipped checkpoint. A keypoint encoder at 96 px (16 sharp + 16 soft soft-argmax "
+        "heatmaps, split heads, D = 64) and a residual MLP predictor (3 x 512, no pull to identity) on frames "
+        "--frameskip raw steps apart (the predictor sees the 5 raw actions concatenated, 10 inputs), trained on "
+        "batches of --batch-size segments of --seg-len frames with the mean MSE of 1..--rollout-step open-loop "
+        "rollouts + --sigreg x SIGReg (per latent part, pooled and per step), AdamW lr --lr (warm-up 100 steps, "
+        "cosine to 5 %), for --minutes of CPU time (torch on --threads threads; or --steps). Every "
+        "--eval-every CPU seconds the model is scored on the first --val recording (jlaw eval-model's "
+        "metrics; not counted in the budget), at the end on all of them; without --val the split's val "
+        "episodes of each training recording are held out. Phase 2 fits h(proprio) ~ E(o_t) on up to 20,000 "
+        "training frames. --encoder cnn: the earlier recipe (a CNN at 64 px and an MLP predictor, one-step "
+        "JEPA loss, --steps steps on the train episodes of one recording). Writes a checkpoint directory "
+        "(config.json + safetensors) readable by jlaw_gtsam.models.load_world_model; its meta holds the "
+        "arguments, steps, CPU and wall seconds, validation metrics and curves.",
     )
-    q.add_argument("recording", metavar="RECORDING.h5", help="a recording made by `jlaw record pusht`")
+    q.add_argument("recordings", nargs="+", metavar="RECORDING.h5", help="recordings made by `jlaw record pusht`")
     q.add_argument("-o", "--output", required=True, metavar="CKPT_DIR", help="checkpoint directory to write")
-    q.add_argument("--steps", type=int, default=1500, help="Phase 1 optimisation steps (default 1500)")
+    q.add_argument(
+        "--encoder",
+        choices=("keypoint", "cnn"),
+        default="keypoint",
+        help="keypoint: the world-model recipe (default); cnn: the earlier CNN recipe",
+    )
+    q.add_argument(
+        "--minutes",
+        type=float,
+        help="keypoint: training budget in CPU minutes of this process (default 25 unless --steps is given)",
+    )
+    q.add_argument("--steps", type=int, help="optimisation steps (keypoint: instead of --minutes; cnn: default 1500)")
+    q.add_argument(
+        "--val",
+        nargs="+",
+        default=[],
+        metavar="VAL.h5",
+        help="keypoint: held-out recordings scored during and after training (default: the split's val "
+        "episodes of each training recording)",
+    )
+    q.add_argument(
+        "--eval-every",
+        type=float,
+        default=150.0,
+        help="keypoint: CPU seconds of training between validations (default 150)",
+    )
+    q.add_argument("--plot", metavar="CURVES.png", help="keypoint: draw the training and validation curves")
+    q.add_argument(
+        "--stop-if-no-gain",
+        action="store_true",
+        help="keypoint: stop at the first validation past a quarter of the budget where the predictor does not "
+        "beat the identity (the checkpoint is still written; a warning is printed in any case)",
+    )
     q.add_argument("--decoder-steps", type=int, default=1500, help="Phase 2 steps (default 1500)")
-    q.add_argument("--batch-size", type=int, default=64, help="Phase 1 batch size (default 64)")
+    q.add_argument(
+        "--batch-size",
+        type=int,
+        help="keypoint: segments per batch (default 16); cnn: windows per batch (default 64)",
+    )
+    q.add_argument("--seg-len", type=int, default=5, help="keypoint: frames per segment (default 5)")
+    q.add_argument("--rollout", type=int, default=4, help="keypoint: rollout horizon of the loss (default 4)")
+    q.add_argument("--sigreg", type=float, default=0.02, help="keypoint: SIGReg weight (default 0.02)")
+    q.add_argument(
+        "--sigreg-mode",
+        choices=("both", "pooled", "per_step"),
+        default="both",
+        help="keypoint: SIGReg over the pooled batch, per time step, or the mean of both (default)",
+    )
+    q.add_argument("--lr", type=float, default=1e-3, help="keypoint: peak learning rate (default 1e-3)")
+    q.add_argument(
+        "--push-weight",
+        type=float,
+        default=1.0,
+        help="keypoint: draw segments where the block moves this many times as often (default 1)",
+    )
     q.add_argument("--frameskip", type=int, default=5, help="raw steps between frames (default 5, as LeWM)")
-    q.add_argument("--image-size", type=int, default=64, help="encoder input size in pixels (default 64)")
+    q.add_argument("--image-size", type=int, help="encoder input size in pixels (default keypoint 96, cnn 64)")
     q.add_argument("--latent-dim", type=int, default=64, help="latent dimension D (default 64)")
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
     q.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
-    q.add_argument("--device", default="auto", help="auto (cuda when available), cpu or cuda (default auto)")
+    q.add_argument("--device", default="auto", help="cnn: auto (cuda when available), cpu or cuda (default auto)")
     q.add_argument("--force", action="store_true", help="replace CKPT_DIR if it is a checkpoint")
     q.add_argument("--quiet", action="store_true", help="no progress bars")
     q.set_defaults(handler=run_pusht)
@@ -116,28 +175,41 @@ def run_tum(args) -> int:
 
 def run_pusht(args) -> int:
     out = Path(args.output)
-    for name in ("steps", "decoder_steps", "frameskip", "threads"):
+    keypoint = args.encoder == "keypoint"
+    for name in ("decoder_steps", "frameskip", "threads"):
         if getattr(args, name) < 1:
             raise JlawError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    if args.batch_size < 2:
+    if args.steps is not None and args.steps < 1:
+        raise JlawError(f"--steps must be at least 1, got {args.steps}")
+    if args.batch_size is not None and args.batch_size < 2:
         raise JlawError(f"--batch-size must be at least 2, got {args.batch_size}")
-    if not 16 <= args.image_size <= 512:
-        raise JlawError(f"--image-size must be between 16 and 512, got {args.image_size}")
-    if args.latent_dim < 1:
-        raise JlawError(f"--latent-dim must be at least 1, got {args.latent_dim}")
+    image_size = args.image_size if args.image_size is not None else (96 if keypoint else 64)
+    if not 16 <= image_size <= 512:
+        raise JlawError(f"--image-size must be between 16 and 512, got {image_size}")
+    if args.latent_dim < (2 if keypoint else 1):
+        raise JlawError(f"--latent-dim must be at least {2 if keypoint else 1}, got {args.latent_dim}")
+    if keypoint:
+        cfg = _recipe_config(args)
+    else:
+        _refuse_keypoint_options(args)
     # every output check before any work (training takes minutes; save_checkpoint comes last)
     if not out.resolve().parent.is_dir():
         raise JlawError(f"output directory {out.resolve().parent} does not exist")
-    recording = Path(args.recording)
-    if out.exists() and recording.exists() and os.path.samefile(out, recording):
-        raise JlawError(f"-o {out} is the input recording {recording}; give a checkpoint directory")
+    for recording in [Path(r) for r in (*args.recordings, *args.val)]:
+        if out.exists() and recording.exists() and os.path.samefile(out, recording):
+            raise JlawError(f"-o {out} is the input recording {recording}; give a checkpoint directory")
+        if not recording.is_file():
+            raise JlawError(f"no recording {recording}")
     if out.exists() and not args.force:
         raise JlawError(f"{out} exists; pass --force to replace it")
     from jlaw_gtsam.models.checkpoint import is_checkpoint_dir
 
     if out.exists() and not is_checkpoint_dir(out):
         raise JlawError(f"-o {out} exists and is not a jlaw checkpoint directory; not replacing it")
-    from jlaw_gtsam.pipelines.pusht_train import train_pusht
+    if args.plot:
+        from jlaw_gtsam.commands.demo import check_output_file
+
+        check_output_file(args.plot)
 
     def say(msg):
         if not args.quiet:
@@ -146,14 +218,46 @@ def run_pusht(args) -> int:
     def warn(msg):  # also with --quiet
         print(f"warning: {msg}", file=sys.stderr, flush=True)
 
+    if keypoint:
+        from jlaw_gtsam.pipelines.pusht_train import train_pusht_world_model
+
+        if args.device not in ("auto", "cpu"):
+            raise JlawError("the keypoint recipe runs on the CPU (--device auto or cpu)")
+        meta = train_pusht_world_model(
+            args.recordings,
+            out,
+            val=args.val,
+            config=cfg,
+            encoder={"image_size": image_size, "latent_dim": args.latent_dim},
+            decoder_steps=args.decoder_steps,
+            split_seed=args.split_seed,
+            threads=args.threads,
+            plot=args.plot,
+            progress=not args.quiet,
+            say=say,
+            warn=warn,
+        )
+        val = "; ".join(
+            f"{name}: one-step / identity {v.get('one_step_ratio', float('nan')):.4f}"
+            for name, v in meta["val"].items()
+        )
+        print(
+            f"wrote {out}: phase 1 {meta['steps']} steps in {meta['train_cpu_seconds']:.0f} CPU-s "
+            f"({meta['train_wall_seconds']:.0f} s wall){' (stopped early)' if meta['stopped_early'] else ''}, "
+            f"phase 2 {meta['phase2_seconds']:.0f} s" + (f"; validation {val}" if val else "")
+        )
+        return 0
+
+    from jlaw_gtsam.pipelines.pusht_train import train_pusht
+
     info = train_pusht(
-        args.recording,
+        args.recordings[0],
         out,
-        steps=args.steps,
+        steps=args.steps if args.steps is not None else 1500,
         decoder_steps=args.decoder_steps,
-        batch_size=args.batch_size,
+        batch_size=args.batch_size if args.batch_size is not None else 64,
         frameskip=args.frameskip,
-        image_size=args.image_size,
+        image_size=image_size,
         latent_dim=args.latent_dim,
         seed=args.seed,
         split_seed=args.split_seed,
@@ -169,3 +273,66 @@ def run_pusht(args) -> int:
         f"(val MSE {info['decoder_val_mse']:.4f})"
     )
     return 0
+
+
+def _recipe_config(args):
+    from jlaw_gtsam.training.recipe import RecipeConfig
+
+    if args.minutes is not None and args.steps is not None:
+        raise JlawError("give --minutes or --steps, not both")
+    minutes = args.minutes if args.minutes is not None else (None if args.steps is not None else 25.0)
+    for name in ("minutes", "eval_every"):
+        v = getattr(args, name)
+        if v is not None and not (v > 0 and v < float("inf")):
+            raise JlawError(f"--{name.replace('_', '-')} must be a positive number, got {v}")
+    if args.seg_len < 2 or args.rollout < 1 or args.rollout >= args.seg_len:
+        raise JlawError(
+            f"--rollout must be at least 1 and below --seg-len (got --rollout {args.rollout}, --seg-len {args.seg_len})"
+        )
+    for name in ("sigreg", "lr", "push_weight"):
+        v = getattr(args, name)
+        if not (v >= 0 and v < float("inf")) or (name != "sigreg" and v == 0):
+            raise JlawError(
+                f"--{name.replace('_', '-')} must be a {'non-negative' if name == 'sigreg' else 'positive'} "
+                f"number, got {v}"
+            )
+    return RecipeConfig(
+        minutes=minutes,
+        steps=args.steps if minutes is None else None,
+        frameskip=args.frameskip,
+        segments=args.batch_size if args.batch_size is not None else 16,
+        seg_len=args.seg_len,
+        rollout=args.rollout,
+        push_weight=args.push_weight,
+        sigreg=args.sigreg,
+        sigreg_mode=args.sigreg_mode,
+        lr=args.lr,
+        eval_every=args.eval_every,
+        stop_if_no_gain=args.stop_if_no_gain,
+        seed=args.seed,
+    ).validate()
+
+
+def _refuse_keypoint_options(args) -> None:
+    """--encoder cnn: one recording, none of the keypoint recipe's options."""
+    if len(args.recordings) > 1:
+        raise JlawError("--encoder cnn trains on one recording (its train split); give one")
+    given = [
+        flag
+        for flag, value, default in (
+            ("--minutes", args.minutes, None),
+            ("--val", args.val, []),
+            ("--plot", args.plot, None),
+            ("--stop-if-no-gain", args.stop_if_no_gain, False),
+            ("--seg-len", args.seg_len, 5),
+            ("--rollout", args.rollout, 4),
+            ("--sigreg", args.sigreg, 0.02),
+            ("--sigreg-mode", args.sigreg_mode, "both"),
+            ("--lr", args.lr, 1e-3),
+            ("--push-weight", args.push_weight, 1.0),
+            ("--eval-every", args.eval_every, 150.0),
+        )
+        if value != default
+    ]
+    if given:
+        raise JlawError(f"{', '.join(given)}: only for --encoder keypoint")

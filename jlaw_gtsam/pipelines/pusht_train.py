@@ -1,4 +1,12 @@
-"""`jlaw train pusht`: Phase 1 (JEPA + SIGReg) and Phase 2 (proprio decoder) on a recording's train episodes."""
+"""`jlaw train pusht`: Phase 1 (JEPA + SIGReg) and Phase 2 (proprio decoder) on PushT recordings.
+
+Two recipes. ``train_pusht_world_model`` (the default of `jlaw train pusht`, ``--encoder keypoint``): the
+keypoint encoder at 96 px and the residual MLP predictor, trained with `jlaw_gtsam.training.recipe` (segments,
+4-step rollout loss, SIGReg per latent part, a CPU-minute budget) on every episode of the training recordings,
+validated every few CPU minutes with `jlaw_gtsam.eval.world_model` on held-out recordings (docs/pusht.md "World
+model"; the shipped checkpoint). ``train_pusht`` (``--encoder cnn``): the earlier CNN recipe on one
+recording's train split.
+"""
 
 from __future__ import annotations
 
@@ -21,6 +29,38 @@ from jlaw_gtsam.pipelines.places import loop_pairs
 from jlaw_gtsam.pipelines.pusht import WINDOW_LENGTH, make_windows
 from jlaw_gtsam.training.decoder import train_decoder
 from jlaw_gtsam.training.jepa import TrainConfig, evaluate_jepa, train_jepa
+from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, train_world_model
+
+#: the keypoint encoder of the recipe (96 px; 16 sharp + 16 soft heatmaps, moments, split heads)
+KEYPOINT_ENCODER = dict(
+    kind="keypoint",
+    image_size=96,
+    latent_dim=64,
+    num_keypoints=32,
+    init_temperature=2.0,
+    normalize_heatmaps=True,
+    sharp_keypoints=16,
+    moments=True,
+    split_heads=True,
+)
+#: the recipe's predictor: 3 residual LayerNorm-MLP blocks of width 512, ordinary initialisation
+RESMLP_PREDICTOR = dict(kind="resmlp", hidden=512, depth=3, zero_init=False)
+#: the validation metrics kept in the curves and the checkpoint's meta
+VAL_KEYS = (
+    "one_step_ratio",
+    "rollout_ratio_4",
+    "rollout_ratio_16",
+    "probe_r2_agent_xy",
+    "probe_r2_block_xy",
+    "probe_r2_block_angle_cos_sin",
+    "block_after_16",
+    "block_after_4",
+    "block_probe_floor_16",
+    "block_dir_cos_16",
+    "block_gain_16",
+    "one_step_ratio_push",
+)
+DECODER_FRAMES = 20_000  # Phase 2 fits h(s) on at most this many training frames
 
 
 def _warn(msg: str) -> None:
@@ -156,6 +196,221 @@ def train_pusht(
         meta=meta,
     )
     return info
+
+
+def _load_columns(path, require=("pixels", "action", "proprio")) -> tuple[dict, object]:
+    """Every episode of a recording as flat arrays (pixels, action, proprio, state or None, ep_len); the
+    recording's action convention."""
+    with Recording.open(path, require=require) as rec:
+        convention = recording_convention(rec)
+        odd = contradiction(rec, convention)
+        cols = {
+            "pixels": rec.column("pixels"),
+            "action": np.nan_to_num(rec.column("action").astype(np.float32)),
+            "proprio": rec.column("proprio").astype(np.float32),
+            "state": rec.column("state").astype(np.float64) if "state" in rec.columns else None,
+            "ep_len": np.asarray(rec.ep_len, dtype=np.int64),
+            "name": Path(path).stem,
+        }
+    return cols, (convention, odd)
+
+
+def _episodes(cols: dict, episodes) -> dict:
+    """The rows of ``episodes`` (indices) of flat columns, as flat columns."""
+    ep_len = cols["ep_len"]
+    off = np.r_[0, np.cumsum(ep_len)[:-1]]
+    rows = np.concatenate([np.arange(off[e], off[e] + ep_len[e]) for e in episodes]) if len(episodes) else []
+    rows = np.asarray(rows, dtype=np.int64)
+    out = {k: (v[rows] if isinstance(v, np.ndarray) and k != "ep_len" else v) for k, v in cols.items()}
+    out["ep_len"] = ep_len[np.asarray(episodes, dtype=np.int64)]
+    return out
+
+
+def _concat(parts: list[dict]) -> dict:
+    out = {k: np.concatenate([p[k] for p in parts]) for k in ("pixels", "action", "proprio", "ep_len")}
+    states = [p["state"] for p in parts]
+    out["state"] = np.concatenate(states) if all(s is not None for s in states) else None
+    return out
+
+
+def train_pusht_world_model(
+    recordings,
+    out,
+    *,
+    val=(),
+    config: RecipeConfig | None = None,
+    encoder: dict | None = None,
+    predictor: dict | None = None,
+    decoder_steps: int = 1500,
+    split_seed: int = 0,
+    threads: int = 1,
+    plot: str | None = None,
+    progress: bool = True,
+    say: Callable[[str], None] | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> dict:
+    """The world-model recipe (module docstring) on ``recordings``; writes a checkpoint dir, returns its meta.
+
+    ``val``: held-out recordings, scored every ``config.eval_every`` CPU seconds (the first one) and at the end
+    (all); without them the split's val episodes (`split_episodes(rec, seed=split_seed)`) of each training
+    recording are held out and scored instead, and its test episodes are not used. ``encoder`` / ``predictor``
+    override `KEYPOINT_ENCODER` / `RESMLP_PREDICTOR` fields. ``plot``: a PNG of the training and validation
+    curves. ``warn`` (default ``warnings.warn``) is told when the predictor does not beat the identity on
+    validation, and when a recording's action convention contradicts its values.
+    """
+    from jlaw_gtsam.eval.world_model import evaluate_world_model
+
+    say = say or (lambda m: None)
+    warn = warn or _warn
+    cfg = (config or RecipeConfig()).validate()
+    if not recordings:
+        raise JlawError("no training recording")
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
+    torch.set_flush_denormal(True)
+    try:
+        t_load = time.perf_counter()
+        parts, conventions, val_sets = [], [], []
+        for path in recordings:
+            cols, (convention, odd) = _load_columns(path)
+            if odd:
+                warn(odd)
+            conventions.append(convention)
+            if not val:  # hold out the split's val (and test) episodes of each recording
+                if len(cols["ep_len"]) < 3:
+                    raise JlawError(
+                        f"{path}: need at least 3 episodes for the train/val/test split (or give --val recordings), "
+                        f"got {len(cols['ep_len'])}"
+                    )
+                split = split_episodes(len(cols["ep_len"]), seed=split_seed)
+                held = _episodes(cols, split.val)
+                held["name"] = f"{cols['name']}[val]"
+                val_sets.append(held)
+                cols = _episodes(cols, np.sort(split.train))
+            parts.append(cols)
+        names = {c.describe() for c in conventions}
+        if len(names) > 1:
+            raise JlawError(f"the training recordings use different action conventions: {sorted(names)}")
+        convention = conventions[0]
+        say(f"actions: {convention.describe()}")
+        for path in val:
+            held, (_, odd) = _load_columns(path, require=("pixels", "action"))
+            if odd:
+                warn(odd)
+            val_sets.append(held)
+        data = _concat(parts)
+        k = cfg.frameskip
+        mean, std = action_stats(data["action"], k)
+        enc_cfg = {**KEYPOINT_ENCODER, **(encoder or {})}
+        pred_cfg = {**RESMLP_PREDICTOR, **(predictor or {})}
+        model = build_world_model(
+            action_dim=data["action"].shape[1], encoder=enc_cfg, predictor=pred_cfg, frameskip=k, seed=cfg.seed
+        )
+        model.predictor.set_action_stats(mean, std)
+        for held in val_sets:
+            if held["action"].shape[1] != data["action"].shape[1]:
+                raise JlawError(
+                    f"validation recording {held['name']} has {held['action'].shape[1]}-d actions, the training "
+                    f"recordings {data['action'].shape[1]}-d"
+                )
+        seg = Segments(data["pixels"], data["action"], data["ep_len"], cfg.seg_len, k, data["state"], cfg.push_weight)
+        n_eps, n_frames = len(data["ep_len"]), int(data["ep_len"].sum())
+        budget = f"{cfg.minutes:g} CPU minutes" if cfg.minutes is not None else f"{cfg.steps} steps"
+        say(
+            f"phase 1: {n_eps} episodes ({n_frames} frames, {len(seg)} segments of {cfg.seg_len} frames, pushed "
+            f"share {seg.pushed.mean():.2f}), frameskip {k}, {budget}; loaded in {time.perf_counter() - t_load:.0f} s"
+        )
+
+        def validate(m, final: bool) -> dict:
+            sets = val_sets if final else val_sets[:1]
+            return {h["name"]: _summary(evaluate_world_model(m, h)) for h in sets}
+
+        res = train_world_model(model, seg, cfg, validate=validate if val_sets else None, progress=progress, say=say)
+        say(f"phase 1 done: {res.steps} steps, {res.cpu_seconds:.0f} CPU-s ({res.wall_seconds:.0f} s wall)")
+        # Phase 2: the proprio decoder h(s) on training frames, the encoder frozen
+        t2 = time.perf_counter()
+        dec, dec_info = None, {}
+        if decoder_steps > 0:
+            rows = np.random.default_rng(1).choice(n_frames, size=min(n_frames, DECODER_FRAMES), replace=False)
+            rows.sort()
+            z = encode(model.encoder, data["pixels"][rows])
+            r = train_decoder(None, data["proprio"][rows], targets=z, steps=decoder_steps, progress=False, seed=0)
+            dec = r.model.eval()
+            dec_info = {"decoder_val_mse": r.final.get("val_mse"), "decoder_target_var": r.final.get("target_var")}
+        phase2 = time.perf_counter() - t2
+        if dec_info:
+            say(
+                f"phase 2 done in {phase2:.0f} s: val MSE {dec_info['decoder_val_mse']:.4f} (latent variance "
+                f"{dec_info['decoder_target_var']:.4f})"
+            )
+        t3 = time.perf_counter()
+        final = validate(model, True) if val_sets else {}
+        res.eval_seconds += time.perf_counter() - t3
+        if final:
+            res.val_curve.append(
+                {"step": res.steps, "cpu_s": res.cpu_seconds, "wall_s": res.wall_seconds, "val": final, "final": True}
+            )
+            first_name, first = next(iter(final.items()))
+            ratio = first.get("one_step_ratio", float("nan"))
+            say(
+                "validation: "
+                + "; ".join(f"{n} one-step / identity {v['one_step_ratio']:.4f}" for n, v in final.items())
+            )
+            if not ratio < 1.0:
+                warn(
+                    f"the predictor does not beat the identity on validation ({first_name}: one-step / identity "
+                    f"{ratio:.4f}); train longer or on more data"
+                )
+        else:
+            warn("no validation recording: nothing checks that the predictor beats the identity (give --val)")
+        meta = {
+            "frameskip": k,
+            "recipe": "jlaw train pusht --encoder keypoint (jlaw_gtsam.training.recipe)",
+            "args": {**res.config, "encoder": enc_cfg, "predictor": pred_cfg, "decoder_steps": decoder_steps},
+            "steps": res.steps,
+            "train_cpu_seconds": res.cpu_seconds,
+            "train_wall_seconds": res.wall_seconds,
+            "phase2_seconds": phase2,
+            "eval_seconds": res.eval_seconds,
+            "stopped_early": res.stopped_early,
+            "train_frames": n_frames,
+            "train_episodes": n_eps,
+            "train_recordings": [Path(p).name for p in recordings],
+            "val_recordings": [h["name"] for h in val_sets],
+            "val": final,
+            "curves": {"train": res.train_curve, "val": res.val_curve},
+            **dec_info,
+            **convention_meta(convention),
+        }
+        comps = {"encoder": model.encoder, "predictor": model.predictor}
+        if dec is not None:
+            comps["decoder"] = dec
+        save_checkpoint(out, comps, meta=_finite(meta), frameskip=k)
+        if plot:
+            from jlaw_gtsam.pipelines.plots import plot_training_curves
+
+            plot_training_curves(res.train_curve, res.val_curve, plot, title=f"jlaw train pusht -> {Path(out).name}")
+            say(f"wrote {plot}")
+    finally:
+        torch.set_num_threads(old_threads)
+    return meta
+
+
+def _summary(metrics: dict) -> dict:
+    return {k: metrics.get(k) for k in VAL_KEYS if k in metrics}
+
+
+def _finite(obj):
+    """NaN / inf -> None, recursively (checkpoint meta is strict JSON)."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return _finite(obj.item())
+    return obj
 
 
 def train_loop_model(parts, z, ep_len, eps, n_train: int, frameskip: int, seed: int) -> tuple[LoopModel, dict]:

@@ -1,0 +1,342 @@
+"""The PushT world-model recipe: segment batches, a multi-step rollout loss, SIGReg per latent part, a CPU budget.
+
+Loss (self-supervised; the recorded state never enters it): a batch is ``segments`` windows of ``seg_len``
+frames ``frameskip`` raw steps apart, drawn at random inside episodes; every frame is encoded once, the
+predictor is rolled out open-loop h = 1..``rollout`` steps from every frame of the segment, and
+
+    loss = mean_h MSE(P^h(z_t, a_t..t+h-1), z_t+h) + sigreg * SIGReg(embeddings)
+
+with the targets through the same encoder, with gradients (LeWM). SIGReg (`jlaw_gtsam.models.sigreg`,
+``num_proj`` projections) is computed for each latent part of the encoder (``encoder.parts``: the keypoint
+encoder's sharp and soft halves) on its own and averaged; ``sigreg_mode`` "both" takes the mean of a test over
+all S x L embeddings pooled ("pooled": keeps the within-segment spread, the agent) and a test per time step over
+the S independent segments ("per_step", LeWM's convention: keeps the across-episode spread, the block).
+
+Optimiser: AdamW, encoder weight decay ``wd_enc``, predictor ``wd_pred`` (0: nothing pulls the predictor to
+the identity), lr ``lr`` with a linear warm-up over ``warmup`` steps and a cosine to 5 % over the budget,
+gradient norm clipped to ``grad_clip``. The budget is ``minutes`` of CPU time of this process
+(``time.process_time``; the recipe runs torch on one thread, so wall time on a shared machine does not change
+it) or a number of ``steps``; ``validate`` (a callback) runs every ``eval_every`` CPU seconds and its time is
+not counted. ``push_weight`` w > 1 draws a segment whose block path exceeds 5 units w times as often (the
+recorded state chooses data only; the recipe's default is 1).
+
+Defaults are the recipe of docs/pusht.md ("World model"), which reproduces the research runs step for step
+(same random streams: ``numpy.random.default_rng(seed)`` for the batches, torch's global generator for the
+SIGReg directions).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.models.sigreg import sigreg
+from jlaw_gtsam.models.world_model import WorldModel
+
+SIGREG_MODES = ("both", "pooled", "per_step")
+PUSH_MOVED = 5.0  # a segment counts as "pushed" when the block's path inside it is longer than this (units)
+
+
+@dataclass
+class RecipeConfig:
+    """Settings of `train_world_model`; the defaults are the shipped checkpoint's recipe."""
+
+    minutes: float | None = 25.0  # CPU minutes of training (None: ``steps``)
+    steps: int | None = None  # optimisation steps instead of a CPU budget
+    frameskip: int = 5
+    segments: int = 16
+    seg_len: int = 5
+    rollout: int = 4
+    push_weight: float = 1.0
+    sigreg: float = 0.02
+    num_proj: int = 256
+    sigreg_mode: str = "both"
+    lr: float = 1e-3
+    wd_enc: float = 1e-3
+    wd_pred: float = 0.0
+    warmup: int = 100
+    grad_clip: float = 1.0
+    eval_every: float = 150.0  # CPU seconds of training between validations
+    stop_if_no_gain: bool = False  # stop at a validation past a quarter of the budget that does not beat identity
+    log_every: int = 50
+    seed: int = 0
+
+    def validate(self) -> RecipeConfig:
+        if (self.minutes is None) == (self.steps is None):
+            raise JlawError("give exactly one of a CPU budget (minutes) and a number of steps")
+        if self.minutes is not None and not (math.isfinite(self.minutes) and self.minutes > 0):
+            raise JlawError(f"minutes must be a positive number, got {self.minutes}")
+        if self.steps is not None and self.steps < 1:
+            raise JlawError(f"steps must be at least 1, got {self.steps}")
+        for name in ("frameskip", "segments", "rollout", "warmup", "log_every", "num_proj"):
+            if getattr(self, name) < 1:
+                raise JlawError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.segments < 2:
+            raise JlawError(f"segments must be at least 2 (SIGReg needs a batch), got {self.segments}")
+        if self.seg_len < self.rollout + 1:
+            raise JlawError(f"seg_len ({self.seg_len}) must exceed the rollout horizon ({self.rollout})")
+        if self.sigreg_mode not in SIGREG_MODES:
+            raise JlawError(f"sigreg_mode must be one of {', '.join(SIGREG_MODES)}, got {self.sigreg_mode!r}")
+        for name in ("sigreg", "lr", "wd_enc", "wd_pred", "grad_clip", "push_weight", "eval_every"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise JlawError(f"{name} must be a finite number >= 0, got {v}")
+        if self.lr <= 0 or self.push_weight <= 0 or self.eval_every <= 0:
+            raise JlawError("lr, push_weight and eval_every must be positive")
+        return self
+
+
+@dataclass
+class RecipeResult:
+    """The trained model (in eval mode), the curves and the budget actually used."""
+
+    model: WorldModel
+    train_curve: list[dict[str, float]] = field(default_factory=list)
+    val_curve: list[dict[str, Any]] = field(default_factory=list)
+    steps: int = 0
+    cpu_seconds: float = 0.0
+    wall_seconds: float = 0.0
+    eval_seconds: float = 0.0
+    stopped_early: bool = False
+    losses: list[float] = field(default_factory=list)  # every step's total loss
+    config: dict[str, Any] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------
+# Segments
+
+
+class Segments:
+    """Windows of ``length`` frames ``frameskip`` raw steps apart inside episodes (rows of flat arrays).
+
+    ``state`` (N, >= 4) gives the block path of each window for ``push_weight``; without it every window
+    weighs the same.
+    """
+
+    def __init__(
+        self,
+        pixels: np.ndarray,
+        actions: np.ndarray,
+        ep_len: np.ndarray,
+        length: int,
+        frameskip: int,
+        state: np.ndarray | None = None,
+        push_weight: float = 1.0,
+    ):
+        self.pixels, self.actions, self.L, self.k = pixels, actions, int(length), int(frameskip)
+        ep_len = np.asarray(ep_len, dtype=np.int64)
+        offs = np.r_[0, np.cumsum(ep_len)[:-1]]
+        span = self.k * (self.L - 1)
+        eps = [e for e in range(len(ep_len)) if ep_len[e] > span]
+        if not eps:
+            raise JlawError(
+                f"no episode is long enough for a segment of {self.L} frames {self.k} steps apart "
+                f"({span + 1} steps); the longest has {int(ep_len.max()) if len(ep_len) else 0}"
+            )
+        self.starts = np.concatenate([offs[e] + np.arange(ep_len[e] - span) for e in eps])
+        self.episode = np.concatenate([np.full(ep_len[e] - span, e) for e in eps])
+        if state is not None:
+            b = np.asarray(state, dtype=np.float64)[:, 2:4]
+            step = np.r_[np.linalg.norm(np.diff(b, axis=0), axis=1), 0.0]
+            cs = np.r_[0.0, np.cumsum(step)]
+            self.pushed = (cs[self.starts + span] - cs[self.starts]) > PUSH_MOVED
+        else:
+            if push_weight != 1.0:
+                raise JlawError("push_weight needs the recording's state column (the block's path)")
+            self.pushed = np.zeros(len(self.starts), dtype=bool)
+        w = np.where(self.pushed, float(push_weight), 1.0)
+        self.p = w / w.sum()
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def sample(self, count: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """(count * L, H, W, 3) uint8 frames and (count, L - 1, k * A) actions of ``count`` random segments."""
+        s = rng.choice(self.starts, size=count, p=self.p)
+        frames = s[:, None] + self.k * np.arange(self.L)[None]
+        pix = torch.from_numpy(np.ascontiguousarray(self.pixels[frames.reshape(-1)]))
+        a_idx = s[:, None] + np.arange(self.k * (self.L - 1))[None]
+        act = torch.from_numpy(np.ascontiguousarray(self.actions[a_idx].reshape(count, self.L - 1, -1)))
+        return pix, act
+
+
+# ---------------------------------------------------------------------------
+# Loss
+
+
+def part_sigreg(emb: torch.Tensor, parts, num_proj: int, mode: str) -> torch.Tensor:
+    """SIGReg of (S, L, D) embeddings: each latent part (lo, hi) tested on its own, averaged (see the module
+    docstring for ``mode``)."""
+    parts = list(parts) or [(0, emb.shape[-1])]
+    if len(parts) > 1:
+        return sum(part_sigreg(emb[..., lo:hi], [(0, hi - lo)], num_proj, mode) for lo, hi in parts) / len(parts)
+    S, L, D = emb.shape
+    if mode == "pooled":
+        return sigreg(emb.reshape(1, S * L, D), num_projections=num_proj)
+    if mode == "per_step":
+        return sigreg(emb.transpose(0, 1), num_projections=num_proj)
+    return 0.5 * (
+        sigreg(emb.reshape(1, S * L, D), num_projections=num_proj)
+        + sigreg(emb.transpose(0, 1), num_projections=num_proj)
+    )
+
+
+def rollout_loss(
+    model: WorldModel, pix: torch.Tensor, act: torch.Tensor, cfg: RecipeConfig
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[float]]:
+    """(total, prediction, SIGReg, per-horizon prediction losses) for one batch of segments."""
+    S, L = act.shape[0], act.shape[1] + 1
+    D = model.encoder.latent_dim
+    emb = model.encoder(pix).reshape(S, L, D)
+    reg = part_sigreg(emb, getattr(model.encoder, "parts", [(0, D)]), cfg.num_proj, cfg.sigreg_mode)
+    cur = emb[:, :-1]
+    losses = []
+    for h in range(1, cfg.rollout + 1):
+        if h > 1:
+            cur = cur[:, :-1]
+        cur = model.predictor(cur, act[:, h - 1 :])
+        losses.append(F.mse_loss(cur, emb[:, h:]))
+    pred = sum(losses) / len(losses)
+    return pred + cfg.sigreg * reg, pred, reg, [float(x.detach()) for x in losses]
+
+
+def action_stats(actions: np.ndarray, frameskip: int) -> tuple[np.ndarray, np.ndarray]:
+    """The predictor's action z-scoring: the raw actions' mean and std, tiled ``frameskip`` times."""
+    std = actions.std(0)
+    std = np.where(std < 1e-8, 1.0, std)  # a constant action column stays unscaled
+    return np.tile(actions.mean(0), frameskip), np.tile(std, frameskip)
+
+
+def lr_factor(step: int, frac: float, cfg: RecipeConfig) -> float:
+    """Warm-up over ``cfg.warmup`` steps times a cosine from 1 to 5 % over the budget fraction ``frac``."""
+    return min(1.0, (step + 1) / cfg.warmup) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+
+
+# ---------------------------------------------------------------------------
+# The loop
+
+
+def train_world_model(
+    model: WorldModel,
+    segments: Segments,
+    config: RecipeConfig | None = None,
+    *,
+    validate: Callable[[WorldModel, bool], Mapping[str, Mapping[str, Any]]] | None = None,
+    progress: bool = True,
+    say: Callable[[str], None] | None = None,
+) -> RecipeResult:
+    """Train ``model`` (its encoder and predictor, in place) with the recipe; see the module docstring.
+
+    ``validate(model, final)`` returns {recording name: metrics}; it is called with ``final=False`` every
+    ``eval_every`` CPU seconds (not at the end: the caller scores the final model itself). The first
+    recording's ``one_step_ratio`` decides ``stop_if_no_gain``. The predictor's action statistics must be set
+    before (`action_stats`).
+    """
+    cfg = (config or RecipeConfig()).validate()
+    if segments.k != cfg.frameskip or segments.L != cfg.seg_len:
+        raise JlawError("the segments' frameskip and length must be the config's")
+    if model.frameskip != cfg.frameskip:
+        raise JlawError(f"the model's frameskip {model.frameskip} is not the recipe's {cfg.frameskip}")
+    say = say or (lambda m: None)
+    enc_p, pred_p = list(model.encoder.parameters()), list(model.predictor.parameters())
+    opt = torch.optim.AdamW(
+        [{"params": enc_p, "weight_decay": cfg.wd_enc}, {"params": pred_p, "weight_decay": cfg.wd_pred}], lr=cfg.lr
+    )
+    budget = cfg.minutes * 60.0 if cfg.minutes is not None else None
+    rng = np.random.default_rng(cfg.seed)
+    res = RecipeResult(model, config=asdict(cfg))
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        total = cfg.steps if budget is None else int(math.ceil(budget))
+        unit = "step" if budget is None else "cpu-s"
+        bar = tqdm(total=total, unit=unit, desc="world model", leave=False, dynamic_ncols=True)
+    cpu, wall, step = 0.0, 0.0, 0
+    next_eval = cfg.eval_every
+    acc: list[list[float]] = []
+    model.train()
+    try:
+        while (cpu < budget) if budget is not None else (step < cfg.steps):
+            t0, w0 = time.process_time(), time.perf_counter()
+            frac = cpu / budget if budget is not None else step / cfg.steps
+            lr = cfg.lr * lr_factor(step, frac, cfg)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            pix, act = segments.sample(cfg.segments, rng)
+            loss, pred_l, reg, per_h = rollout_loss(model, pix, act, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            cpu += time.process_time() - t0
+            wall += time.perf_counter() - w0
+            value = float(loss.detach())
+            if not math.isfinite(value):
+                raise JlawError(f"training diverged at step {step}: loss is {value} (lower the lr or change --seed)")
+            res.losses.append(value)
+            acc.append([value, float(pred_l), float(reg), per_h[0], per_h[-1]])
+            if bar is not None:
+                bar.update(1 if budget is None else max(0, min(int(cpu), bar.total) - bar.n))
+            if step % cfg.log_every == 0:
+                m = np.mean(acc, 0)
+                acc = []
+                row = dict(
+                    step=step, cpu_s=cpu, wall_s=wall, loss=m[0], pred=m[1], sigreg=m[2], h1=m[3], hK=m[4], lr=lr
+                )
+                res.train_curve.append({k: float(v) for k, v in row.items()})
+                if bar is not None:
+                    bar.set_postfix(loss=f"{m[0]:.4f}", pred=f"{m[1]:.4f}", sig=f"{m[2]:.3f}")
+            more = (cpu < budget) if budget is not None else (step < cfg.steps)
+            if validate is not None and cpu >= next_eval and more:
+                t = time.perf_counter()
+                model.eval()
+                val = {name: dict(v) for name, v in validate(model, False).items()}
+                model.train()
+                dt = time.perf_counter() - t
+                res.eval_seconds += dt
+                next_eval += cfg.eval_every
+                res.val_curve.append({"step": step, "cpu_s": cpu, "wall_s": wall, "val": val})
+                first = next(iter(val.values()), {})
+                ratio = first.get("one_step_ratio", math.nan)
+                say(f"validation at {cpu:.0f} CPU-s (step {step}, {dt:.0f} s): one-step / identity {ratio:.4f}")
+                done_frac = cpu / budget if budget is not None else step / cfg.steps
+                if cfg.stop_if_no_gain and done_frac >= 0.25 and not ratio < 1.0:
+                    say(f"stopping: the predictor does not beat identity on validation ({ratio:.4f})")
+                    res.stopped_early = True
+                    break
+    finally:
+        if bar is not None:
+            bar.close()
+    if acc:
+        m = np.mean(acc, 0)
+        res.train_curve.append(
+            dict(step=step, cpu_s=cpu, wall_s=wall, loss=m[0], pred=m[1], sigreg=m[2], h1=m[3], hK=m[4], lr=lr)
+        )
+        res.train_curve[-1] = {k: float(v) for k, v in res.train_curve[-1].items()}
+    model.eval()
+    res.steps, res.cpu_seconds, res.wall_seconds = step, cpu, wall
+    return res
+
+
+__all__ = [
+    "RecipeConfig",
+    "RecipeResult",
+    "Segments",
+    "train_world_model",
+    "rollout_loss",
+    "part_sigreg",
+    "action_stats",
+    "lr_factor",
+    "SIGREG_MODES",
+]
