@@ -173,7 +173,7 @@ def _block_after(res, tag, n, valid, eps, half, starts, fut, B, blockp, pred, Z,
 def _columns(recording, require_state: bool) -> tuple[dict[str, np.ndarray | None], str]:
     """The arrays the evaluation reads, from a Recording-like object or a mapping."""
     if isinstance(recording, Mapping):
-        names = set(recording)
+        names = {k for k, v in recording.items() if v is not None}
 
         def get(c):
             return recording[c]

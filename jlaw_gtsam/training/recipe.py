@@ -285,7 +285,7 @@ def train_world_model(
             if not math.isfinite(value):
                 raise JlawError(f"training diverged at step {step}: loss is {value} (lower the lr or change --seed)")
             res.losses.append(value)
-            acc.append([value, float(pred_l), float(reg), per_h[0], per_h[-1]])
+            acc.append([value, float(pred_l.detach()), float(reg.detach()), per_h[0], per_h[-1]])
             if bar is not None:
                 bar.update(1 if budget is None else max(0, min(int(cpu), bar.total) - bar.n))
             if step % cfg.log_every == 0:

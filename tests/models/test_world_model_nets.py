@@ -1,0 +1,162 @@
+"""The PushT world model's networks (keypoint encoder, residual MLP predictor), frameskip from every checkpoint
+layout, and the shipped checkpoint through the public loader."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.models import load_world_model
+from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
+from jlaw_gtsam.models.encoder import KeypointEncoder, build_encoder
+from jlaw_gtsam.models.predictor import ResMLPPredictor, build_predictor
+from jlaw_gtsam.models.world_model import WorldModel, build_world_model
+from jlaw_gtsam.pipelines.pusht import DEFAULT_CHECKPOINT
+
+TINY_KP = dict(
+    kind="keypoint",
+    image_size=24,
+    latent_dim=8,
+    channels=(4, 4),
+    strides=(2, 1),
+    kernels=(3, 3),
+    num_keypoints=6,
+    normalize_heatmaps=True,
+    sharp_keypoints=2,
+    moments=True,
+    split_heads=True,
+)
+
+
+def test_keypoint_encoder_shapes_parts_and_config_round_trip():
+    torch.manual_seed(0)
+    enc = build_encoder(TINY_KP)
+    assert isinstance(enc, KeypointEncoder) and enc.parts == [(0, 4), (4, 8)]
+    pix = np.random.default_rng(0).integers(0, 256, (3, 40, 40, 3), dtype=np.uint8)
+    z = enc(pix)
+    assert z.shape == (3, 8) and torch.isfinite(z).all()
+    # features: 2 x 6 coordinates + 3 moments of each of the 4 soft maps
+    assert enc.keypoints(pix).shape == (3, 2 * 6 + 3 * 4)
+    again = build_encoder(enc.config())
+    again.load_state_dict(enc.state_dict())
+    torch.testing.assert_close(again(pix), z)
+    # coordinates stay in [-1, 1]
+    plain = build_encoder({**TINY_KP, "moments": False, "split_heads": False})
+    kp = plain.keypoints(pix)
+    assert kp.shape == (3, 6, 2) and kp.abs().max() <= 1.0
+
+
+def test_keypoint_encoder_follows_a_bright_spot():
+    """A sharp (standardised) soft-argmax of a heatmap equal to the image's brightness points at the spot."""
+    from jlaw_gtsam.models.encoder import SpatialSoftArgmax
+
+    sa = SpatialSoftArgmax(24, 24, init_temperature=20.0, normalize=True)
+    logits = torch.zeros(1, 1, 24, 24)
+    logits[0, 0, 18, 5] = 1.0  # row 18 (y), column 5 (x)
+    with torch.no_grad():
+        xy = sa(logits)[0, 0]
+    grid = torch.linspace(-1, 1, 24)
+    assert abs(float(xy[0] - grid[5])) < 0.05 and abs(float(xy[1] - grid[18])) < 0.05
+
+
+def test_split_heads_needs_sharp_and_soft_maps():
+    with pytest.raises(JlawError, match="split_heads"):
+        build_encoder({**TINY_KP, "sharp_keypoints": 6})
+    with pytest.raises(JlawError, match="split_heads"):
+        build_encoder({**TINY_KP, "normalize_heatmaps": False})
+
+
+def test_resmlp_predictor_is_not_the_identity_at_init_and_round_trips():
+    torch.manual_seed(0)
+    p = build_predictor(dict(kind="resmlp", latent_dim=5, action_dim=4, hidden=16, depth=2))
+    assert isinstance(p, ResMLPPredictor) and p.history == 1
+    z, a = torch.randn(7, 5), torch.randn(7, 4)
+    out = p(z, a)
+    assert out.shape == (7, 5) and (out - z).abs().max() > 1e-3  # no zero-initialised head
+    p.set_action_stats(np.arange(4.0), np.full(4, 2.0))
+    q = build_predictor(p.config())
+    q.load_state_dict(p.state_dict())
+    torch.testing.assert_close(q(z, a), p(z, a))
+    assert q.config()["action_mean"] == [0.0, 1.0, 2.0, 3.0]
+    zero = build_predictor(dict(kind="resmlp", latent_dim=5, action_dim=4, hidden=16, depth=1, zero_init=True))
+    torch.testing.assert_close(zero(z, a), z)
+    with pytest.raises(JlawError, match="action a"):
+        p(z, torch.randn(7, 3))
+
+
+def _tiny_world_model() -> WorldModel:
+    return build_world_model(2, encoder=TINY_KP, predictor=dict(kind="resmlp", hidden=8, depth=1), frameskip=3)
+
+
+def _rewrite(path, edit) -> None:
+    cfg = json.loads((path / "config.json").read_text())
+    edit(cfg)
+    (path / "config.json").write_text(json.dumps(cfg))
+
+
+@pytest.mark.parametrize(
+    "layout, want",
+    [
+        ("top", 3),  # save_checkpoint(WorldModel) / save_checkpoint(..., frameskip=)
+        ("meta", 4),  # jlaw train pusht (both recipes) keeps it in meta
+        ("meta.train", 6),  # older checkpoints: only the training record has it
+        ("none", 1),
+    ],
+)
+def test_frameskip_from_every_checkpoint_layout(tmp_path, layout, want):
+    wm = _tiny_world_model()
+    comps = {"encoder": wm.encoder, "predictor": wm.predictor}
+    path = tmp_path / "ck"
+    if layout == "top":
+        save_checkpoint(path, comps, frameskip=3)
+    elif layout == "meta":
+        save_checkpoint(path, comps, meta={"frameskip": 4, "train": {"frameskip": 9}})
+    elif layout == "meta.train":
+        save_checkpoint(path, comps, meta={"train": {"frameskip": 6}})
+    else:
+        save_checkpoint(path, comps)
+    assert load_checkpoint(path).frameskip == want
+    assert load_world_model(path).frameskip == want
+
+
+def test_top_level_frameskip_wins_and_bad_values_are_named(tmp_path):
+    wm = _tiny_world_model()
+    path = tmp_path / "ck"
+    save_checkpoint(path, wm, meta={"frameskip": 7})
+    assert load_world_model(path).frameskip == 3
+    _rewrite(path, lambda c: (c.pop("frameskip"), c["meta"].pop("frameskip"), c["meta"].update(train={"frameskip": 0})))
+    with pytest.raises(JlawError, match="meta.train frameskip"):
+        load_world_model(path)
+    with pytest.raises(JlawError, match="frameskip"):
+        save_checkpoint(tmp_path / "x", {"encoder": wm.encoder}, frameskip=0)
+
+
+def test_the_old_shipped_layout_reads_frameskip_from_meta(tmp_path):
+    """The CNN checkpoint shipped before issue 9 had frameskip only in meta (and meta.train): 5, not 1."""
+    wm = build_world_model(2, encoder=dict(image_size=16, latent_dim=4, channels=(4,)), predictor=dict(hidden=8))
+    path = tmp_path / "old"
+    save_checkpoint(
+        path, {"encoder": wm.encoder, "predictor": wm.predictor}, meta={"frameskip": 5, "train": {"frameskip": 5}}
+    )
+    assert "frameskip" not in json.loads((path / "config.json").read_text())
+    assert load_world_model(path).frameskip == 5
+
+
+def test_shipped_checkpoint_loads_through_the_public_names():
+    wm = load_world_model(DEFAULT_CHECKPOINT)
+    assert isinstance(wm, WorldModel)
+    assert wm.frameskip == 5 and wm.action_dim == 10 and wm.action_dim % wm.frameskip == 0
+    assert type(wm.encoder).__name__ == "KeypointEncoder" and type(wm.predictor).__name__ == "ResMLPPredictor"
+    pix = np.zeros((2, 96, 96, 3), dtype=np.uint8)
+    z = wm.encode(pix)
+    assert z.shape == (2, wm.latent_dim)
+    step = wm.transition()
+    with torch.no_grad():
+        out = step(torch.from_numpy(z).float(), torch.full((2, wm.action_dim), 256.0))
+    assert out.shape == (2, wm.latent_dim) and torch.isfinite(out).all()
+    ck = load_checkpoint(DEFAULT_CHECKPOINT)
+    assert ck.config.get("frameskip") == 5 and ck.meta["frameskip"] == 5 and "decoder" in ck.components
