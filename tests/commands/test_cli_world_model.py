@@ -1,0 +1,99 @@
+"""`jlaw record pusht --policy`, `jlaw train pusht --plot` (the keypoint recipe) and `jlaw eval-model`, tiny."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from clitools import cli, cut_sample, one_line_error
+
+from jlaw_gtsam.data.recording import Recording, write_recording
+from jlaw_gtsam.models.checkpoint import load_checkpoint
+
+TINY = ["--steps", "3", "--decoder-steps", "2", "--batch-size", "4", "--latent-dim", "8", "--image-size", "32"]
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory):
+    """4 episodes of 26-34 steps from two families (real physics, 96 px)."""
+    path = tmp_path_factory.mktemp("wm") / "mix.h5"
+    rc, _, err = cli(
+        ["record", "pusht", "-o", path, "--policy", "contact:0.5,jab:0.5", "--episodes", "4", "--lengths", "26:34"]
+        + ["--seed", "3", "--quiet"]
+    )
+    assert rc == 0, err
+    return path
+
+
+def test_record_with_a_policy_mixture(rec):
+    with Recording.open(rec) as r:
+        assert r.num_episodes == 4 and all(26 <= n <= 34 for n in r.ep_len)
+        assert set(r.attrs["episode_family"].split(",")) <= {"contact", "jab"}
+        assert r.attrs["policy"].startswith("mixture contact:0.5,jab:0.5")
+
+
+def test_record_refuses_bad_policy_options(tmp_path):
+    rc, _, err = cli(["record", "pusht", "-o", tmp_path / "a.h5", "--policy", "push:1"])
+    one_line_error(rc, err, "unknown family 'push'", command="record")
+    rc, _, err = cli(["record", "pusht", "-o", tmp_path / "a.h5", "--lengths", "5:9"])
+    one_line_error(rc, err, "need --policy", command="record")
+    rc, _, err = cli(["record", "pusht", "-o", tmp_path / "a.h5", "--policy", "goal", "--lengths", "9:5"])
+    one_line_error(rc, err, "--lengths", command="record")
+    rc, _, err = cli(["record", "pusht", "-o", tmp_path / "a.h5", "--policy", "goal", "--shard", "2/2"])
+    one_line_error(rc, err, "--shard", command="record")
+    assert not (tmp_path / "a.h5").exists()
+
+
+def test_train_keypoint_recipe_with_plot_then_eval_model(rec, tmp_path):
+    ck, png, out = tmp_path / "ck", tmp_path / "curves.png", tmp_path / "m.json"
+    rc, stdout, err = cli(["train", "pusht", rec, "-o", ck, "--val", rec, "--plot", png, "--quiet", *TINY])
+    assert rc == 0, err
+    assert "wrote" in stdout and "one-step / identity" in stdout and png.stat().st_size > 1000
+    c = load_checkpoint(ck)
+    assert c.config["frameskip"] == 5 and c.meta["steps"] == 3 and c.meta["args"]["segments"] == 4
+    assert type(c.encoder).__name__ == "KeypointEncoder" and c.encoder.image_size == 32
+    assert c.meta["action_convention"] == "absolute"
+    rc, stdout, err = cli(["eval-model", rec, "--checkpoint", ck, "--json", out, "--quiet"])
+    assert rc == 0, err
+    assert "one-step / identity" in stdout and "probe R2 block xy" in stdout and "mix.h5" in stdout
+    res = json.loads(out.read_text())
+    assert len(res) == 1 and res[0]["frameskip"] == 5 and res[0]["episodes"] == 4 and "decoder_r2" in res[0]
+    # the same recording twice: two columns
+    rc, stdout, err = cli(["eval-model", rec, rec, "--checkpoint", ck, "--quiet"])
+    assert rc == 0 and stdout.splitlines()[1].count("mix.h5") == 2
+
+
+def test_train_cnn_recipe_stays_reachable_and_refuses_keypoint_options(rec, tmp_path):
+    rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--plot", tmp_path / "p.png"])
+    one_line_error(rc, err, "--plot", "only for --encoder keypoint", command="train")
+    rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--quiet", *TINY])
+    assert rc == 0, err
+    assert type(load_checkpoint(tmp_path / "ck").encoder).__name__ == "CNNEncoder"
+    rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", "--minutes", "1", "--steps", "2"])
+    one_line_error(rc, err, "--minutes or --steps", command="train")
+
+
+def test_eval_model_on_the_shipped_checkpoint_by_default(rec):
+    rc, stdout, err = cli(["eval-model", rec, "--quiet"])
+    assert rc == 0, err
+    assert "pusht_ckpt (frameskip 5)" in stdout and "<= 0.1" in stdout
+
+
+def test_eval_model_errors_are_one_line(tmp_path, rec):
+    rc, _, err = cli(["eval-model", tmp_path / "none.h5"])
+    one_line_error(rc, err, "no recording", command="eval-model")
+    rc, _, err = cli(["eval-model", rec, "--checkpoint", tmp_path / "nock"])
+    one_line_error(rc, err, "no checkpoint directory", command="eval-model")
+    rng = np.random.default_rng(0)
+    pix = rng.integers(0, 256, (30, 96, 96, 3), dtype=np.uint8)
+    no_state = write_recording(tmp_path / "ns.h5", [{"pixels": pix, "action": rng.uniform(0, 512, (30, 2))}] * 2)
+    rc, _, err = cli(["eval-model", no_state])
+    one_line_error(rc, err, "state", command="eval-model")
+    state = rng.uniform(0, 512, (30, 7))
+    bad = {"pixels": pix, "action": rng.uniform(0, 512, (30, 3)), "state": state}
+    rc, _, err = cli(["eval-model", write_recording(tmp_path / "a3.h5", [bad] * 2)])
+    one_line_error(rc, err, "actions have 3 dims", command="eval-model")
+    short = cut_sample(tmp_path / "short.h5", [0, 1], 4)
+    rc, _, err = cli(["eval-model", short])
+    one_line_error(rc, err, "too short", command="eval-model")

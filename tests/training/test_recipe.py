@@ -1,0 +1,127 @@
+"""The world-model recipe through its real code path on a task the test makes: a tiny moving-square video.
+
+`train_pusht_world_model` (segments, rollout loss, SIGReg per latent part, Phase 2, checkpoint) must give a
+predictor that beats the identity on held-out episodes, with latents that still see the square (a predictable
+but blind encoder does not count)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.data.recording import write_recording
+from jlaw_gtsam.data.squares import moving_squares
+from jlaw_gtsam.eval.world_model import evaluate_world_model, fit_probe, r2_score
+from jlaw_gtsam.models import load_world_model
+from jlaw_gtsam.models.checkpoint import load_checkpoint
+from jlaw_gtsam.models.world_model import build_world_model
+from jlaw_gtsam.pipelines.pusht_train import train_pusht_world_model
+from jlaw_gtsam.training.recipe import RecipeConfig, Segments, train_world_model
+
+LENGTH = 24
+TINY_ENCODER = dict(
+    image_size=32, latent_dim=8, channels=(8, 8), strides=(2, 1), kernels=(3, 3), num_keypoints=4, sharp_keypoints=2
+)
+TINY_PREDICTOR = dict(hidden=32, depth=1)
+
+
+def squares_recording(path, seed: int, episodes: int) -> dict:
+    d = moving_squares(n_episodes=episodes, length=LENGTH, size=32, square=8, max_step=3.0, seed=seed)
+    eps = []
+    for e in range(episodes):
+        rows = slice(e * LENGTH, (e + 1) * LENGTH)
+        # proprio: the square's corner and zero velocity (the recorder's 4 columns)
+        proprio = np.c_[d["proprio"][rows], np.zeros((LENGTH, 2), np.float32)]
+        eps.append({"pixels": d["pixels"][rows], "action": d["action"][rows], "proprio": proprio})
+    write_recording(path, eps)
+    return d
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("recipe")
+    squares_recording(tmp / "train.h5", 0, 24)
+    val = squares_recording(tmp / "val.h5", 1, 8)
+    cfg = RecipeConfig(
+        minutes=None, steps=200, frameskip=2, segments=8, seg_len=5, rollout=2, warmup=20, lr=3e-3, log_every=10
+    )
+    meta = train_pusht_world_model(
+        [tmp / "train.h5"],
+        tmp / "ck",
+        val=[tmp / "val.h5"],
+        config=cfg,
+        encoder=TINY_ENCODER,
+        predictor=TINY_PREDICTOR,
+        decoder_steps=20,
+        progress=False,
+        plot=str(tmp / "curves.png"),
+        warn=lambda m: None,
+    )
+    return tmp, meta, val
+
+
+def test_tiny_run_beats_identity_on_held_out_episodes_and_sees_the_square(trained):
+    tmp, meta, val = trained
+    model = load_world_model(tmp / "ck")
+    assert model.frameskip == 2 and load_checkpoint(tmp / "ck").config["frameskip"] == 2
+    rec = {k: val[k] for k in ("pixels", "action", "ep_len")}
+    res = evaluate_world_model(model, rec, steps=(1, 4))
+    assert res["one_step_ratio"] < 0.5, res  # the identity scores 1
+    assert res["rollout_ratio_4"] < 0.7, res
+    assert meta["val"]["val"]["one_step_ratio"] == pytest.approx(res["one_step_ratio"], rel=1e-6)
+    # the latents see where the square is (episode-split linear probe)
+    z = model.encode(val["pixels"])
+    ep = np.repeat(np.arange(8), LENGTH)
+    probe, _ = fit_probe(z[ep < 4], val["proprio"][ep < 4], ep[ep < 4])
+    assert r2_score(probe(z[ep >= 4]), val["proprio"][ep >= 4]) > 0.8
+
+
+def test_the_checkpoint_meta_holds_the_run(trained):
+    tmp, meta, _ = trained
+    ck = load_checkpoint(tmp / "ck")
+    m = ck.meta
+    assert m["steps"] == 200 and m["frameskip"] == 2 and m["train_cpu_seconds"] > 0 and m["train_wall_seconds"] > 0
+    assert m["args"]["rollout"] == 2 and m["args"]["encoder"]["kind"] == "keypoint"
+    assert m["args"]["predictor"]["kind"] == "resmlp" and m["train_episodes"] == 24
+    assert len(m["curves"]["train"]) == 20 and m["curves"]["val"][-1]["final"] is True
+    assert set(ck.components) == {"encoder", "predictor", "decoder"}
+    assert (tmp / "curves.png").stat().st_size > 1000
+
+
+def test_stop_if_no_gain_stops_and_validation_time_is_not_budgeted():
+    d = moving_squares(n_episodes=4, length=LENGTH, size=32, square=8, seed=3)
+    model = build_world_model(
+        2, encoder={"kind": "keypoint", **TINY_ENCODER}, predictor={"kind": "resmlp", **TINY_PREDICTOR}, frameskip=2
+    )
+    seg = Segments(d["pixels"], d["action"], d["ep_len"], 5, 2)
+    calls = []
+
+    def validate(m, final):
+        calls.append(final)
+        return {"val": {"one_step_ratio": 2.0}}
+
+    cfg = RecipeConfig(
+        minutes=None, steps=12, frameskip=2, segments=4, rollout=2, eval_every=1e-9, stop_if_no_gain=True
+    )
+    res = train_world_model(model, seg, cfg, validate=validate, progress=False)
+    # the first validations fall in the first quarter; the first one after it stops the run
+    assert res.stopped_early and res.steps == 3 and calls == [False] * 3
+    assert len(res.val_curve) == len(calls) and res.eval_seconds > 0
+    assert all(math.isfinite(x) for x in res.losses)
+
+
+def test_bad_settings_are_named():
+    with pytest.raises(JlawError, match="exactly one"):
+        RecipeConfig(minutes=1.0, steps=5).validate()
+    with pytest.raises(JlawError, match="seg_len"):
+        RecipeConfig(seg_len=3, rollout=4).validate()
+    with pytest.raises(JlawError, match="sigreg_mode"):
+        RecipeConfig(sigreg_mode="sometimes").validate()
+    d = moving_squares(n_episodes=2, length=8, size=32, seed=0)
+    with pytest.raises(JlawError, match="long enough"):
+        Segments(d["pixels"], d["action"], d["ep_len"], 5, 5)
+    with pytest.raises(JlawError, match="state column"):
+        Segments(d["pixels"], d["action"], d["ep_len"], 2, 1, push_weight=3.0)
