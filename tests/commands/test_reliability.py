@@ -283,7 +283,10 @@ def test_05_corrupt_sidecar_is_refused_or_recomputed_naming_the_file(interrupted
 
 
 def _ckpt_with_frameskip(dst: Path, value) -> Path:
+    """The meta's frameskip set to ``value``; the shipped checkpoint also has one at the top level, which would
+    win (Checkpoint.frameskip), so it goes: the meta is then where the loader reads it."""
     cfg = json.loads((dst / "config.json").read_text())
+    cfg.pop("frameskip", None)
     cfg["meta"]["frameskip"] = value
     (dst / "config.json").write_text(json.dumps(cfg))
     return dst
