@@ -267,7 +267,7 @@ def train_pusht_world_model(
         raise JlawError("no training recording")
     old_threads = torch.get_num_threads()
     torch.set_num_threads(int(threads))
-    torch.set_flush_denormal(True)
+    torch.set_flush_denormal(True)  # as the research runs did; process-wide, so switched off again below
     try:
         t_load = time.perf_counter()
         parts, conventions, val_sets = [], [], []
@@ -393,6 +393,7 @@ def train_pusht_world_model(
             say(f"wrote {plot}")
     finally:
         torch.set_num_threads(old_threads)
+        torch.set_flush_denormal(False)  # torch's default (it has no getter to restore a caller's own)
     return meta
 
 
