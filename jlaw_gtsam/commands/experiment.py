@@ -40,6 +40,20 @@ def register(sub) -> None:
         metavar="DIR",
         help="pusht-table1 / pusht-table3: a checkpoint written by `jlaw train pusht` (default: the shipped one)",
     )
+    p.add_argument(
+        "--max-test",
+        type=int,
+        metavar="N",
+        help="pusht-table1 / pusht-table3: at most N test windows, spread evenly over the test episodes "
+        "(default: 1000, or 40 with --quick)",
+    )
+    p.add_argument(
+        "--max-val",
+        type=int,
+        metavar="N",
+        help="pusht-table1 / pusht-table3: at most N validation windows for the selections (default: 60, or 8 "
+        "with --quick)",
+    )
     p.add_argument("--no-plot", action="store_true", help="skip the PNG figure")
     p.add_argument("--quiet", action="store_true", help="print only the table")
     add_settings_arguments(p, scenes=True)
@@ -59,12 +73,14 @@ def run(args) -> int:
     say = logger(args.quiet)
     extra = {}
     params = inspect.signature(module.run).parameters
-    for name in ("recording", "checkpoint"):
+    for name in ("recording", "checkpoint", "max_test", "max_val"):
         value = getattr(args, name, None)
         if value is None:
             continue
         if name not in params:
-            raise JlawError(f"experiment {args.name} takes no --{name}")
+            raise JlawError(f"experiment {args.name} takes no --{name.replace('_', '-')}")
+        if name in ("max_test", "max_val") and value < 1:
+            raise JlawError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
         if name == "recording" and not Path(value).is_file():
             raise JlawError(f"--recording {value}: no such file")
         if name == "checkpoint" and not Path(value).is_dir():

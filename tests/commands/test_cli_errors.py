@@ -13,6 +13,8 @@ from jlaw_gtsam.cli import main
         (["experiment", "robustness", "--quick", "--recording", __file__], "takes no --recording"),
         (["experiment", "pusht-table1", "--recording", "/nonexistent/rec.h5"], "no such file"),
         (["experiment", "pusht-table3", "--checkpoint", "/nonexistent/ckpt"], "no such directory"),
+        (["experiment", "pusht-table3", "--max-test", "0"], "--max-test must be at least 1"),
+        (["experiment", "robustness", "--quick", "--max-val", "5"], "takes no --max-val"),
         (["docs", "--root", "/nonexistent"], "no docs/ directory"),
     ],
 )
