@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The numbers and figure of docs/sequences.md: train on 3 generated sequences, smooth 3 others.
 #   experiments/sequences.sh [WORKDIR]       (default /tmp/jlaw-sequences; ~1 h on 2 busy cores)
-# Re-run after a change to the scenes (e.g. a shared-room layout: add its option to the generate line).
+# Scenes use the default --layout shared-room (one room, a camera path per scene); add --layout per-room for the earlier stand-in.
 set -euo pipefail
 W=${1:-/tmp/jlaw-sequences}
 mkdir -p "$W"

@@ -152,7 +152,8 @@ def main(work: str, out: str) -> None:
     ck = json.loads((work / "ckpt" / "config.json").read_text())["meta"]
     result = {
         "setup": {
-            "scenes": "jlaw scenes generate --frames 600 --size 64 --scenes 6 --seed 0 (each scene a different room)",
+            "scenes": "jlaw scenes generate --frames 600 --size 64 --scenes 6 --seed 0 "
+            "(default --layout shared-room: one room, a camera path per scene)",
             "train": ["scene_00", "scene_01", "scene_02"],
             "test": ["scene_03", "scene_04", "scene_05"],
             "checkpoint": {
