@@ -111,6 +111,9 @@ def run_line(c: dict) -> str:
     if "scene_root" in c:
         bits.append(f"scenes `{Path(c['scene_root']).name}`")
     bits.append("quick run" if c.get("quick") else "full run")
+    w = c.get("windows")
+    if isinstance(w, dict) and "test" in w and "val" in w:
+        bits.append(f"{w['test']} test / {w['val']} validation windows")
     if (
         "seconds" in c and "scene_root" not in c
     ):  # WildGS tables read a per-window cache: their seconds are not the run's
