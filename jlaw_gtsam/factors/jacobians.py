@@ -17,7 +17,9 @@ views. Supported: Linear, elementwise activations (tanh, sigmoid, ReLU, GELU,
 SiLU, softplus, ELU, leaky ReLU, exp, sin, cos), + - * / and negation,
 ``cat``, slicing of the non-batch dimensions, flatten / reshape / view of the
 non-batch dimensions, identity-like modules (Identity, Flatten, Dropout in
-eval mode). Anything else makes the tracer report "unsupported" and the caller
+eval mode), LayerNorm over the last axis, ``.to(dtype)``, and input checks
+marked ``jlaw_value_check`` and wrapped with ``torch.fx.wrap`` (run on the
+values; models/predictor.py). Anything else makes the tracer report "unsupported" and the caller
 keeps its exact ``vmap(jvp)`` path (`jlaw_gtsam.factors.evaluation.jvp_columns`).
 
 Guard: ``torch.fx`` bakes plain Python attributes read in ``forward`` (a
@@ -300,6 +302,8 @@ class TangentTracer:
                 m = self.modules[n.target]
                 if isinstance(m, nn.Linear) or type(m) in _ACT_MODULES:
                     continue
+                if isinstance(m, nn.LayerNorm) and len(m.normalized_shape) == 1:
+                    continue
                 if isinstance(m, _IDENTITY_MODULES) and not (isinstance(m, nn.Flatten) and m.start_dim != 1):
                     continue
                 return False
@@ -318,11 +322,13 @@ class TangentTracer:
                     continue
                 if n.target is getattr and n.args[1] in ("shape", "dtype", "device"):
                     continue
+                if getattr(n.target, "jlaw_value_check", False):  # an input check wrapped as a torch.fx leaf
+                    continue
                 return False
             if n.op == "call_method":
                 if n.target in _ACT_METHODS or n.target in _METHOD_BINARY or n.target in _SHAPE_METHODS:
                     continue
-                if n.target in ("neg", "__getitem__", "size"):
+                if n.target in ("neg", "__getitem__", "size", "to"):
                     continue
                 return False
             return False
@@ -387,6 +393,8 @@ class TangentTracer:
             return y, _reshape_tangent(x, y, tx)
         if isinstance(m, _IDENTITY_MODULES):
             return x, tx
+        if isinstance(m, nn.LayerNorm):
+            return _layer_norm(m, x, tx)
         y = m(x)
         return y, (None if tx is None else _scale(tx, _ACT_MODULES[type(m)](m, x, y)))
 
@@ -408,6 +416,11 @@ class TangentTracer:
             return -self_v, (None if self_t is None else -self_t)
         if target == "size":
             return self_v.size(*rest), None
+        if target == "to":
+            y = self_v.to(*rest, **kw)
+            if self_t is not None and (y.device != self_t.device or not y.is_floating_point()):
+                raise Unsupported("to() that moves a tangent off its device or to a non-float type")
+            return y, (None if self_t is None else self_t.to(y.dtype))
         if target in _SHAPE_METHODS:
             y = getattr(self_v, target)(*rest, **kw)
             return y, _reshape_tangent(self_v, y, self_t)
@@ -444,6 +457,8 @@ class TangentTracer:
             return F.linear(x, w, b), _linear_tangent(tx, w)
         if target is getattr:
             return getattr(val(a[0]), a[1]), None
+        if getattr(target, "jlaw_value_check", False):
+            return target(*(val(v) for v in a), **{k: val(v) for k, v in n.kwargs.items()}), None
         if target is operator.getitem:
             x, tx = val(a[0]), tan(a[0])
             idx = val(a[1])
@@ -455,6 +470,25 @@ class TangentTracer:
             y = torch.flatten(x, *(val(v) for v in a[1:]), **{k: val(v) for k, v in n.kwargs.items()})
             return y, _reshape_tangent(x, y, tx)
         raise Unsupported(str(target))
+
+
+def _layer_norm(m: nn.LayerNorm, x: torch.Tensor, tx):
+    """LayerNorm over the last axis: with x^ = (x - mean) * r, r = 1 / sqrt(var + eps), the tangent is
+    weight * r * (t - mean(t) - x^ * mean(x^ t)) (means over the last axis)."""
+    y = F.layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps)
+    if tx is None:
+        return y, None
+    if x.ndim != 2:
+        raise Unsupported("LayerNorm of a value that is not (B, H)")
+    tx = _mat(tx)
+    mean = x.mean(-1, keepdim=True)
+    r = torch.rsqrt(x.var(-1, unbiased=False, keepdim=True) + m.eps)
+    xh = ((x - mean) * r).unsqueeze(1)  # (B, 1, H)
+    tc = tx - tx.mean(-1, keepdim=True)
+    t = (tc - xh * (xh * tc).mean(-1, keepdim=True)) * r.unsqueeze(1)
+    if m.weight is not None:
+        t = t * m.weight
+    return y, t
 
 
 def _linear_tangent(tx, weight: torch.Tensor):

@@ -43,6 +43,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+import torch.fx
 import torch.nn.functional as F
 from torch import nn
 
@@ -95,6 +96,12 @@ class _Standardize(nn.Module):
 def _check_last_dim(x: torch.Tensor, dim: int, what: str):
     if x.shape[-1] != dim:
         raise JlawError(f"{what} has last dimension {x.shape[-1]}, expected {dim} (shape {tuple(x.shape)})")
+
+
+# A leaf for torch.fx (the traced tangent pass of factors/jacobians.py runs it on the values, with no tangent),
+# so that the check does not stop the predictors from being traced.
+_check_last_dim.jlaw_value_check = True
+torch.fx.wrap("_check_last_dim")
 
 
 # ---------------------------------------------------------------------------

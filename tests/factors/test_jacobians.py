@@ -116,11 +116,13 @@ def test_traced_jacobian_of_the_package_networks_and_a_pose_decoder():
     np.testing.assert_allclose(Jp, reference_decode(dec, T), rtol=0, atol=1e-13)
 
 
-class WithLayerNorm(nn.Module):
+class WithGroupNorm(nn.Module):
+    """A normalisation the tangent pass has no rule for (LayerNorm over the last axis has one)."""
+
     def __init__(self):
         super().__init__()
         self.l1 = nn.Linear(D + A, 8).double()
-        self.norm = nn.LayerNorm(8).double()
+        self.norm = nn.GroupNorm(2, 8).double()
         self.l2 = nn.Linear(8, D).double()
 
     def forward(self, z, a):
@@ -151,7 +153,7 @@ class MatrixPower(nn.Module):
         return torch.bmm(M, z[:, :, None])[:, :, 0]
 
 
-@pytest.mark.parametrize("net_cls", [WithLayerNorm, DataDependent, MatrixPower])
+@pytest.mark.parametrize("net_cls", [WithGroupNorm, DataDependent, MatrixPower])
 def test_unsupported_networks_fall_back_to_the_exact_path(net_cls):
     net = net_cls().eval()
     z, a = _inputs(5)

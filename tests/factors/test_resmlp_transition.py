@@ -1,7 +1,8 @@
 """Phi_pred with the world model's residual LayerNorm-MLP predictor: Jacobians against finite differences.
 
-The traced tangent pass does not handle LayerNorm (nor the predictor's input checks and action z-scoring), so
-the batched evaluation must fall back to the exact vmap(jvp) path; the result must still match differences."""
+The traced tangent pass (factors/jacobians.py) carries LayerNorm, the predictor's input checks (a torch.fx leaf)
+and its action z-scoring; its Jacobians must match finite differences and torch.func.jacfwd, and the batched
+linearization the one-by-one one."""
 
 from __future__ import annotations
 
@@ -46,7 +47,7 @@ def test_resmlp_transition_jacobians_match_finite_differences(seed):
     assert np.abs(N0 + np.eye(D)).max() > 1e-2  # the network part is not trivial
 
 
-def test_resmlp_is_not_traced_and_batched_linearization_matches_one_by_one():
+def test_resmlp_is_traced_and_batched_linearization_matches_one_by_one():
     rng = np.random.default_rng(5)
     D, A, T = 4, 2, 6
     pred = _predictor(1, D, A)
@@ -65,4 +66,25 @@ def test_resmlp_is_not_traced_and_batched_linearization_matches_one_by_one():
     Hs, gs, _ = nets.normal_equations(single, ordering)
     np.testing.assert_allclose(Hb, Hs, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(gb, gs, rtol=1e-9, atol=1e-9)
-    assert jacobians.STATS["unsupported"] > before["unsupported"]  # LayerNorm: the exact path was used
+    assert jacobians.STATS["unsupported"] == before["unsupported"]  # the traced pass, not the exact path
+    assert jacobians.STATS["traced"] > before["traced"]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_traced_resmlp_jacobian_matches_jacfwd(seed):
+    from jlaw_gtsam.factors.evaluation import predict_latents
+
+    rng = np.random.default_rng(seed)
+    D, A, B = 6, 3, 9
+    pred = _predictor(seed, D, A)
+    for blk in pred.blocks:  # LayerNorm's affine weights away from 1 / 0, so that their tangent rule is tested
+        torch.nn.init.normal_(blk[0].weight, 1.0, 0.5)
+        torch.nn.init.normal_(blk[0].bias, 0.0, 0.5)
+    z, a = rng.normal(size=(B, D)), rng.normal(size=(B, A))
+    before = dict(jacobians.STATS)
+    _, J = predict_latents(pred, z, a, True)
+    assert jacobians.STATS["unsupported"] == before["unsupported"]
+    zt, at = torch.from_numpy(z), torch.from_numpy(a)
+    want = torch.func.vmap(torch.func.jacfwd(lambda x, u: pred(x[None], u[None])[0]))(zt, at).detach().numpy()
+    np.testing.assert_allclose(J, want, rtol=0, atol=1e-12)
+    assert np.abs(want - np.eye(D)).max() > 1e-2
