@@ -96,6 +96,13 @@ def register(sub) -> None:
     q.add_argument("--frameskip", type=int, default=5, help="raw steps between frames (default 5, as LeWM)")
     q.add_argument("--image-size", type=int, help="encoder input size in pixels (default keypoint 96, cnn 64)")
     q.add_argument("--latent-dim", type=int, default=64, help="latent dimension D (default 64)")
+    q.add_argument(
+        "--mass-maps",
+        type=int,
+        default=0,
+        help="keypoint: also this many mass maps whose moments up to order 3 join the soft part of the latent, so "
+        "that the block's angle can be represented (default 0)",
+    )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
     q.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -188,6 +195,8 @@ def run_pusht(args) -> int:
         raise JlawError(f"--image-size must be between 16 and 512, got {image_size}")
     if args.latent_dim < (2 if keypoint else 1):
         raise JlawError(f"--latent-dim must be at least {2 if keypoint else 1}, got {args.latent_dim}")
+    if args.mass_maps < 0:
+        raise JlawError(f"--mass-maps must be at least 0, got {args.mass_maps}")
     if keypoint:
         cfg = _recipe_config(args)
     else:
@@ -228,7 +237,7 @@ def run_pusht(args) -> int:
             out,
             val=args.val,
             config=cfg,
-            encoder={"image_size": image_size, "latent_dim": args.latent_dim},
+            encoder={"image_size": image_size, "latent_dim": args.latent_dim, "mass_maps": args.mass_maps},
             decoder_steps=args.decoder_steps,
             split_seed=args.split_seed,
             threads=args.threads,
@@ -325,6 +334,7 @@ def _refuse_keypoint_options(args) -> None:
             ("--plot", args.plot, None),
             ("--stop-if-no-gain", args.stop_if_no_gain, False),
             ("--seg-len", args.seg_len, 5),
+            ("--mass-maps", args.mass_maps, 0),
             ("--rollout", args.rollout, 4),
             ("--sigreg", args.sigreg, 0.02),
             ("--sigreg-mode", args.sigreg_mode, "both"),

@@ -333,6 +333,56 @@ class SpatialSoftArgmax(nn.Module):
         return torch.cat([mu.flatten(1), 4.0 * torch.stack([exx, exy, eyy], -1).flatten(1)], 1)
 
 
+class MassMoments(nn.Module):
+    """Feature maps -> ``maps`` learned mass maps -> per map the centroid and the central moments of order 2
+    and 3, in units of ``scale`` (image half-widths).
+
+    Why: a soft-argmax heatmap is peaked, so its moments say little about a shape, and the second moments of a
+    shape only give its axis modulo 180 degrees. The third moments of a mass map that covers a rigid body (the
+    T) carry (cos, sin) of its angle linearly, so its pose becomes linear in the features.
+
+    A map is ``sigmoid(gain * standardise(logits) - offset)`` normalised to sum 1, the logits a ``kernel``
+    convolution of the features. Standardising over space makes a map cover what stands out from the
+    background from the first step (gain and offset are learned per map). Output (B, 9 * maps):
+    [mu x, mu y, m20, m11, m02, m30, m21, m12, m03] per map.
+    """
+
+    def __init__(self, in_channels: int, maps: int, kernel: int = 1, scale: float = 0.1):
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, int(maps), kernel_size=int(kernel), padding=int(kernel) // 2)
+        self.gain = nn.Parameter(torch.full((int(maps),), 3.0))
+        self.offset = nn.Parameter(torch.full((int(maps),), 6.0))
+        self.scale = float(scale)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        logits = self.conv(x)  # (B, M, H, W)
+        B, M, H, W = logits.shape
+        flat = logits.reshape(B, M, -1)
+        z = (flat - flat.mean(-1, keepdim=True)) / (flat.std(-1, keepdim=True) + 1e-4)
+        w = torch.sigmoid(z * self.gain[:, None] - self.offset[:, None])
+        p = (w / (w.sum(-1, keepdim=True) + 1e-6)).reshape(B, M, H, W)
+        ys = torch.linspace(-1.0, 1.0, H, dtype=w.dtype, device=w.device)
+        xs = torch.linspace(-1.0, 1.0, W, dtype=w.dtype, device=w.device)
+        px, py = p.sum(2), p.sum(3)  # marginals over rows (B, M, W) and columns (B, M, H)
+        mx, my = px @ xs, py @ ys
+        dx = (xs[None, None, :] - mx[..., None]) / self.scale  # (B, M, W)
+        dy = (ys[None, None, :] - my[..., None]) / self.scale  # (B, M, H)
+        q1 = (p * dx[:, :, None, :]).sum(-1)  # (B, M, H): sum over x of p dx
+        q2 = (p * (dx * dx)[:, :, None, :]).sum(-1)
+        feats = [
+            mx,
+            my,
+            (px * dx**2).sum(-1),
+            (q1 * dy).sum(-1),
+            (py * dy**2).sum(-1),
+            (px * dx**3).sum(-1),
+            (q2 * dy).sum(-1),
+            (q1 * dy**2).sum(-1),
+            (py * dy**3).sum(-1),
+        ]
+        return torch.stack(feats, -1).flatten(1)
+
+
 class KeypointEncoder(nn.Module):
     """Small convolutions -> ``num_keypoints`` heatmaps -> spatial soft-argmax -> linear head to the latent.
 
@@ -342,7 +392,10 @@ class KeypointEncoder(nn.Module):
     ``SpatialSoftArgmax``; ``moments``: the soft maps' second moments as extra features. ``split_heads``: the
     latent is two parts, ``[linear(sharp coordinates) | linear(soft coordinates + moments)]`` (``parts``
     lists their index ranges; the recipe's SIGReg tests each part on its own). ``head_hidden`` > 0: an MLP
-    head instead of the linear one (not with ``split_heads``).
+    head instead of the linear one (not with ``split_heads``). ``mass_maps`` > 0: also the centroids and
+    moments up to order 3 of that many mass maps on the first convolution's features (`MassMoments`,
+    convolution ``mass_kernel``); they join the soft part of the split heads, so that the block's angle, not only its
+    centre, can reach the latent.
     """
 
     kind = "keypoint"
@@ -362,6 +415,8 @@ class KeypointEncoder(nn.Module):
         sharp_keypoints: int = -1,
         moments: bool = False,
         split_heads: bool = False,
+        mass_maps: int = 0,
+        mass_kernel: int = 1,
         mean=IMAGENET_MEAN,
         std=IMAGENET_STD,
     ):
@@ -373,6 +428,11 @@ class KeypointEncoder(nn.Module):
         K, D = int(num_keypoints), int(latent_dim)
         if K < 1 or D < 1:
             raise JlawError(f"KeypointEncoder needs num_keypoints and latent_dim >= 1, got {K} and {D}")
+        n_mass, mass_kernel = int(mass_maps), int(mass_kernel)
+        if n_mass < 0 or mass_kernel < 1 or mass_kernel % 2 == 0:
+            raise JlawError(
+                f"KeypointEncoder needs mass_maps >= 0 and an odd mass_kernel >= 1, got {mass_maps} and {mass_kernel}"
+            )
         self._cfg = dict(
             image_size=int(image_size),
             latent_dim=D,
@@ -390,6 +450,8 @@ class KeypointEncoder(nn.Module):
             mean=list(mean),
             std=list(std),
         )
+        if n_mass:
+            self._cfg.update(mass_maps=n_mass, mass_kernel=mass_kernel)
         self.image_size, self.latent_dim = int(image_size), D
         self.preprocess = PixelPreprocess(image_size, mean, std)
         layers: list[nn.Module] = []
@@ -404,7 +466,7 @@ class KeypointEncoder(nn.Module):
         self.softargmax = SpatialSoftArgmax(size, size, init_temperature, normalize_heatmaps, sharp_keypoints, moments)
         self.feature_size = size
         n_sharp = (K if sharp_keypoints < 0 else int(sharp_keypoints)) if normalize_heatmaps else 0
-        d_kp = 2 * K + (3 * (K - n_sharp) if moments else 0)
+        d_kp = 2 * K + (3 * (K - n_sharp) if moments else 0) + 9 * n_mass
         self.split_heads, self.n_sharp = bool(split_heads), n_sharp
         if self.split_heads:
             if not (normalize_heatmaps and 0 < n_sharp < K) or head_hidden > 0 or D < 2:
@@ -423,6 +485,8 @@ class KeypointEncoder(nn.Module):
             else:
                 self.head = nn.Linear(d_kp, D)
             self.parts = [(0, D)]
+        # built last, so that without mass maps the other layers draw the same initial weights as before
+        self.mass = MassMoments(channels[0], n_mass, mass_kernel) if n_mass else None
 
     def config(self) -> dict[str, Any]:
         return {"kind": self.kind, **self._cfg}
@@ -432,7 +496,12 @@ class KeypointEncoder(nn.Module):
         return self.softargmax(self.heat(self.convs(self.preprocess(pixels))))
 
     def forward(self, pixels) -> torch.Tensor:
-        kp = self.keypoints(pixels).flatten(1)
+        x = self.preprocess(pixels)
+        if self.mass is None:
+            kp = self.softargmax(self.heat(self.convs(x))).flatten(1)
+        else:  # the mass maps read the first convolution's features (half resolution)
+            first = self.convs[:2](x)
+            kp = torch.cat([self.softargmax(self.heat(self.convs[2:](first))).flatten(1), self.mass(first)], 1)
         if self.split_heads:  # features: [mu of all K maps | moments of the soft maps]; the sharp maps come first
             return torch.cat([self.head_a(kp[:, : 2 * self.n_sharp]), self.head_b(kp[:, 2 * self.n_sharp :])], -1)
         return self.head(kp)

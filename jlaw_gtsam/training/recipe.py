@@ -309,7 +309,13 @@ def train_world_model(
                 res.val_curve.append({"step": step, "cpu_s": cpu, "wall_s": wall, "val": val})
                 first = next(iter(val.values()), {})
                 ratio = first.get("one_step_ratio", math.nan)
-                say(f"validation at {cpu:.0f} CPU-s (step {step}, {dt:.0f} s): one-step / identity {ratio:.4f}")
+                shown = (
+                    ("probe_r2_block_xy", "block R2"),
+                    ("probe_r2_block_angle_cos_sin", "angle R2"),
+                    ("block_after_16", "block after 16 / hold"),
+                )
+                extra = "".join(f", {label} {first[k]:.3f}" for k, label in shown if k in first)
+                say(f"validation at {cpu:.0f} CPU-s (step {step}, {dt:.0f} s): one-step / identity {ratio:.4f}{extra}")
                 done_frac = cpu / budget if budget is not None else step / cfg.steps
                 if cfg.stop_if_no_gain and done_frac >= 0.25 and not ratio < 1.0:
                     say(f"stopping: the predictor does not beat identity on validation ({ratio:.4f})")

@@ -64,9 +64,26 @@ def test_train_keypoint_recipe_with_plot_then_eval_model(rec, tmp_path):
     assert rc == 0 and stdout.splitlines()[1].count("mix.h5") == 2
 
 
+def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_path):
+    from jlaw_gtsam.models import load_world_model
+
+    ck = tmp_path / "ck"
+    rc, _, err = cli(["train", "pusht", rec, "-o", ck, "--mass-maps", "2", "--quiet", *TINY])
+    assert rc == 0, err
+    wm = load_world_model(ck)
+    assert wm.encoder.config()["mass_maps"] == 2 and wm.encoder.mass is not None
+    with Recording.open(rec) as r:
+        z = wm.encode(r.column("pixels")[:5])
+    assert z.shape == (5, 8) and np.isfinite(z).all()
+    rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", "--mass-maps", "-1", *TINY])
+    one_line_error(rc, err, "--mass-maps must be at least 0", command="train")
+
+
 def test_train_cnn_recipe_stays_reachable_and_refuses_keypoint_options(rec, tmp_path):
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--plot", tmp_path / "p.png"])
     one_line_error(rc, err, "--plot", "only for --encoder keypoint", command="train")
+    rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--mass-maps", "2"])
+    one_line_error(rc, err, "--mass-maps", "only for --encoder keypoint", command="train")
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--quiet", *TINY])
     assert rc == 0, err
     assert type(load_checkpoint(tmp_path / "ck").encoder).__name__ == "CNNEncoder"

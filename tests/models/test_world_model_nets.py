@@ -160,3 +160,89 @@ def test_shipped_checkpoint_loads_through_the_public_names():
     assert out.shape == (2, wm.latent_dim) and torch.isfinite(out).all()
     ck = load_checkpoint(DEFAULT_CHECKPOINT)
     assert ck.config.get("frameskip") == 5 and ck.meta["frameskip"] == 5 and "decoder" in ck.components
+
+
+# --------------------------------------------------------------------------- mass maps (moments up to order 3)
+
+
+def _t_mask(size: int, angle: float, centre=(0.1, -0.05)) -> np.ndarray:
+    """A T (bar 0.5 x 0.12, stem 0.12 x 0.4 below it) rotated by ``angle`` about ``centre``, as a 0/1 mask."""
+    g = np.linspace(-1.0, 1.0, size)
+    X, Y = np.meshgrid(g, g)  # X along columns, Y along rows
+    c, s = np.cos(angle), np.sin(angle)
+    u = c * (X - centre[0]) + s * (Y - centre[1])  # body frame
+    v = -s * (X - centre[0]) + c * (Y - centre[1])
+    bar = (np.abs(u) <= 0.25) & (v >= -0.12) & (v <= 0.0)
+    stem = (np.abs(u) <= 0.06) & (v > 0.0) & (v <= 0.4)
+    return (bar | stem).astype(np.float32)
+
+
+def _binary_mass(maps: int = 1):
+    """A MassMoments whose map is the input itself (1x1 conv, weight 1), with a gain that makes it 0/1."""
+    from jlaw_gtsam.models.encoder import MassMoments
+
+    mm = MassMoments(1, maps)
+    with torch.no_grad():
+        mm.conv.weight.fill_(1.0)
+        mm.conv.bias.zero_()
+        mm.gain.fill_(400.0)
+        mm.offset.zero_()
+    return mm
+
+
+def test_mass_moments_match_the_moments_of_the_mask():
+    mask = _t_mask(64, 0.7)
+    with torch.no_grad():
+        f = _binary_mass()(torch.as_tensor(mask)[None, None]).numpy()[0]
+    g = np.linspace(-1.0, 1.0, 64)
+    X, Y = np.meshgrid(g, g)
+    p = mask / mask.sum()
+    mx, my = (p * X).sum(), (p * Y).sum()
+    dx, dy = (X - mx) / 0.1, (Y - my) / 0.1
+    want = [mx, my] + [(p * dx**a * dy**b).sum() for a, b in ((2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3))]
+    np.testing.assert_allclose(f, want, rtol=1e-3, atol=1e-4)
+
+
+def test_third_mass_moments_turn_with_the_body():
+    """The spin-1 part of the third moments, (m30 + m12, m21 + m03), rotates with the shape: it carries the
+    angle over the full circle, which the second moments (angle modulo 180 degrees) cannot."""
+    mm = _binary_mass()
+    angles = np.linspace(-np.pi, np.pi, 9)[:-1]
+    with torch.no_grad():
+        f = torch.cat([mm(torch.as_tensor(_t_mask(128, a))[None, None]) for a in angles]).numpy()
+    v = np.c_[f[:, 5] + f[:, 7], f[:, 6] + f[:, 8]]
+    norms = np.linalg.norm(v, axis=1)
+    assert norms.min() > 0.3 * norms.max() > 0
+    turned = np.unwrap(np.arctan2(v[:, 1], v[:, 0]) - angles)
+    assert np.ptp(turned) < 0.15  # the vector's direction is the body's angle plus a constant
+    # the second moments repeat after a half turn, so they cannot tell a from a + pi
+    with torch.no_grad():
+        a, b = (mm(torch.as_tensor(_t_mask(128, t))[None, None]).numpy()[0] for t in (0.4, 0.4 + np.pi))
+    np.testing.assert_allclose(a[2:5], b[2:5], atol=0.05 * np.abs(a[2:5]).max())
+    assert np.linalg.norm(a[5:] + b[5:]) < 0.1 * np.linalg.norm(a[5:])  # the third moments change sign
+
+
+def test_keypoint_encoder_with_mass_maps_shapes_and_round_trip():
+    torch.manual_seed(0)
+    enc = build_encoder({**TINY_KP, "mass_maps": 3})
+    assert enc.config()["mass_maps"] == 3 and enc.parts == [(0, 4), (4, 8)]
+    # the soft head reads 4 soft maps' coordinates and moments plus 9 features per mass map
+    assert enc.head_b.in_features == 2 * 4 + 3 * 4 + 9 * 3
+    pix = np.random.default_rng(0).integers(0, 256, (3, 24, 24, 3), dtype=np.uint8)
+    z = enc(pix)
+    assert z.shape == (3, 8) and torch.isfinite(z).all()
+    again = build_encoder(enc.config())
+    again.load_state_dict(enc.state_dict())
+    torch.testing.assert_close(again(pix), z)
+    # without mass maps the config has no mass keys (older checkpoints load), and the mass layers are built
+    # last, so the layers both encoders share draw the same initial weights from one seed
+    torch.manual_seed(0)
+    plain = build_encoder(TINY_KP)
+    assert "mass_maps" not in plain.config()
+    shared = {k: v for k, v in plain.state_dict().items() if not k.startswith("head_b")}
+    mine = enc.state_dict()
+    assert all(torch.equal(v, mine[k]) for k, v in shared.items())
+    with pytest.raises(JlawError, match="mass_maps"):
+        build_encoder({**TINY_KP, "mass_maps": -1})
+    with pytest.raises(JlawError, match="mass_kernel"):
+        build_encoder({**TINY_KP, "mass_maps": 2, "mass_kernel": 2})
