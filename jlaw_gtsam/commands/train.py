@@ -100,8 +100,9 @@ def register(sub) -> None:
         "--mass-maps",
         type=int,
         default=0,
-        help="keypoint: also this many mass maps whose moments up to order 3 join the soft part of the latent, so "
-        "that the block's angle can be represented (default 0)",
+        help="keypoint: also this many colour-class mass maps (centres fitted by k-means on training frames) whose "
+        "centroids and moments up to order 3 join the soft part of the latent, so that the block's angle can be "
+        "represented (default 0)",
     )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")

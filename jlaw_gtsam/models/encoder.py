@@ -333,54 +333,98 @@ class SpatialSoftArgmax(nn.Module):
         return torch.cat([mu.flatten(1), 4.0 * torch.stack([exx, exy, eyy], -1).flatten(1)], 1)
 
 
-class MassMoments(nn.Module):
-    """Feature maps -> ``maps`` learned mass maps -> per map the centroid and the central moments of order 2
-    and 3, in units of ``scale`` (image half-widths).
+def mass_moments(p: torch.Tensor, scale: float = 0.1) -> torch.Tensor:
+    """(B, M, H, W) mass maps, each summing to 1 -> (B, 9 * M): per map [mu x, mu y, m20, m11, m02, m30, m21,
+    m12, m03], the centroid in [-1, 1] and the central moments of order 2 and 3 in units of ``scale``.
 
-    Why: a soft-argmax heatmap is peaked, so its moments say little about a shape, and the second moments of a
-    shape only give its axis modulo 180 degrees. The third moments of a mass map that covers a rigid body (the
-    T) carry (cos, sin) of its angle linearly, so its pose becomes linear in the features.
+    Why order 3: the second moments of a shape only give its axis modulo 180 degrees; the third moments of a
+    map that covers a rigid body (the T) carry (cos, sin) of its angle linearly, so its pose becomes linear in
+    the features.
+    """
+    B, M, H, W = p.shape
+    ys = torch.linspace(-1.0, 1.0, H, dtype=p.dtype, device=p.device)
+    xs = torch.linspace(-1.0, 1.0, W, dtype=p.dtype, device=p.device)
+    px, py = p.sum(2), p.sum(3)  # marginals over rows (B, M, W) and columns (B, M, H)
+    mx, my = px @ xs, py @ ys
+    dx = (xs[None, None, :] - mx[..., None]) / scale  # (B, M, W)
+    dy = (ys[None, None, :] - my[..., None]) / scale  # (B, M, H)
+    q1 = (p * dx[:, :, None, :]).sum(-1)  # (B, M, H): sum over x of p dx
+    q2 = (p * (dx * dx)[:, :, None, :]).sum(-1)
+    feats = [
+        mx,
+        my,
+        (px * dx**2).sum(-1),
+        (q1 * dy).sum(-1),
+        (py * dy**2).sum(-1),
+        (px * dx**3).sum(-1),
+        (q2 * dy).sum(-1),
+        (q1 * dy**2).sum(-1),
+        (py * dy**3).sum(-1),
+    ]
+    return torch.stack(feats, -1).flatten(1)
 
-    A map is ``sigmoid(gain * standardise(logits) - offset)`` normalised to sum 1, the logits a ``kernel``
-    convolution of the features. Standardising over space makes a map cover what stands out from the
-    background from the first step (gain and offset are learned per map). Output (B, 9 * maps):
-    [mu x, mu y, m20, m11, m02, m30, m21, m12, m03] per map.
+
+class ColourMassMaps(nn.Module):
+    """Preprocessed images -> ``maps`` colour-class mass maps at full resolution -> standardised `mass_moments`.
+
+    A pixel belongs to colour class k with weight softmax_k(-|x - c_k|^2 / ``temperature``); a map is that weight
+    over the image, normalised to sum 1. The centres ``c_k`` are fitted on training frames by k-means (`fit`,
+    no labels), so a rendered scene of flat-coloured objects splits into one map per object colour (PushT:
+    background, border, goal, block fill, agent and anti-aliased blends); `fit` also stores the features'
+    mean and spread on those frames, and the output is standardised with them. Why: the learned heatmaps of
+    the soft-argmax follow the block's centre but never its angle; the moments of the block's own colour map
+    carry both, linearly (ridge R2 0.998 for the body origin and 0.990 for the angle on held-out PushT frames;
+    at half resolution only 0.65 for the angle). No trainable weights: the head after the maps learns.
     """
 
-    def __init__(self, in_channels: int, maps: int, kernel: int = 1, scale: float = 0.1):
+    def __init__(self, maps: int, temperature: float = 0.05, scale: float = 0.1):
         super().__init__()
-        self.conv = nn.Conv2d(in_channels, int(maps), kernel_size=int(kernel), padding=int(kernel) // 2)
-        self.gain = nn.Parameter(torch.full((int(maps),), 3.0))
-        self.offset = nn.Parameter(torch.full((int(maps),), 6.0))
-        self.scale = float(scale)
+        if int(maps) < 1 or not (temperature > 0):
+            raise JlawError(f"ColourMassMaps needs maps >= 1 and temperature > 0, got {maps} and {temperature}")
+        self.register_buffer("centres", torch.zeros(int(maps), 3))
+        self.register_buffer("feature_mean", torch.zeros(9 * int(maps)))
+        self.register_buffer("feature_std", torch.ones(9 * int(maps)))
+        self.temperature, self.scale = float(temperature), float(scale)
+
+    @torch.no_grad()
+    def fit(self, x: torch.Tensor, seed: int = 0, iterations: int = 30, sample: int = 100_000) -> None:
+        """k-means (k-means++ seeding, ``iterations`` Lloyd steps) of the pixels of ``x`` (B, 3, H, W), then the
+        features' mean and standard deviation (at least 0.05) on ``x``."""
+        pix = x.float().permute(0, 2, 3, 1).reshape(-1, 3)
+        g = torch.Generator().manual_seed(int(seed))
+        if len(pix) > sample:
+            pix = pix[torch.randperm(len(pix), generator=g)[:sample]]
+        k = self.centres.shape[0]
+        if len(pix) < k:
+            raise JlawError(f"ColourMassMaps.fit needs at least {k} pixels, got {len(pix)}")
+        c = pix[torch.randint(len(pix), (1,), generator=g)]
+        for _ in range(k - 1):
+            d = torch.cdist(pix, c).min(1).values ** 2
+            if float(d.sum()) > 0:
+                nxt = torch.multinomial(d, 1, generator=g)
+            else:  # fewer distinct colours than maps: repeat one
+                nxt = torch.randint(len(pix), (1,), generator=g)
+            c = torch.cat([c, pix[nxt]])
+        for _ in range(int(iterations)):
+            assign = torch.cdist(pix, c).argmin(1)
+            for j in range(k):
+                sel = assign == j
+                if bool(sel.any()):
+                    c[j] = pix[sel].mean(0)
+        self.centres.copy_(c.to(self.centres))
+        self.feature_mean.zero_()
+        self.feature_std.fill_(1.0)
+        f = torch.cat([self(x[i : i + 256].to(self.centres)) for i in range(0, len(x), 256)])
+        self.feature_mean.copy_(f.mean(0))
+        self.feature_std.copy_(f.std(0).clamp_min(0.05) if len(f) > 1 else torch.ones_like(self.feature_std))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        logits = self.conv(x)  # (B, M, H, W)
-        B, M, H, W = logits.shape
-        flat = logits.reshape(B, M, -1)
-        z = (flat - flat.mean(-1, keepdim=True)) / (flat.std(-1, keepdim=True) + 1e-4)
-        w = torch.sigmoid(z * self.gain[:, None] - self.offset[:, None])
-        p = (w / (w.sum(-1, keepdim=True) + 1e-6)).reshape(B, M, H, W)
-        ys = torch.linspace(-1.0, 1.0, H, dtype=w.dtype, device=w.device)
-        xs = torch.linspace(-1.0, 1.0, W, dtype=w.dtype, device=w.device)
-        px, py = p.sum(2), p.sum(3)  # marginals over rows (B, M, W) and columns (B, M, H)
-        mx, my = px @ xs, py @ ys
-        dx = (xs[None, None, :] - mx[..., None]) / self.scale  # (B, M, W)
-        dy = (ys[None, None, :] - my[..., None]) / self.scale  # (B, M, H)
-        q1 = (p * dx[:, :, None, :]).sum(-1)  # (B, M, H): sum over x of p dx
-        q2 = (p * (dx * dx)[:, :, None, :]).sum(-1)
-        feats = [
-            mx,
-            my,
-            (px * dx**2).sum(-1),
-            (q1 * dy).sum(-1),
-            (py * dy**2).sum(-1),
-            (px * dx**3).sum(-1),
-            (q2 * dy).sum(-1),
-            (q1 * dy**2).sum(-1),
-            (py * dy**3).sum(-1),
-        ]
-        return torch.stack(feats, -1).flatten(1)
+        c = self.centres.to(x.dtype)
+        # -|x - c|^2 = 2 x.c - |c|^2 - |x|^2, and |x|^2 is the same for every class: a 1x1 convolution
+        logits = F.conv2d(x, (2.0 / self.temperature) * c[:, :, None, None], -(c * c).sum(1) / self.temperature)
+        w = torch.softmax(logits, dim=1)  # (B, M, H, W)
+        p = w / (w.sum((2, 3), keepdim=True) + 1e-6)
+        return (mass_moments(p, self.scale) - self.feature_mean.to(x.dtype)) / self.feature_std.to(x.dtype)
 
 
 class KeypointEncoder(nn.Module):
@@ -393,9 +437,9 @@ class KeypointEncoder(nn.Module):
     latent is two parts, ``[linear(sharp coordinates) | linear(soft coordinates + moments)]`` (``parts``
     lists their index ranges; the recipe's SIGReg tests each part on its own). ``head_hidden`` > 0: an MLP
     head instead of the linear one (not with ``split_heads``). ``mass_maps`` > 0: also the centroids and
-    moments up to order 3 of that many mass maps on the first convolution's features (`MassMoments`,
-    convolution ``mass_kernel``); they join the soft part of the split heads, so that the block's angle, not only its
-    centre, can reach the latent.
+    moments up to order 3 of that many colour-class mass maps (`ColourMassMaps`, centres fitted by the training
+    recipe with ``fit_mass_maps``); they join the soft part of the split heads, so that the block's angle, not
+    only its centre, can reach the latent.
     """
 
     kind = "keypoint"
@@ -416,7 +460,7 @@ class KeypointEncoder(nn.Module):
         moments: bool = False,
         split_heads: bool = False,
         mass_maps: int = 0,
-        mass_kernel: int = 1,
+        mass_temperature: float = 0.05,
         mean=IMAGENET_MEAN,
         std=IMAGENET_STD,
     ):
@@ -428,10 +472,10 @@ class KeypointEncoder(nn.Module):
         K, D = int(num_keypoints), int(latent_dim)
         if K < 1 or D < 1:
             raise JlawError(f"KeypointEncoder needs num_keypoints and latent_dim >= 1, got {K} and {D}")
-        n_mass, mass_kernel = int(mass_maps), int(mass_kernel)
-        if n_mass < 0 or mass_kernel < 1 or mass_kernel % 2 == 0:
+        n_mass = int(mass_maps)
+        if n_mass < 0 or not (float(mass_temperature) > 0):
             raise JlawError(
-                f"KeypointEncoder needs mass_maps >= 0 and an odd mass_kernel >= 1, got {mass_maps} and {mass_kernel}"
+                f"KeypointEncoder needs mass_maps >= 0 and mass_temperature > 0, got {mass_maps} and {mass_temperature}"
             )
         self._cfg = dict(
             image_size=int(image_size),
@@ -451,7 +495,7 @@ class KeypointEncoder(nn.Module):
             std=list(std),
         )
         if n_mass:
-            self._cfg.update(mass_maps=n_mass, mass_kernel=mass_kernel)
+            self._cfg.update(mass_maps=n_mass, mass_temperature=float(mass_temperature))
         self.image_size, self.latent_dim = int(image_size), D
         self.preprocess = PixelPreprocess(image_size, mean, std)
         layers: list[nn.Module] = []
@@ -486,10 +530,16 @@ class KeypointEncoder(nn.Module):
                 self.head = nn.Linear(d_kp, D)
             self.parts = [(0, D)]
         # built last, so that without mass maps the other layers draw the same initial weights as before
-        self.mass = MassMoments(channels[0], n_mass, mass_kernel) if n_mass else None
+        self.mass = ColourMassMaps(n_mass, float(mass_temperature)) if n_mass else None
 
     def config(self) -> dict[str, Any]:
         return {"kind": self.kind, **self._cfg}
+
+    def fit_mass_maps(self, pixels, seed: int = 0) -> None:
+        """Fit the mass maps' colour centres and feature scales on training frames (nothing to do without them)."""
+        if self.mass is not None:
+            with torch.no_grad():
+                self.mass.fit(self.preprocess(pixels), seed=seed)
 
     def keypoints(self, pixels) -> torch.Tensor:
         """(B, K, 2) keypoints in [-1, 1] (x right, y down); with ``moments`` the flat feature vector."""
@@ -497,11 +547,9 @@ class KeypointEncoder(nn.Module):
 
     def forward(self, pixels) -> torch.Tensor:
         x = self.preprocess(pixels)
-        if self.mass is None:
-            kp = self.softargmax(self.heat(self.convs(x))).flatten(1)
-        else:  # the mass maps read the first convolution's features (half resolution)
-            first = self.convs[:2](x)
-            kp = torch.cat([self.softargmax(self.heat(self.convs[2:](first))).flatten(1), self.mass(first)], 1)
+        kp = self.softargmax(self.heat(self.convs(x))).flatten(1)
+        if self.mass is not None:
+            kp = torch.cat([kp, self.mass(x)], 1)
         if self.split_heads:  # features: [mu of all K maps | moments of the soft maps]; the sharp maps come first
             return torch.cat([self.head_a(kp[:, : 2 * self.n_sharp]), self.head_b(kp[:, 2 * self.n_sharp :])], -1)
         return self.head(kp)

@@ -307,6 +307,12 @@ def train_pusht_world_model(
             action_dim=data["action"].shape[1], encoder=enc_cfg, predictor=pred_cfg, frameskip=k, seed=cfg.seed
         )
         model.predictor.set_action_stats(mean, std)
+        if getattr(model.encoder, "mass", None) is not None:  # colour centres and feature scales, from the data
+            rows = np.sort(
+                np.random.default_rng(cfg.seed).choice(n_rows := len(data["pixels"]), min(400, n_rows), False)
+            )
+            model.encoder.fit_mass_maps(data["pixels"][rows], seed=cfg.seed)
+            say(f"mass maps: {model.encoder.mass.centres.shape[0]} colour centres fitted on {len(rows)} frames")
         for held in val_sets:
             if held["action"].shape[1] != data["action"].shape[1]:
                 raise JlawError(

@@ -177,49 +177,78 @@ def _t_mask(size: int, angle: float, centre=(0.1, -0.05)) -> np.ndarray:
     return (bar | stem).astype(np.float32)
 
 
-def _binary_mass(maps: int = 1):
-    """A MassMoments whose map is the input itself (1x1 conv, weight 1), with a gain that makes it 0/1."""
-    from jlaw_gtsam.models.encoder import MassMoments
-
-    mm = MassMoments(1, maps)
-    with torch.no_grad():
-        mm.conv.weight.fill_(1.0)
-        mm.conv.bias.zero_()
-        mm.gain.fill_(400.0)
-        mm.offset.zero_()
-    return mm
-
-
-def test_mass_moments_match_the_moments_of_the_mask():
-    mask = _t_mask(64, 0.7)
-    with torch.no_grad():
-        f = _binary_mass()(torch.as_tensor(mask)[None, None]).numpy()[0]
-    g = np.linspace(-1.0, 1.0, 64)
+def _moments_of(mask: np.ndarray) -> np.ndarray:
+    """The 9 features of `mass_moments` for a 0/1 mask, computed directly in numpy."""
+    g = np.linspace(-1.0, 1.0, mask.shape[0])
     X, Y = np.meshgrid(g, g)
     p = mask / mask.sum()
     mx, my = (p * X).sum(), (p * Y).sum()
     dx, dy = (X - mx) / 0.1, (Y - my) / 0.1
-    want = [mx, my] + [(p * dx**a * dy**b).sum() for a, b in ((2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3))]
-    np.testing.assert_allclose(f, want, rtol=1e-3, atol=1e-4)
+    return np.array(
+        [mx, my] + [(p * dx**a * dy**b).sum() for a, b in ((2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3))]
+    )
+
+
+def _mass(mask: np.ndarray) -> np.ndarray:
+    from jlaw_gtsam.models.encoder import mass_moments
+
+    p = torch.as_tensor(mask / mask.sum(), dtype=torch.float64)[None, None]
+    return mass_moments(p).numpy()[0]
+
+
+def test_mass_moments_match_the_moments_of_the_mask():
+    mask = _t_mask(64, 0.7)
+    np.testing.assert_allclose(_mass(mask), _moments_of(mask), rtol=1e-9, atol=1e-12)
 
 
 def test_third_mass_moments_turn_with_the_body():
     """The spin-1 part of the third moments, (m30 + m12, m21 + m03), rotates with the shape: it carries the
     angle over the full circle, which the second moments (angle modulo 180 degrees) cannot."""
-    mm = _binary_mass()
     angles = np.linspace(-np.pi, np.pi, 9)[:-1]
-    with torch.no_grad():
-        f = torch.cat([mm(torch.as_tensor(_t_mask(128, a))[None, None]) for a in angles]).numpy()
+    f = np.stack([_mass(_t_mask(128, a)) for a in angles])
     v = np.c_[f[:, 5] + f[:, 7], f[:, 6] + f[:, 8]]
     norms = np.linalg.norm(v, axis=1)
     assert norms.min() > 0.3 * norms.max() > 0
     turned = np.unwrap(np.arctan2(v[:, 1], v[:, 0]) - angles)
     assert np.ptp(turned) < 0.15  # the vector's direction is the body's angle plus a constant
     # the second moments repeat after a half turn, so they cannot tell a from a + pi
-    with torch.no_grad():
-        a, b = (mm(torch.as_tensor(_t_mask(128, t))[None, None]).numpy()[0] for t in (0.4, 0.4 + np.pi))
+    a, b = _mass(_t_mask(128, 0.4)), _mass(_t_mask(128, 0.4 + np.pi))
     np.testing.assert_allclose(a[2:5], b[2:5], atol=0.05 * np.abs(a[2:5]).max())
     assert np.linalg.norm(a[5:] + b[5:]) < 0.1 * np.linalg.norm(a[5:])  # the third moments change sign
+
+
+def _scene(angle: float, size: int = 48) -> np.ndarray:
+    """White background, a slate T and a blue square: flat colours, uint8 (size, size, 3)."""
+    img = np.full((size, size, 3), 255, np.uint8)
+    img[_t_mask(size, angle) > 0] = (143, 163, 184)
+    img[4:9, 30:35] = (65, 105, 225)
+    return img
+
+
+def test_colour_mass_maps_find_the_colours_and_give_the_moments_of_each_object():
+    from jlaw_gtsam.models.encoder import PixelPreprocess
+
+    pre = PixelPreprocess(48)
+    frames = np.stack([_scene(a) for a in np.linspace(0, 3, 6)])
+    enc = build_encoder({**TINY_KP, "image_size": 48, "mass_maps": 3})
+    enc.fit_mass_maps(frames, seed=1)
+    mm = enc.mass
+    from jlaw_gtsam.models.encoder import IMAGENET_MEAN, IMAGENET_STD
+
+    rgb = np.array([[255, 255, 255], [143, 163, 184], [65, 105, 225]]) / 255.0
+    want = torch.as_tensor((rgb - np.array(IMAGENET_MEAN)) / np.array(IMAGENET_STD), dtype=torch.float32)
+    got = mm.centres
+    order = [int(torch.cdist(w[None], got).argmin()) for w in want]
+    assert sorted(order) == [0, 1, 2]
+    torch.testing.assert_close(got[order], want, atol=1e-4, rtol=0)
+    # fit standardised the features on the frames
+    with torch.no_grad():
+        f = mm(pre(frames)).reshape(6, 3, 9)
+    assert abs(float(f.mean())) < 1e-4
+    # un-standardised, the T's map gives the T's moments
+    with torch.no_grad():
+        raw = (mm(pre(_scene(0.9)[None])) * mm.feature_std + mm.feature_mean).reshape(3, 9)[order[1]].double()
+    np.testing.assert_allclose(raw.numpy(), _moments_of(_t_mask(48, 0.9)), rtol=0, atol=2e-3)
 
 
 def test_keypoint_encoder_with_mass_maps_shapes_and_round_trip():
@@ -229,10 +258,11 @@ def test_keypoint_encoder_with_mass_maps_shapes_and_round_trip():
     # the soft head reads 4 soft maps' coordinates and moments plus 9 features per mass map
     assert enc.head_b.in_features == 2 * 4 + 3 * 4 + 9 * 3
     pix = np.random.default_rng(0).integers(0, 256, (3, 24, 24, 3), dtype=np.uint8)
+    enc.fit_mass_maps(pix)
     z = enc(pix)
     assert z.shape == (3, 8) and torch.isfinite(z).all()
     again = build_encoder(enc.config())
-    again.load_state_dict(enc.state_dict())
+    again.load_state_dict(enc.state_dict())  # the fitted centres and feature scales are buffers of the state
     torch.testing.assert_close(again(pix), z)
     # without mass maps the config has no mass keys (older checkpoints load), and the mass layers are built
     # last, so the layers both encoders share draw the same initial weights from one seed
@@ -244,5 +274,5 @@ def test_keypoint_encoder_with_mass_maps_shapes_and_round_trip():
     assert all(torch.equal(v, mine[k]) for k, v in shared.items())
     with pytest.raises(JlawError, match="mass_maps"):
         build_encoder({**TINY_KP, "mass_maps": -1})
-    with pytest.raises(JlawError, match="mass_kernel"):
-        build_encoder({**TINY_KP, "mass_maps": 2, "mass_kernel": 2})
+    with pytest.raises(JlawError, match="mass_temperature"):
+        build_encoder({**TINY_KP, "mass_maps": 2, "mass_temperature": 0.0})
