@@ -102,7 +102,14 @@ def register(sub) -> None:
         default=0,
         help="keypoint: also this many colour-class mass maps (centres fitted by k-means on training frames) whose "
         "centroids and moments up to order 3 join the soft part of the latent, so that the block's angle can be "
-        "represented (default 0)",
+        "represented (default 0; the shipped checkpoint: 8)",
+    )
+    q.add_argument(
+        "--mass-keep",
+        type=int,
+        default=4,
+        help="keypoint: how many of the mass maps, those whose centroids move most on the training frames, enter "
+        "the latent as a third part of 9 dimensions each (default 4; --latent-dim must exceed 9 x this by 2)",
     )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
@@ -198,6 +205,13 @@ def run_pusht(args) -> int:
         raise JlawError(f"--latent-dim must be at least {2 if keypoint else 1}, got {args.latent_dim}")
     if args.mass_maps < 0:
         raise JlawError(f"--mass-maps must be at least 0, got {args.mass_maps}")
+    if args.mass_keep < 1:
+        raise JlawError(f"--mass-keep must be at least 1, got {args.mass_keep}")
+    if args.mass_maps and args.latent_dim < 9 * min(args.mass_keep, args.mass_maps) + 2:
+        raise JlawError(
+            f"--latent-dim {args.latent_dim} is too small for {min(args.mass_keep, args.mass_maps)} mass maps "
+            f"(9 dimensions each, plus 2): give at least {9 * min(args.mass_keep, args.mass_maps) + 2}"
+        )
     if keypoint:
         cfg = _recipe_config(args)
     else:
@@ -238,7 +252,12 @@ def run_pusht(args) -> int:
             out,
             val=args.val,
             config=cfg,
-            encoder={"image_size": image_size, "latent_dim": args.latent_dim, "mass_maps": args.mass_maps},
+            encoder={
+                "image_size": image_size,
+                "latent_dim": args.latent_dim,
+                "mass_maps": args.mass_maps,
+                "mass_keep": args.mass_keep,
+            },
             decoder_steps=args.decoder_steps,
             split_seed=args.split_seed,
             threads=args.threads,
@@ -336,6 +355,7 @@ def _refuse_keypoint_options(args) -> None:
             ("--stop-if-no-gain", args.stop_if_no_gain, False),
             ("--seg-len", args.seg_len, 5),
             ("--mass-maps", args.mass_maps, 0),
+            ("--mass-keep", args.mass_keep, 4),
             ("--rollout", args.rollout, 4),
             ("--sigreg", args.sigreg, 0.02),
             ("--sigreg-mode", args.sigreg_mode, "both"),

@@ -377,19 +377,29 @@ class ColourMassMaps(nn.Module):
     at half resolution only 0.65 for the angle). No trainable weights: the head after the maps learns.
     """
 
-    def __init__(self, maps: int, temperature: float = 0.05, scale: float = 0.1):
+    def __init__(self, maps: int, keep: int | None = None, temperature: float = 0.05, scale: float = 0.1):
         super().__init__()
-        if int(maps) < 1 or not (temperature > 0):
-            raise JlawError(f"ColourMassMaps needs maps >= 1 and temperature > 0, got {maps} and {temperature}")
+        keep = int(maps) if keep is None else int(keep)
+        if int(maps) < 1 or not 1 <= keep <= int(maps) or not (temperature > 0):
+            raise JlawError(
+                f"ColourMassMaps needs maps >= 1, 1 <= keep <= maps and temperature > 0, got {maps}, {keep} and "
+                f"{temperature}"
+            )
         self.register_buffer("centres", torch.zeros(int(maps), 3))
-        self.register_buffer("feature_mean", torch.zeros(9 * int(maps)))
-        self.register_buffer("feature_std", torch.ones(9 * int(maps)))
+        self.register_buffer("keep_index", torch.arange(keep))
+        self.register_buffer("feature_mean", torch.zeros(9 * keep))
+        self.register_buffer("feature_std", torch.ones(9 * keep))
         self.temperature, self.scale = float(temperature), float(scale)
+
+    @property
+    def out_features(self) -> int:
+        return 9 * int(self.keep_index.numel())
 
     @torch.no_grad()
     def fit(self, x: torch.Tensor, seed: int = 0, iterations: int = 30, sample: int = 100_000) -> None:
-        """k-means (k-means++ seeding, ``iterations`` Lloyd steps) of the pixels of ``x`` (B, 3, H, W), then the
-        features' mean and standard deviation (at least 0.05) on ``x``."""
+        """k-means (k-means++ seeding, ``iterations`` Lloyd steps) of the pixels of ``x`` (B, 3, H, W); then the
+        ``keep`` maps whose centroids move most over ``x`` (the scene's movable objects; the background, the
+        border and the goal stay put) and the mean and standard deviation (at least 0.05) of their features."""
         pix = x.float().permute(0, 2, 3, 1).reshape(-1, 3)
         g = torch.Generator().manual_seed(int(seed))
         if len(pix) > sample:
@@ -412,19 +422,29 @@ class ColourMassMaps(nn.Module):
                 if bool(sel.any()):
                     c[j] = pix[sel].mean(0)
         self.centres.copy_(c.to(self.centres))
-        self.feature_mean.zero_()
-        self.feature_std.fill_(1.0)
-        f = torch.cat([self(x[i : i + 256].to(self.centres)) for i in range(0, len(x), 256)])
+        every = torch.cat([self.moments(x[i : i + 256].to(self.centres)) for i in range(0, len(x), 256)])
+        every = every.reshape(len(x), k, 9)
+        spread = every[:, :, :2].std(0).mean(1) if len(x) > 1 else torch.zeros(k)
+        keep = torch.sort(torch.argsort(spread, descending=True)[: self.keep_index.numel()]).values
+        self.keep_index.copy_(keep)
+        f = every[:, keep].reshape(len(x), -1)
         self.feature_mean.copy_(f.mean(0))
         self.feature_std.copy_(f.std(0).clamp_min(0.05) if len(f) > 1 else torch.ones_like(self.feature_std))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def moments(self, x: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
+        """Un-standardised `mass_moments` of the maps ``index`` (default: all)."""
         c = self.centres.to(x.dtype)
         # -|x - c|^2 = 2 x.c - |c|^2 - |x|^2, and |x|^2 is the same for every class: a 1x1 convolution
         logits = F.conv2d(x, (2.0 / self.temperature) * c[:, :, None, None], -(c * c).sum(1) / self.temperature)
         w = torch.softmax(logits, dim=1)  # (B, M, H, W)
+        if index is not None:
+            w = w[:, index]
         p = w / (w.sum((2, 3), keepdim=True) + 1e-6)
-        return (mass_moments(p, self.scale) - self.feature_mean.to(x.dtype)) / self.feature_std.to(x.dtype)
+        return mass_moments(p, self.scale)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        f = self.moments(x, self.keep_index)
+        return (f - self.feature_mean.to(x.dtype)) / self.feature_std.to(x.dtype)
 
 
 class KeypointEncoder(nn.Module):
@@ -436,10 +456,12 @@ class KeypointEncoder(nn.Module):
     ``SpatialSoftArgmax``; ``moments``: the soft maps' second moments as extra features. ``split_heads``: the
     latent is two parts, ``[linear(sharp coordinates) | linear(soft coordinates + moments)]`` (``parts``
     lists their index ranges; the recipe's SIGReg tests each part on its own). ``head_hidden`` > 0: an MLP
-    head instead of the linear one (not with ``split_heads``). ``mass_maps`` > 0: also the centroids and
-    moments up to order 3 of that many colour-class mass maps (`ColourMassMaps`, centres fitted by the training
-    recipe with ``fit_mass_maps``); they join the soft part of the split heads, so that the block's angle, not
-    only its centre, can reach the latent.
+    head instead of the linear one (not with ``split_heads``). ``mass_maps`` > 0 (with ``split_heads``): ``mass_maps``
+    colour-class mass maps (`ColourMassMaps`, fitted by the training recipe with ``fit_mass_maps``), of which
+    the ``mass_keep`` that move most give their standardised centroids and moments up to order 3 as a third
+    latent part of 9 x ``mass_keep`` dimensions (through a square linear head that starts as the identity; the
+    other two parts share the rest of ``latent_dim``). Why: the block's angle, which no soft-argmax feature
+    carries, is linear in those moments, and a head narrower than them loses it.
     """
 
     kind = "keypoint"
@@ -460,6 +482,7 @@ class KeypointEncoder(nn.Module):
         moments: bool = False,
         split_heads: bool = False,
         mass_maps: int = 0,
+        mass_keep: int = 4,
         mass_temperature: float = 0.05,
         mean=IMAGENET_MEAN,
         std=IMAGENET_STD,
@@ -473,9 +496,17 @@ class KeypointEncoder(nn.Module):
         if K < 1 or D < 1:
             raise JlawError(f"KeypointEncoder needs num_keypoints and latent_dim >= 1, got {K} and {D}")
         n_mass = int(mass_maps)
-        if n_mass < 0 or not (float(mass_temperature) > 0):
+        n_keep = min(int(mass_keep), n_mass)
+        d_mass = 9 * n_keep
+        if n_mass < 0 or not (float(mass_temperature) > 0) or (n_mass and int(mass_keep) < 1):
             raise JlawError(
-                f"KeypointEncoder needs mass_maps >= 0 and mass_temperature > 0, got {mass_maps} and {mass_temperature}"
+                f"KeypointEncoder needs mass_maps >= 0, mass_keep >= 1 and mass_temperature > 0, got {mass_maps}, "
+                f"{mass_keep} and {mass_temperature}"
+            )
+        if n_mass and (not split_heads or D - d_mass < 2):
+            raise JlawError(
+                f"mass_maps needs split_heads and latent_dim >= 9 x mass_keep + 2 (got split_heads {split_heads}, "
+                f"latent_dim {D}, mass_keep {n_keep})"
             )
         self._cfg = dict(
             image_size=int(image_size),
@@ -495,7 +526,7 @@ class KeypointEncoder(nn.Module):
             std=list(std),
         )
         if n_mass:
-            self._cfg.update(mass_maps=n_mass, mass_temperature=float(mass_temperature))
+            self._cfg.update(mass_maps=n_mass, mass_keep=n_keep, mass_temperature=float(mass_temperature))
         self.image_size, self.latent_dim = int(image_size), D
         self.preprocess = PixelPreprocess(image_size, mean, std)
         layers: list[nn.Module] = []
@@ -510,7 +541,7 @@ class KeypointEncoder(nn.Module):
         self.softargmax = SpatialSoftArgmax(size, size, init_temperature, normalize_heatmaps, sharp_keypoints, moments)
         self.feature_size = size
         n_sharp = (K if sharp_keypoints < 0 else int(sharp_keypoints)) if normalize_heatmaps else 0
-        d_kp = 2 * K + (3 * (K - n_sharp) if moments else 0) + 9 * n_mass
+        d_kp = 2 * K + (3 * (K - n_sharp) if moments else 0)
         self.split_heads, self.n_sharp = bool(split_heads), n_sharp
         if self.split_heads:
             if not (normalize_heatmaps and 0 < n_sharp < K) or head_hidden > 0 or D < 2:
@@ -519,10 +550,11 @@ class KeypointEncoder(nn.Module):
                     f"and latent_dim >= 2 (got sharp_keypoints {sharp_keypoints}, num_keypoints {K}, "
                     f"head_hidden {head_hidden}, latent_dim {D})"
                 )
-            half = D // 2
+            D_ab = D - d_mass
+            half = D_ab // 2
             self.head_a = nn.Linear(2 * n_sharp, half)
-            self.head_b = nn.Linear(d_kp - 2 * n_sharp, D - half)
-            self.parts = [(0, half), (half, D)]
+            self.head_b = nn.Linear(d_kp - 2 * n_sharp, D_ab - half)
+            self.parts = [(0, half), (half, D_ab)] + ([(D_ab, D)] if d_mass else [])
         else:
             if head_hidden > 0:
                 self.head = nn.Sequential(nn.Linear(d_kp, int(head_hidden)), nn.GELU(), nn.Linear(int(head_hidden), D))
@@ -530,7 +562,12 @@ class KeypointEncoder(nn.Module):
                 self.head = nn.Linear(d_kp, D)
             self.parts = [(0, D)]
         # built last, so that without mass maps the other layers draw the same initial weights as before
-        self.mass = ColourMassMaps(n_mass, float(mass_temperature)) if n_mass else None
+        self.mass = ColourMassMaps(n_mass, n_keep, float(mass_temperature)) if n_mass else None
+        if n_mass:
+            self.head_c = nn.Linear(d_mass, d_mass)
+            with torch.no_grad():
+                self.head_c.weight.copy_(torch.eye(d_mass))
+                self.head_c.bias.zero_()
 
     def config(self) -> dict[str, Any]:
         return {"kind": self.kind, **self._cfg}
@@ -548,10 +585,11 @@ class KeypointEncoder(nn.Module):
     def forward(self, pixels) -> torch.Tensor:
         x = self.preprocess(pixels)
         kp = self.softargmax(self.heat(self.convs(x))).flatten(1)
-        if self.mass is not None:
-            kp = torch.cat([kp, self.mass(x)], 1)
         if self.split_heads:  # features: [mu of all K maps | moments of the soft maps]; the sharp maps come first
-            return torch.cat([self.head_a(kp[:, : 2 * self.n_sharp]), self.head_b(kp[:, 2 * self.n_sharp :])], -1)
+            parts = [self.head_a(kp[:, : 2 * self.n_sharp]), self.head_b(kp[:, 2 * self.n_sharp :])]
+            if self.mass is not None:
+                parts.append(self.head_c(self.mass(x)))
+            return torch.cat(parts, -1)
         return self.head(kp)
 
 

@@ -68,13 +68,17 @@ def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_pa
     from jlaw_gtsam.models import load_world_model
 
     ck = tmp_path / "ck"
-    rc, _, err = cli(["train", "pusht", rec, "-o", ck, "--mass-maps", "2", "--quiet", *TINY])
+    rc, _, err = cli(["train", "pusht", rec, "-o", ck, "--mass-maps", "3", "--mass-keep", "2", "--quiet", *TINY])
+    one_line_error(rc, err, "--latent-dim 8 is too small for 2 mass maps", "at least 20", command="train")
+    args = ["train", "pusht", rec, "-o", ck, "--mass-maps", "3", "--mass-keep", "2", "--quiet", *TINY]
+    rc, _, err = cli([*args, "--latent-dim", "24"])
     assert rc == 0, err
     wm = load_world_model(ck)
-    assert wm.encoder.config()["mass_maps"] == 2 and wm.encoder.mass is not None
+    cfg = wm.encoder.config()
+    assert cfg["mass_maps"] == 3 and cfg["mass_keep"] == 2 and wm.encoder.parts[-1] == (6, 24)
     with Recording.open(rec) as r:
         z = wm.encode(r.column("pixels")[:5])
-    assert z.shape == (5, 8) and np.isfinite(z).all()
+    assert z.shape == (5, 24) and np.isfinite(z).all()
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", "--mass-maps", "-1", *TINY])
     one_line_error(rc, err, "--mass-maps must be at least 0", command="train")
 

@@ -230,7 +230,7 @@ def test_colour_mass_maps_find_the_colours_and_give_the_moments_of_each_object()
 
     pre = PixelPreprocess(48)
     frames = np.stack([_scene(a) for a in np.linspace(0, 3, 6)])
-    enc = build_encoder({**TINY_KP, "image_size": 48, "mass_maps": 3})
+    enc = build_encoder({**TINY_KP, "image_size": 48, "latent_dim": 31, "mass_maps": 3, "mass_keep": 3})
     enc.fit_mass_maps(frames, seed=1)
     mm = enc.mass
     from jlaw_gtsam.models.encoder import IMAGENET_MEAN, IMAGENET_STD
@@ -253,26 +253,55 @@ def test_colour_mass_maps_find_the_colours_and_give_the_moments_of_each_object()
 
 def test_keypoint_encoder_with_mass_maps_shapes_and_round_trip():
     torch.manual_seed(0)
-    enc = build_encoder({**TINY_KP, "mass_maps": 3})
-    assert enc.config()["mass_maps"] == 3 and enc.parts == [(0, 4), (4, 8)]
-    # the soft head reads 4 soft maps' coordinates and moments plus 9 features per mass map
-    assert enc.head_b.in_features == 2 * 4 + 3 * 4 + 9 * 3
-    pix = np.random.default_rng(0).integers(0, 256, (3, 24, 24, 3), dtype=np.uint8)
-    enc.fit_mass_maps(pix)
-    z = enc(pix)
-    assert z.shape == (3, 8) and torch.isfinite(z).all()
-    again = build_encoder(enc.config())
-    again.load_state_dict(enc.state_dict())  # the fitted centres and feature scales are buffers of the state
-    torch.testing.assert_close(again(pix), z)
+    enc = build_encoder({**TINY_KP, "latent_dim": 26, "mass_maps": 3, "mass_keep": 2})
+    cfg = enc.config()
+    assert cfg["mass_maps"] == 3 and cfg["mass_keep"] == 2
+    # the mass part (9 per kept map) comes last; the other two share the rest
+    assert enc.parts == [(0, 4), (4, 8), (8, 26)]
+    assert enc.head_b.in_features == 2 * 4 + 3 * 4 and enc.head_c.in_features == 18
+    frames = np.stack([_scene(a, 24) for a in np.linspace(0, 3, 5)])
+    enc.fit_mass_maps(frames)
+    z = enc(frames)
+    assert z.shape == (5, 26) and torch.isfinite(z).all()
+    # the mass part starts as the standardised moments themselves
+    with torch.no_grad():
+        torch.testing.assert_close(z[:, 8:], enc.mass(enc.preprocess(frames)))
+    again = build_encoder(cfg)
+    again.load_state_dict(enc.state_dict())  # the fitted centres, kept maps and feature scales are buffers
+    torch.testing.assert_close(again(frames), z)
     # without mass maps the config has no mass keys (older checkpoints load), and the mass layers are built
     # last, so the layers both encoders share draw the same initial weights from one seed
     torch.manual_seed(0)
-    plain = build_encoder(TINY_KP)
+    plain = build_encoder({**TINY_KP, "latent_dim": 26})
     assert "mass_maps" not in plain.config()
-    shared = {k: v for k, v in plain.state_dict().items() if not k.startswith("head_b")}
-    mine = enc.state_dict()
-    assert all(torch.equal(v, mine[k]) for k, v in shared.items())
-    with pytest.raises(JlawError, match="mass_maps"):
-        build_encoder({**TINY_KP, "mass_maps": -1})
+    torch.manual_seed(0)
+    fresh = build_encoder({**TINY_KP, "latent_dim": 26, "mass_maps": 3, "mass_keep": 2}).state_dict()
+    same = [k for k in plain.state_dict() if k.startswith(("convs", "heat", "softargmax"))]
+    assert same and all(torch.equal(plain.state_dict()[k], fresh[k]) for k in same)
     with pytest.raises(JlawError, match="mass_temperature"):
-        build_encoder({**TINY_KP, "mass_maps": 2, "mass_temperature": 0.0})
+        build_encoder({**TINY_KP, "latent_dim": 26, "mass_maps": 2, "mass_temperature": 0.0})
+    with pytest.raises(JlawError, match="latent_dim >= 9 x mass_keep"):
+        build_encoder({**TINY_KP, "mass_maps": 2})
+
+
+def test_colour_mass_maps_keep_the_maps_that_move():
+    """Of white background, a static green square, a moving T and a moving blue square, the two moving colour
+    classes are kept."""
+    from jlaw_gtsam.models.encoder import IMAGENET_MEAN, IMAGENET_STD, ColourMassMaps, PixelPreprocess
+
+    rng = np.random.default_rng(0)
+    frames = []
+    for _ in range(8):
+        img = np.full((48, 48, 3), 255, np.uint8)
+        img[20:28, 2:10] = (144, 238, 144)  # static
+        img[_t_mask(48, rng.uniform(-3, 3), centre=tuple(rng.uniform(-0.4, 0.4, 2))) > 0] = (143, 163, 184)
+        r, c = rng.integers(2, 40, 2)
+        img[r : r + 4, c : c + 4] = (65, 105, 225)
+        frames.append(img)
+    x = PixelPreprocess(48)(np.stack(frames))
+    mm = ColourMassMaps(4, keep=2)
+    mm.fit(x, seed=0)
+    rgb = (mm.centres.numpy() * np.array(IMAGENET_STD) + np.array(IMAGENET_MEAN)) * 255
+    kept = {tuple(int(v) for v in np.round(rgb[i])) for i in mm.keep_index.tolist()}
+    assert kept == {(143, 163, 184), (65, 105, 225)}
+    assert mm(x).shape == (8, 18) and mm.out_features == 18
