@@ -111,6 +111,13 @@ def register(sub) -> None:
         help="keypoint: how many of the mass maps, those whose centroids move most on the training frames, enter "
         "the latent as a third part of 9 dimensions each (default 4; --latent-dim must exceed 9 x this by 2)",
     )
+    q.add_argument(
+        "--mass-head",
+        choices=("linear", "fixed"),
+        default="linear",
+        help="keypoint: the mass part of the latent through a learned square head that starts as the identity "
+        "(linear, default) or the standardised moments as they are (fixed)",
+    )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
     q.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -257,6 +264,7 @@ def run_pusht(args) -> int:
                 "latent_dim": args.latent_dim,
                 "mass_maps": args.mass_maps,
                 "mass_keep": args.mass_keep,
+                "mass_head": args.mass_head,
             },
             decoder_steps=args.decoder_steps,
             split_seed=args.split_seed,
@@ -356,6 +364,7 @@ def _refuse_keypoint_options(args) -> None:
             ("--seg-len", args.seg_len, 5),
             ("--mass-maps", args.mass_maps, 0),
             ("--mass-keep", args.mass_keep, 4),
+            ("--mass-head", args.mass_head, "linear"),
             ("--rollout", args.rollout, 4),
             ("--sigreg", args.sigreg, 0.02),
             ("--sigreg-mode", args.sigreg_mode, "both"),

@@ -456,12 +456,14 @@ class KeypointEncoder(nn.Module):
     ``SpatialSoftArgmax``; ``moments``: the soft maps' second moments as extra features. ``split_heads``: the
     latent is two parts, ``[linear(sharp coordinates) | linear(soft coordinates + moments)]`` (``parts``
     lists their index ranges; the recipe's SIGReg tests each part on its own). ``head_hidden`` > 0: an MLP
-    head instead of the linear one (not with ``split_heads``). ``mass_maps`` > 0 (with ``split_heads``): ``mass_maps``
-    colour-class mass maps (`ColourMassMaps`, fitted by the training recipe with ``fit_mass_maps``), of which
-    the ``mass_keep`` that move most give their standardised centroids and moments up to order 3 as a third
-    latent part of 9 x ``mass_keep`` dimensions (through a square linear head that starts as the identity; the
-    other two parts share the rest of ``latent_dim``). Why: the block's angle, which no soft-argmax feature
-    carries, is linear in those moments, and a head narrower than them loses it.
+    head instead of the linear one (not with ``split_heads``).
+
+    ``mass_maps`` > 0 (with ``split_heads``): that many colour-class mass maps (`ColourMassMaps`, fitted by the
+    training recipe with ``fit_mass_maps``), of which the ``mass_keep`` that move most give their standardised
+    centroids and moments up to order 3 as a third latent part of 9 x ``mass_keep`` dimensions (``mass_head``
+    "linear": through a square linear head that starts as the identity; "fixed": as they are); the other two
+    parts share the rest of ``latent_dim``. Why: the block's angle, which no soft-argmax feature carries, is
+    linear in those moments, and a head narrower than them loses it.
     """
 
     kind = "keypoint"
@@ -484,6 +486,7 @@ class KeypointEncoder(nn.Module):
         mass_maps: int = 0,
         mass_keep: int = 4,
         mass_temperature: float = 0.05,
+        mass_head: str = "linear",
         mean=IMAGENET_MEAN,
         std=IMAGENET_STD,
     ):
@@ -503,6 +506,8 @@ class KeypointEncoder(nn.Module):
                 f"KeypointEncoder needs mass_maps >= 0, mass_keep >= 1 and mass_temperature > 0, got {mass_maps}, "
                 f"{mass_keep} and {mass_temperature}"
             )
+        if mass_head not in ("linear", "fixed"):
+            raise JlawError(f"mass_head must be 'linear' or 'fixed', got {mass_head!r}")
         if n_mass and (not split_heads or D - d_mass < 2):
             raise JlawError(
                 f"mass_maps needs split_heads and latent_dim >= 9 x mass_keep + 2 (got split_heads {split_heads}, "
@@ -526,7 +531,9 @@ class KeypointEncoder(nn.Module):
             std=list(std),
         )
         if n_mass:
-            self._cfg.update(mass_maps=n_mass, mass_keep=n_keep, mass_temperature=float(mass_temperature))
+            self._cfg.update(
+                mass_maps=n_mass, mass_keep=n_keep, mass_temperature=float(mass_temperature), mass_head=mass_head
+            )
         self.image_size, self.latent_dim = int(image_size), D
         self.preprocess = PixelPreprocess(image_size, mean, std)
         layers: list[nn.Module] = []
@@ -563,7 +570,8 @@ class KeypointEncoder(nn.Module):
             self.parts = [(0, D)]
         # built last, so that without mass maps the other layers draw the same initial weights as before
         self.mass = ColourMassMaps(n_mass, n_keep, float(mass_temperature)) if n_mass else None
-        if n_mass:
+        self.head_c = None
+        if n_mass and mass_head == "linear":
             self.head_c = nn.Linear(d_mass, d_mass)
             with torch.no_grad():
                 self.head_c.weight.copy_(torch.eye(d_mass))
@@ -588,7 +596,8 @@ class KeypointEncoder(nn.Module):
         if self.split_heads:  # features: [mu of all K maps | moments of the soft maps]; the sharp maps come first
             parts = [self.head_a(kp[:, : 2 * self.n_sharp]), self.head_b(kp[:, 2 * self.n_sharp :])]
             if self.mass is not None:
-                parts.append(self.head_c(self.mass(x)))
+                m = self.mass(x)
+                parts.append(m if self.head_c is None else self.head_c(m))
             return torch.cat(parts, -1)
         return self.head(kp)
 

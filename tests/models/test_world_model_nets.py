@@ -278,6 +278,14 @@ def test_keypoint_encoder_with_mass_maps_shapes_and_round_trip():
     fresh = build_encoder({**TINY_KP, "latent_dim": 26, "mass_maps": 3, "mass_keep": 2}).state_dict()
     same = [k for k in plain.state_dict() if k.startswith(("convs", "heat", "softargmax"))]
     assert same and all(torch.equal(plain.state_dict()[k], fresh[k]) for k in same)
+    # "fixed": the mass part is the standardised moments, with no weights of its own
+    fixed = build_encoder({**cfg, "mass_head": "fixed"})
+    fixed.fit_mass_maps(frames)
+    assert fixed.head_c is None and not any(k.startswith("head_c") for k in fixed.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(fixed(frames)[:, 8:], fixed.mass(fixed.preprocess(frames)))
+    with pytest.raises(JlawError, match="mass_head"):
+        build_encoder({**cfg, "mass_head": "mlp"})
     with pytest.raises(JlawError, match="mass_temperature"):
         build_encoder({**TINY_KP, "latent_dim": 26, "mass_maps": 2, "mass_temperature": 0.0})
     with pytest.raises(JlawError, match="latent_dim >= 9 x mass_keep"):
