@@ -118,6 +118,12 @@ def register(sub) -> None:
         help="keypoint: the mass part of the latent through a learned square head that starts as the identity "
         "(linear, default) or the standardised moments as they are (fixed)",
     )
+    q.add_argument(
+        "--mass-clip",
+        type=float,
+        default=3.0,
+        help="keypoint: bound the standardised mass-map features as c tanh(f / c) (default 3; 0: no bound)",
+    )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
     q.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -212,6 +218,8 @@ def run_pusht(args) -> int:
         raise JlawError(f"--latent-dim must be at least {2 if keypoint else 1}, got {args.latent_dim}")
     if args.mass_maps < 0:
         raise JlawError(f"--mass-maps must be at least 0, got {args.mass_maps}")
+    if not (args.mass_clip >= 0 and args.mass_clip < float("inf")):
+        raise JlawError(f"--mass-clip must be a finite number >= 0, got {args.mass_clip}")
     if args.mass_keep < 1:
         raise JlawError(f"--mass-keep must be at least 1, got {args.mass_keep}")
     if args.mass_maps and args.latent_dim < 9 * min(args.mass_keep, args.mass_maps) + 2:
@@ -265,6 +273,7 @@ def run_pusht(args) -> int:
                 "mass_maps": args.mass_maps,
                 "mass_keep": args.mass_keep,
                 "mass_head": args.mass_head,
+                "mass_clip": args.mass_clip,
             },
             decoder_steps=args.decoder_steps,
             split_seed=args.split_seed,
@@ -365,6 +374,7 @@ def _refuse_keypoint_options(args) -> None:
             ("--mass-maps", args.mass_maps, 0),
             ("--mass-keep", args.mass_keep, 4),
             ("--mass-head", args.mass_head, "linear"),
+            ("--mass-clip", args.mass_clip, 3.0),
             ("--rollout", args.rollout, 4),
             ("--sigreg", args.sigreg, 0.02),
             ("--sigreg-mode", args.sigreg_mode, "both"),

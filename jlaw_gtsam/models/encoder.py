@@ -368,16 +368,20 @@ class ColourMassMaps(nn.Module):
     """Preprocessed images -> ``maps`` colour-class mass maps at full resolution -> standardised `mass_moments`.
 
     A pixel belongs to colour class k with weight softmax_k(-|x - c_k|^2 / ``temperature``); a map is that weight
-    over the image, normalised to sum 1. The centres ``c_k`` are fitted on training frames by k-means (`fit`,
-    no labels), so a rendered scene of flat-coloured objects splits into one map per object colour (PushT:
-    background, border, goal, block fill, agent and anti-aliased blends); `fit` also stores the features'
-    mean and spread on those frames, and the output is standardised with them. Why: the learned heatmaps of
-    the soft-argmax follow the block's centre but never its angle; the moments of the block's own colour map
-    carry both, linearly (ridge R2 0.998 for the body origin and 0.990 for the angle on held-out PushT frames;
-    at half resolution only 0.65 for the angle). No trainable weights: the head after the maps learns.
+    over the image, normalised to sum 1. The centres ``c_k`` are fitted on training frames by k-means (`fit`, no
+    labels), so a rendered scene of flat-coloured objects splits into one map per object colour (PushT: background,
+    border, goal, block fill, agent and anti-aliased blends); `fit` also stores the features' mean and spread on
+    those frames, and the output is standardised with them and, with ``clip`` > 0, bounded as ``clip * tanh(f /
+    clip)`` (a T cut by the border made a few frames 30 deviations out, and they decided a linear probe's R2; with
+    clip 3 the angle's R2 went from -0.33 to 0.76 on a held-out family). Why: the learned heatmaps of the soft-
+    argmax follow the block's centre but never its angle; the moments of the block's own colour map carry both,
+    linearly (ridge R2 0.998 for the body origin and 0.990 for the angle on held-out PushT frames; at half
+    resolution only 0.65 for the angle). No trainable weights: the head after the maps learns.
     """
 
-    def __init__(self, maps: int, keep: int | None = None, temperature: float = 0.05, scale: float = 0.1):
+    def __init__(
+        self, maps: int, keep: int | None = None, temperature: float = 0.05, scale: float = 0.1, clip: float = 0.0
+    ):
         super().__init__()
         keep = int(maps) if keep is None else int(keep)
         if int(maps) < 1 or not 1 <= keep <= int(maps) or not (temperature > 0):
@@ -389,7 +393,9 @@ class ColourMassMaps(nn.Module):
         self.register_buffer("keep_index", torch.arange(keep))
         self.register_buffer("feature_mean", torch.zeros(9 * keep))
         self.register_buffer("feature_std", torch.ones(9 * keep))
-        self.temperature, self.scale = float(temperature), float(scale)
+        if not clip >= 0:
+            raise JlawError(f"ColourMassMaps clip must be >= 0, got {clip}")
+        self.temperature, self.scale, self.clip = float(temperature), float(scale), float(clip)
 
     @property
     def out_features(self) -> int:
@@ -444,7 +450,9 @@ class ColourMassMaps(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         f = self.moments(x, self.keep_index)
-        return (f - self.feature_mean.to(x.dtype)) / self.feature_std.to(x.dtype)
+        f = (f - self.feature_mean.to(x.dtype)) / self.feature_std.to(x.dtype)
+        # a shape cut by the image border, or a nearly empty map, gives moments far out; bound them smoothly
+        return self.clip * torch.tanh(f / self.clip) if self.clip > 0 else f
 
 
 class KeypointEncoder(nn.Module):
@@ -461,9 +469,9 @@ class KeypointEncoder(nn.Module):
     ``mass_maps`` > 0 (with ``split_heads``): that many colour-class mass maps (`ColourMassMaps`, fitted by the
     training recipe with ``fit_mass_maps``), of which the ``mass_keep`` that move most give their standardised
     centroids and moments up to order 3 as a third latent part of 9 x ``mass_keep`` dimensions (``mass_head``
-    "linear": through a square linear head that starts as the identity; "fixed": as they are); the other two
-    parts share the rest of ``latent_dim``. Why: the block's angle, which no soft-argmax feature carries, is
-    linear in those moments, and a head narrower than them loses it.
+    "linear": through a square linear head that starts as the identity; "fixed": as they are; ``mass_clip``: see
+    `ColourMassMaps`); the other two parts share the rest of ``latent_dim``. Why: the block's angle, which no soft-
+    argmax feature carries, is linear in those moments, and a head narrower than them loses it.
     """
 
     kind = "keypoint"
@@ -487,6 +495,7 @@ class KeypointEncoder(nn.Module):
         mass_keep: int = 4,
         mass_temperature: float = 0.05,
         mass_head: str = "linear",
+        mass_clip: float = 0.0,
         mean=IMAGENET_MEAN,
         std=IMAGENET_STD,
     ):
@@ -532,7 +541,11 @@ class KeypointEncoder(nn.Module):
         )
         if n_mass:
             self._cfg.update(
-                mass_maps=n_mass, mass_keep=n_keep, mass_temperature=float(mass_temperature), mass_head=mass_head
+                mass_maps=n_mass,
+                mass_keep=n_keep,
+                mass_temperature=float(mass_temperature),
+                mass_head=mass_head,
+                mass_clip=float(mass_clip),
             )
         self.image_size, self.latent_dim = int(image_size), D
         self.preprocess = PixelPreprocess(image_size, mean, std)
@@ -569,7 +582,7 @@ class KeypointEncoder(nn.Module):
                 self.head = nn.Linear(d_kp, D)
             self.parts = [(0, D)]
         # built last, so that without mass maps the other layers draw the same initial weights as before
-        self.mass = ColourMassMaps(n_mass, n_keep, float(mass_temperature)) if n_mass else None
+        self.mass = ColourMassMaps(n_mass, n_keep, float(mass_temperature), clip=float(mass_clip)) if n_mass else None
         self.head_c = None
         if n_mass and mass_head == "linear":
             self.head_c = nn.Linear(d_mass, d_mass)

@@ -313,3 +313,11 @@ def test_colour_mass_maps_keep_the_maps_that_move():
     kept = {tuple(int(v) for v in np.round(rgb[i])) for i in mm.keep_index.tolist()}
     assert kept == {(143, 163, 184), (65, 105, 225)}
     assert mm(x).shape == (8, 18) and mm.out_features == 18
+    # clip: c tanh(f / c) of the standardised features, bounded by c, close to f in the bulk
+    clipped = ColourMassMaps(4, keep=2, clip=1.5)
+    clipped.load_state_dict(mm.state_dict())
+    f, g = mm(x), clipped(x)
+    assert float(g.abs().max()) < 1.5 <= float(f.abs().max()) or float(f.abs().max()) < 1.5
+    torch.testing.assert_close(g, 1.5 * torch.tanh(f / 1.5))
+    with pytest.raises(JlawError, match="clip"):
+        ColourMassMaps(4, clip=-1.0)
