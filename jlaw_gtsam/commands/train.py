@@ -107,9 +107,10 @@ def register(sub) -> None:
     q.add_argument(
         "--mass-keep",
         type=int,
-        default=4,
-        help="keypoint: how many of the mass maps, those whose centroids move most on the training frames, enter "
-        "the latent as a third part of 9 dimensions each (default 4; --latent-dim must exceed 9 x this by 2)",
+        default=2,
+        help="keypoint: at most this many of the mass maps, those of the largest moving objects on the training "
+        "frames, enter the latent as a third part of 9 dimensions each (default 2; --latent-dim must exceed 9 x "
+        "this by 2)",
     )
     q.add_argument(
         "--mass-head",
@@ -372,7 +373,7 @@ def _refuse_keypoint_options(args) -> None:
             ("--stop-if-no-gain", args.stop_if_no_gain, False),
             ("--seg-len", args.seg_len, 5),
             ("--mass-maps", args.mass_maps, 0),
-            ("--mass-keep", args.mass_keep, 4),
+            ("--mass-keep", args.mass_keep, 2),
             ("--mass-head", args.mass_head, "linear"),
             ("--mass-clip", args.mass_clip, 3.0),
             ("--rollout", args.rollout, 4),

@@ -391,6 +391,7 @@ class ColourMassMaps(nn.Module):
             )
         self.register_buffer("centres", torch.zeros(int(maps), 3))
         self.register_buffer("keep_index", torch.arange(keep))
+        self.register_buffer("slot_used", torch.ones(keep))  # 0: no object large enough for this slot
         self.register_buffer("feature_mean", torch.zeros(9 * keep))
         self.register_buffer("feature_std", torch.ones(9 * keep))
         if not clip >= 0:
@@ -403,9 +404,11 @@ class ColourMassMaps(nn.Module):
 
     @torch.no_grad()
     def fit(self, x: torch.Tensor, seed: int = 0, iterations: int = 30, sample: int = 100_000) -> None:
-        """k-means (k-means++ seeding, ``iterations`` Lloyd steps) of the pixels of ``x`` (B, 3, H, W); then the
-        ``keep`` maps whose centroids move most over ``x`` (the scene's movable objects; the background, the
-        border and the goal stay put) and the mean and standard deviation (at least 0.05) of their features."""
+        """k-means (k-means++ seeding, ``iterations`` Lloyd steps) of the pixels of ``x`` (B, 3, H, W); then
+        the up to ``keep`` maps of the largest moving objects (a centroid spread over ``x`` of at least a
+        quarter of the largest, and a mass of at least a quarter of the largest moving one's: the background,
+        the border and the goal stay put, the agent is small; unused slots give 0) and the mean and standard
+        deviation (at least 0.05) of their features."""
         pix = x.float().permute(0, 2, 3, 1).reshape(-1, 3)
         g = torch.Generator().manual_seed(int(seed))
         if len(pix) > sample:
@@ -431,25 +434,43 @@ class ColourMassMaps(nn.Module):
         every = torch.cat([self.moments(x[i : i + 256].to(self.centres)) for i in range(0, len(x), 256)])
         every = every.reshape(len(x), k, 9)
         spread = every[:, :, :2].std(0).mean(1) if len(x) > 1 else torch.zeros(k)
-        keep = torch.sort(torch.argsort(spread, descending=True)[: self.keep_index.numel()]).values
+        share = torch.cat([self.weights(x[i : i + 256].to(self.centres)).mean((2, 3)) for i in range(0, len(x), 256)])
+        # moving: a centroid spread of at least a quarter of the largest (static classes move 20-40x less); large:
+        # a mass of at least a quarter of the largest moving class's (a small object, the 2-3 px agent, has
+        # moments made of pixelation noise). The largest such classes fill the slots, the rest stay 0.
+        mass = share.mean(0)
+        moving = spread >= 0.25 * spread.max()
+        large = moving & (mass >= 0.25 * mass[moving].max())
+        order = [int(j) for j in torch.argsort(torch.where(large, mass, torch.full_like(mass, -1.0)), descending=True)]
+        slots = self.keep_index.numel()
+        chosen = sorted(order[: min(slots, int(large.sum()))])
+        used = torch.zeros(slots)
+        used[: len(chosen)] = 1.0
+        keep = torch.tensor(chosen + [chosen[0]] * (slots - len(chosen)), dtype=self.keep_index.dtype)
         self.keep_index.copy_(keep)
+        self.slot_used.copy_(used)
         f = every[:, keep].reshape(len(x), -1)
-        self.feature_mean.copy_(f.mean(0))
-        self.feature_std.copy_(f.std(0).clamp_min(0.05) if len(f) > 1 else torch.ones_like(self.feature_std))
+        self.feature_mean.copy_(f.mean(0) * used.repeat_interleave(9))
+        std = f.std(0).clamp_min(0.05) if len(f) > 1 else torch.ones_like(self.feature_std)
+        self.feature_std.copy_(torch.where(used.repeat_interleave(9) > 0, std, torch.ones_like(std)))
 
-    def moments(self, x: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
-        """Un-standardised `mass_moments` of the maps ``index`` (default: all)."""
+    def weights(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, M, H, W) class weights of every pixel (they sum to 1 over the M classes)."""
         c = self.centres.to(x.dtype)
         # -|x - c|^2 = 2 x.c - |c|^2 - |x|^2, and |x|^2 is the same for every class: a 1x1 convolution
         logits = F.conv2d(x, (2.0 / self.temperature) * c[:, :, None, None], -(c * c).sum(1) / self.temperature)
-        w = torch.softmax(logits, dim=1)  # (B, M, H, W)
+        return torch.softmax(logits, dim=1)
+
+    def moments(self, x: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
+        """Un-standardised `mass_moments` of the maps ``index`` (default: all)."""
+        w = self.weights(x)
         if index is not None:
             w = w[:, index]
         p = w / (w.sum((2, 3), keepdim=True) + 1e-6)
         return mass_moments(p, self.scale)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        f = self.moments(x, self.keep_index)
+        f = self.moments(x, self.keep_index) * self.slot_used.to(x.dtype).repeat_interleave(9)
         f = (f - self.feature_mean.to(x.dtype)) / self.feature_std.to(x.dtype)
         # a shape cut by the image border, or a nearly empty map, gives moments far out; bound them smoothly
         return self.clip * torch.tanh(f / self.clip) if self.clip > 0 else f
@@ -467,7 +488,7 @@ class KeypointEncoder(nn.Module):
     head instead of the linear one (not with ``split_heads``).
 
     ``mass_maps`` > 0 (with ``split_heads``): that many colour-class mass maps (`ColourMassMaps`, fitted by the
-    training recipe with ``fit_mass_maps``), of which the ``mass_keep`` that move most give their standardised
+    training recipe with ``fit_mass_maps``), of which the ``mass_keep`` largest moving ones give their standardised
     centroids and moments up to order 3 as a third latent part of 9 x ``mass_keep`` dimensions (``mass_head``
     "linear": through a square linear head that starts as the identity; "fixed": as they are; ``mass_clip``: see
     `ColourMassMaps`); the other two parts share the rest of ``latent_dim``. Why: the block's angle, which no soft-
@@ -492,7 +513,7 @@ class KeypointEncoder(nn.Module):
         moments: bool = False,
         split_heads: bool = False,
         mass_maps: int = 0,
-        mass_keep: int = 4,
+        mass_keep: int = 2,
         mass_temperature: float = 0.05,
         mass_head: str = "linear",
         mass_clip: float = 0.0,

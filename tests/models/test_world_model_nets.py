@@ -241,13 +241,15 @@ def test_colour_mass_maps_find_the_colours_and_give_the_moments_of_each_object()
     order = [int(torch.cdist(w[None], got).argmin()) for w in want]
     assert sorted(order) == [0, 1, 2]
     torch.testing.assert_close(got[order], want, atol=1e-4, rtol=0)
+    # only the T moves: it takes the first slot, the other two stay empty
+    assert mm.keep_index[0] == order[1] and mm.slot_used.tolist() == [1.0, 0.0, 0.0]
     # fit standardised the features on the frames
     with torch.no_grad():
-        f = mm(pre(frames)).reshape(6, 3, 9)
-    assert abs(float(f.mean())) < 1e-4
+        f = mm(pre(frames))
+    assert abs(float(f.mean())) < 1e-4 and float(f[:, 9:].abs().max()) == 0.0
     # un-standardised, the T's map gives the T's moments
     with torch.no_grad():
-        raw = (mm(pre(_scene(0.9)[None])) * mm.feature_std + mm.feature_mean).reshape(3, 9)[order[1]].double()
+        raw = (mm(pre(_scene(0.9)[None])) * mm.feature_std + mm.feature_mean)[0, :9].double()
     np.testing.assert_allclose(raw.numpy(), _moments_of(_t_mask(48, 0.9)), rtol=0, atol=2e-3)
 
 
@@ -292,29 +294,35 @@ def test_keypoint_encoder_with_mass_maps_shapes_and_round_trip():
         build_encoder({**TINY_KP, "mass_maps": 2})
 
 
-def test_colour_mass_maps_keep_the_maps_that_move():
-    """Of white background, a static green square, a moving T and a moving blue square, the two moving colour
-    classes are kept."""
+def test_colour_mass_maps_keep_the_large_moving_objects():
+    """White background, a static green square, a moving T, a moving blue square and a moving 2 px red dot:
+    the T and the blue square are kept; the static square and the dot (too small: its moments are pixelation
+    noise) are not, and with a third slot it stays empty (zeros)."""
     from jlaw_gtsam.models.encoder import IMAGENET_MEAN, IMAGENET_STD, ColourMassMaps, PixelPreprocess
 
     rng = np.random.default_rng(0)
     frames = []
-    for _ in range(8):
+    for _ in range(12):
         img = np.full((48, 48, 3), 255, np.uint8)
         img[20:28, 2:10] = (144, 238, 144)  # static
         img[_t_mask(48, rng.uniform(-3, 3), centre=tuple(rng.uniform(-0.4, 0.4, 2))) > 0] = (143, 163, 184)
-        r, c = rng.integers(2, 40, 2)
-        img[r : r + 4, c : c + 4] = (65, 105, 225)
+        r, c = rng.integers(2, 38, 2)
+        img[r : r + 8, c : c + 8] = (65, 105, 225)
+        r, c = rng.integers(2, 44, 2)
+        img[r : r + 2, c : c + 2] = (220, 30, 30)
         frames.append(img)
     x = PixelPreprocess(48)(np.stack(frames))
-    mm = ColourMassMaps(4, keep=2)
+    mm = ColourMassMaps(5, keep=3)
     mm.fit(x, seed=0)
     rgb = (mm.centres.numpy() * np.array(IMAGENET_STD) + np.array(IMAGENET_MEAN)) * 255
-    kept = {tuple(int(v) for v in np.round(rgb[i])) for i in mm.keep_index.tolist()}
-    assert kept == {(143, 163, 184), (65, 105, 225)}
-    assert mm(x).shape == (8, 18) and mm.out_features == 18
+    used = mm.slot_used.numpy()
+    kept = {tuple(int(v) for v in np.round(rgb[i])) for i, u in zip(mm.keep_index.tolist(), used) if u}
+    assert kept == {(143, 163, 184), (65, 105, 225)} and used.tolist() == [1.0, 1.0, 0.0]
+    f = mm(x)
+    assert f.shape == (12, 27) and mm.out_features == 27
+    assert float(f[:, 18:].abs().max()) == 0.0 and float(f[:, [0, 1, 9, 10]].std(0).min()) > 0.5
     # clip: c tanh(f / c) of the standardised features, bounded by c, close to f in the bulk
-    clipped = ColourMassMaps(4, keep=2, clip=1.5)
+    clipped = ColourMassMaps(5, keep=3, clip=1.5)
     clipped.load_state_dict(mm.state_dict())
     f, g = mm(x), clipped(x)
     assert float(g.abs().max()) < 1.5 <= float(f.abs().max()) or float(f.abs().max()) < 1.5
