@@ -602,6 +602,9 @@ class KeypointEncoder(nn.Module):
             else:
                 self.head = nn.Linear(d_kp, D)
             self.parts = [(0, D)]
+        # the parts SIGReg should test: a fixed mass part has no weights, so its test is a constant that would
+        # only dilute the others' (each part's test is averaged)
+        self.regularized_parts = self.parts[:2] if (d_mass and mass_head == "fixed") else list(self.parts)
         # built last, so that without mass maps the other layers draw the same initial weights as before
         self.mass = ColourMassMaps(n_mass, n_keep, float(mass_temperature), clip=float(mass_clip)) if n_mass else None
         self.head_c = None

@@ -196,7 +196,8 @@ def rollout_loss(
     S, L = act.shape[0], act.shape[1] + 1
     D = model.encoder.latent_dim
     emb = model.encoder(pix).reshape(S, L, D)
-    reg = part_sigreg(emb, getattr(model.encoder, "parts", [(0, D)]), cfg.num_proj, cfg.sigreg_mode)
+    parts = getattr(model.encoder, "regularized_parts", getattr(model.encoder, "parts", [(0, D)]))
+    reg = part_sigreg(emb, parts, cfg.num_proj, cfg.sigreg_mode)
     cur = emb[:, :-1]
     losses = []
     for h in range(1, cfg.rollout + 1):

@@ -284,6 +284,8 @@ def test_keypoint_encoder_with_mass_maps_shapes_and_round_trip():
     fixed = build_encoder({**cfg, "mass_head": "fixed"})
     fixed.fit_mass_maps(frames)
     assert fixed.head_c is None and not any(k.startswith("head_c") for k in fixed.state_dict())
+    # SIGReg tests only the parts with weights (a fixed part's test is a constant that dilutes the others')
+    assert fixed.regularized_parts == fixed.parts[:2] and enc.regularized_parts == enc.parts
     with torch.no_grad():
         torch.testing.assert_close(fixed(frames)[:, 8:], fixed.mass(fixed.preprocess(frames)))
     with pytest.raises(JlawError, match="mass_head"):
