@@ -100,9 +100,9 @@ def register(sub) -> None:
         "--mass-maps",
         type=int,
         default=0,
-        help="keypoint: also this many colour-class mass maps (centres fitted by k-means on training frames) whose "
-        "centroids and moments up to order 3 join the soft part of the latent, so that the block's angle can be "
-        "represented (default 0; the shipped checkpoint: 8)",
+        help="keypoint: also this many colour-class mass maps (centres fitted by k-means on training frames); the "
+        "centroids and moments up to order 3 of the largest moving ones (--mass-keep) form a third latent part, so "
+        "that the block's angle can be represented (default 0, as the shipped checkpoint; docs/world_model.md)",
     )
     q.add_argument(
         "--mass-keep",

@@ -431,10 +431,14 @@ class ColourMassMaps(nn.Module):
                 if bool(sel.any()):
                     c[j] = pix[sel].mean(0)
         self.centres.copy_(c.to(self.centres))
-        every = torch.cat([self.moments(x[i : i + 256].to(self.centres)) for i in range(0, len(x), 256)])
-        every = every.reshape(len(x), k, 9)
+        moments, shares = [], []
+        for i in range(0, len(x), 256):  # the class weights of each chunk once, for its moments and its masses
+            w = self.weights(x[i : i + 256].to(self.centres))
+            moments.append(mass_moments(w / (w.sum((2, 3), keepdim=True) + 1e-6), self.scale))
+            shares.append(w.mean((2, 3)))
+        every = torch.cat(moments).reshape(len(x), k, 9)
         spread = every[:, :, :2].std(0).mean(1) if len(x) > 1 else torch.zeros(k)
-        share = torch.cat([self.weights(x[i : i + 256].to(self.centres)).mean((2, 3)) for i in range(0, len(x), 256)])
+        share = torch.cat(shares)
         # moving: a centroid spread of at least a quarter of the largest (static classes move 20-40x less); large:
         # a mass of at least a quarter of the largest moving class's (a small object, the 2-3 px agent, has
         # moments made of pixelation noise). The largest such classes fill the slots, the rest stay 0.
@@ -625,11 +629,14 @@ class KeypointEncoder(nn.Module):
 
     def keypoints(self, pixels) -> torch.Tensor:
         """(B, K, 2) keypoints in [-1, 1] (x right, y down); with ``moments`` the flat feature vector."""
-        return self.softargmax(self.heat(self.convs(self.preprocess(pixels))))
+        return self._keypoints(self.preprocess(pixels))
+
+    def _keypoints(self, x: torch.Tensor) -> torch.Tensor:
+        return self.softargmax(self.heat(self.convs(x)))
 
     def forward(self, pixels) -> torch.Tensor:
-        x = self.preprocess(pixels)
-        kp = self.softargmax(self.heat(self.convs(x))).flatten(1)
+        x = self.preprocess(pixels)  # once: the mass maps read it too
+        kp = self._keypoints(x).flatten(1)
         if self.split_heads:  # features: [mu of all K maps | moments of the soft maps]; the sharp maps come first
             parts = [self.head_a(kp[:, : 2 * self.n_sharp]), self.head_b(kp[:, 2 * self.n_sharp :])]
             if self.mass is not None:

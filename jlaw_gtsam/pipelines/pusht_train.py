@@ -308,9 +308,8 @@ def train_pusht_world_model(
         )
         model.predictor.set_action_stats(mean, std)
         if getattr(model.encoder, "mass", None) is not None:  # colour centres and feature scales, from the data
-            rows = np.sort(
-                np.random.default_rng(cfg.seed).choice(n_rows := len(data["pixels"]), min(400, n_rows), False)
-            )
+            n_rows = len(data["pixels"])
+            rows = np.sort(np.random.default_rng(cfg.seed).choice(n_rows, min(400, n_rows), replace=False))
             model.encoder.fit_mass_maps(data["pixels"][rows], seed=cfg.seed)
             say(f"mass maps: {model.encoder.mass.centres.shape[0]} colour centres fitted on {len(rows)} frames")
         for held in val_sets:
