@@ -117,6 +117,17 @@ def recording_convention(rec) -> ActionConvention:
     return infer_convention(rec.column("action"))
 
 
+def common_convention(conventions) -> ActionConvention:
+    """The one convention (name and scale) shared by several recordings; where each was read from may differ."""
+    conventions = list(conventions)
+    if not conventions:
+        raise JlawError("no recordings to take an action convention from")
+    if len({(c.name, c.scale) for c in conventions}) > 1:
+        names = sorted({c.describe() for c in conventions})
+        raise JlawError(f"the recordings use different action conventions: {names}")
+    return conventions[0]
+
+
 def contradiction(rec, convention: ActionConvention) -> str | None:
     """A sentence when a recording's stated convention disagrees with its values, else None."""
     if not convention.source.startswith("from the file"):
@@ -276,6 +287,7 @@ __all__ = [
     "ActionConvention",
     "infer_convention",
     "recording_convention",
+    "common_convention",
     "contradiction",
     "model_convention",
     "convention_meta",

@@ -10,6 +10,7 @@ Families (``FAMILIES``):
 - ``contact``  ContactPusher: picks a random point on the T's outline, goes round the block to a stand-off
   behind it and pushes through it in a random direction (within 70 deg of the inward normal), at a random
   speed, for a random length; sometimes chains pushes without backing off.
+- ``strike``   Striker: ContactPusher's pushes with a longer run-up at 15-45 px a step (fast contacts).
 - ``wander``   Wanderer: an Ornstein-Uhlenbeck target with random fast / slow regimes, mixed with
   random-waypoint legs (half of them aimed at the block): bumps the block, revisits places.
 - ``scripted`` the package's ScriptedPusher (push / orbit / push back / orbit) with per-episode speeds.
@@ -137,9 +138,11 @@ class ContactPusher(_Queued):
         max_angle_deg: float = 70.0,
         chain: float = 0.35,
         noise: float = 1.0,
+        standoff=(8.0, 40.0),
     ):
         super().__init__(seed)
         self.approach_speed, self.push_speed, self.push_len = approach_speed, push_speed, push_len
+        self.standoff = standoff
         self.max_angle, self.chain, self.noise = np.deg2rad(max_angle_deg), chain, noise
         self._chained = False
 
@@ -148,7 +151,7 @@ class ContactPusher(_Queued):
         agent, cog = state[:2], block_cog(state)
         p, n = outline_point(state, rng)
         d = _rot(rng.uniform(-self.max_angle, self.max_angle)) @ (-n)
-        stand = p - d * (AGENT_R + rng.uniform(8.0, 40.0))
+        stand = p - d * (AGENT_R + rng.uniform(*self.standoff))
         v_app = rng.uniform(*self.approach_speed)
         if self._chained:  # push again from where we are: straight to the new stand-off
             route = _line(agent, stand, v_app)
@@ -163,6 +166,25 @@ class ContactPusher(_Queued):
             if rng.uniform() < 0.3:  # idle a little
                 route += [route[-1]] * int(rng.integers(1, 8))
         self._queue += route
+
+
+class Striker(ContactPusher):
+    """ContactPusher's geometry at strike speed: a run-up from further back and fast pushes (15-45 px a step).
+
+    The block then moves fast and often, as it does when a user hits it; ``contact`` alone pushes at
+    3-18 px a step, and a world model trained on it misses fast contacts (docs/world_model.md).
+    """
+
+    def __init__(self, seed: int = 0, noise: float = 1.0):
+        super().__init__(
+            seed,
+            approach_speed=(10.0, 40.0),
+            push_speed=(15.0, 45.0),
+            push_len=(30.0, 120.0),
+            chain=0.5,
+            noise=noise,
+            standoff=(20.0, 80.0),
+        )
 
 
 class Wanderer(_Queued):
@@ -341,6 +363,7 @@ class SplineTeleop(_Queued):
 
 FAMILIES = {
     "contact": ContactPusher,
+    "strike": Striker,
     "wander": Wanderer,
     "scripted": VariedScripted,
     "goal": GoalPusher,
@@ -427,6 +450,7 @@ __all__ = [
     "format_mixture",
     "plan_episodes",
     "ContactPusher",
+    "Striker",
     "Wanderer",
     "VariedScripted",
     "GoalPusher",

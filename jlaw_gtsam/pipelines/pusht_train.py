@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.data.actions import contradiction, convention_meta, recording_convention
+from jlaw_gtsam.data.actions import common_convention, contradiction, convention_meta, recording_convention
 from jlaw_gtsam.data.recording import Recording
 from jlaw_gtsam.data.windows import Episode, split_episodes
 from jlaw_gtsam.models.checkpoint import save_checkpoint
@@ -288,10 +288,7 @@ def train_pusht_world_model(
                 val_sets.append(held)
                 cols = _episodes(cols, np.sort(split.train))
             parts.append(cols)
-        names = {c.describe() for c in conventions}
-        if len(names) > 1:
-            raise JlawError(f"the training recordings use different action conventions: {sorted(names)}")
-        convention = conventions[0]
+        convention = common_convention(conventions)
         say(f"actions: {convention.describe()}")
         for path in val:
             held, (_, odd) = _load_columns(path, require=("pixels", "action"))

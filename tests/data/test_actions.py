@@ -163,3 +163,18 @@ def test_action_stats_parsing(tmp_path):
     a = np.array([[0.0, 10.0], [2.0, 10.0], [np.nan, np.nan]])
     mean, std = fit_action_stats(a, 3)
     assert mean.tolist() == [1, 10] * 3 and std.tolist() == [1, 1e-8] * 3  # ddof 0; a constant dim clamped
+
+
+def test_recordings_agree_on_a_convention_whatever_it_was_read_from():
+    from jlaw_gtsam.data.actions import ActionConvention, common_convention
+
+    stated = ActionConvention(ABSOLUTE, None, "from the file attribute action_convention")
+    inferred = infer_convention(np.random.default_rng(1).uniform(20, 490, (50, 2)))
+    assert inferred.source != stated.source
+    assert common_convention([stated, inferred]).name == ABSOLUTE  # older files have no attribute: same convention
+    with pytest.raises(JlawError, match="different action conventions"):
+        common_convention([stated, ActionConvention(RELATIVE, 100.0)])
+    with pytest.raises(JlawError, match="different action conventions"):
+        common_convention([ActionConvention(RELATIVE, 100.0), ActionConvention(RELATIVE, 50.0)])
+    with pytest.raises(JlawError, match="no recordings"):
+        common_convention([])

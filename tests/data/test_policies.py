@@ -72,3 +72,34 @@ def test_planned_recording_stores_families_and_shards_partition_the_plan(tmp_pat
     assert sum(p.total_steps for p in parts) == whole.total_steps
     with pytest.raises(JlawError, match="policy mixture"):
         record_pusht(tmp_path / "x.h5", episodes=1, steps=5, obs_type="state", progress=False, lengths=(3, 4))
+
+
+def _speeds(path):
+    """Agent speed per step and block displacement over 5 steps (the world model's frameskip), real physics."""
+    with Recording.open(path, require=("state",)) as rec:
+        state, ep = rec.column("state"), rec.column("episode_idx")
+    same = ep[1:] == ep[:-1]
+    agent = np.linalg.norm(np.diff(state[:, :2], axis=0), axis=1)[same]
+    block = np.linalg.norm(state[5:, 2:4] - state[:-5, 2:4], axis=1)[ep[5:] == ep[:-5]]
+    return agent, block
+
+
+def test_strike_pushes_the_block_faster_and_more_often_than_contact(tmp_path):
+    kw = dict(episodes=6, seed=4, obs_type="state", progress=False, lengths=(150, 150))
+    record_pusht(tmp_path / "contact.h5", policy="contact", **kw)
+    record_pusht(tmp_path / "strike.h5", policy="strike", **kw)
+    (agent_c, block_c), (agent_s, block_s) = _speeds(tmp_path / "contact.h5"), _speeds(tmp_path / "strike.h5")
+    assert np.percentile(agent_s, 90) > 1.2 * np.percentile(agent_c, 90)
+    moving_c, moving_s = block_c > 1.0, block_s > 1.0
+    assert moving_s.mean() > 0.3  # it does hit the block
+    assert np.percentile(block_s[moving_s], 90) > 1.2 * np.percentile(block_c[moving_c], 90)
+
+
+def test_the_record_help_names_every_family(capsys):
+    from jlaw_gtsam.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["record", "pusht", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    listed = text.split("(families: ")[1].split(";")[0]
+    assert [f.strip() for f in listed.split(",")] == list(FAMILIES)
