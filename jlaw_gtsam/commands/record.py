@@ -39,8 +39,8 @@ def register(sub) -> None:
         metavar="MIX",
         help="a mixture of policy families, e.g. contact:0.45,wander:0.25,scripted:0.30 (families: "
         "contact, strike, wander, scripted, goal, jab, spline; jlaw_gtsam.data.policies): each episode "
-        "draws its family by weight; its length, reset seed and policy seed come from --seed. Default: the scripted pusher of "
-        "the description with --steps steps per episode",
+        "draws its family by weight; its length, reset seed and policy seed come from --seed. Default: "
+        "the scripted pusher of the description with --steps steps per episode",
     )
     q.add_argument(
         "--lengths",
