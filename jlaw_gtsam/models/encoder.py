@@ -407,8 +407,9 @@ class ColourMassMaps(nn.Module):
         """k-means (k-means++ seeding, ``iterations`` Lloyd steps) of the pixels of ``x`` (B, 3, H, W); then
         the up to ``keep`` maps of the largest moving objects (a centroid spread over ``x`` of at least a
         quarter of the largest, and a mass of at least a quarter of the largest moving one's: the background,
-        the border and the goal stay put, the agent is small; unused slots give 0) and the mean and standard
-        deviation (at least 0.05) of their features."""
+        the border and the goal stay put, the agent is small; a class whose centroid stays within a quarter of
+        its spread of a larger kept one's is the same object and is skipped; unused slots give 0) and the mean and
+        standard deviation (at least 0.05) of their features."""
         pix = x.float().permute(0, 2, 3, 1).reshape(-1, 3)
         g = torch.Generator().manual_seed(int(seed))
         if len(pix) > sample:
@@ -447,7 +448,17 @@ class ColourMassMaps(nn.Module):
         large = moving & (mass >= 0.25 * mass[moving].max())
         order = [int(j) for j in torch.argsort(torch.where(large, mass, torch.full_like(mass, -1.0)), descending=True)]
         slots = self.keep_index.numel()
-        chosen = sorted(order[: min(slots, int(large.sum()))])
+        # one object, one slot: a class whose centroid stays with a larger chosen one's (an object's second shade,
+        # its anti-aliased rim) is that object again, and its moments are mostly rim noise
+        centroid = every[:, :, :2]
+        chosen: list[int] = []
+        for j in order[: int(large.sum())]:
+            if len(chosen) == slots:
+                break
+            gap = [float((centroid[:, j] - centroid[:, i]).norm(dim=-1).mean()) for i in chosen]
+            if all(g >= 0.25 * float(min(spread[i], spread[j])) for g, i in zip(gap, chosen)):
+                chosen.append(j)
+        chosen = sorted(chosen)
         used = torch.zeros(slots)
         used[: len(chosen)] = 1.0
         keep = torch.tensor(chosen + [chosen[0]] * (slots - len(chosen)), dtype=self.keep_index.dtype)

@@ -308,7 +308,9 @@ def train_pusht_world_model(
             n_rows = len(data["pixels"])
             rows = np.sort(np.random.default_rng(cfg.seed).choice(n_rows, min(400, n_rows), replace=False))
             model.encoder.fit_mass_maps(data["pixels"][rows], seed=cfg.seed)
-            say(f"mass maps: {model.encoder.mass.centres.shape[0]} colour centres fitted on {len(rows)} frames")
+            mm = model.encoder.mass
+            kept = [int(i) for i, u in zip(mm.keep_index.tolist(), mm.slot_used.tolist()) if u]
+            say(f"mass maps: {mm.centres.shape[0]} colour centres fitted on {len(rows)} frames; kept {kept}")
         for held in val_sets:
             if held["action"].shape[1] != data["action"].shape[1]:
                 raise JlawError(

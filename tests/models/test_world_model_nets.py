@@ -331,3 +331,35 @@ def test_colour_mass_maps_keep_the_large_moving_objects():
     torch.testing.assert_close(g, 1.5 * torch.tanh(f / 1.5))
     with pytest.raises(JlawError, match="clip"):
         ColourMassMaps(4, clip=-1.0)
+
+
+def test_colour_mass_maps_give_one_object_one_slot():
+    """A T drawn in two shades (its body and a one-pixel rim of another colour, as anti-aliasing makes) and a
+    blue square that moves on its own: the rim's centroid stays with the body's, so it is the same object and
+    takes no slot; the square does."""
+    from jlaw_gtsam.models.encoder import IMAGENET_MEAN, IMAGENET_STD, ColourMassMaps, PixelPreprocess
+
+    rng = np.random.default_rng(1)
+    frames = []
+    for _ in range(16):
+        img = np.full((48, 48, 3), 255, np.uint8)
+        body = _t_mask(48, rng.uniform(-3, 3), centre=tuple(rng.uniform(-0.4, 0.4, 2))) > 0
+        grown = body.copy()
+        for axis in (0, 1):
+            for step in (-1, 1):
+                grown |= np.roll(body, step, axis=axis)
+        img[grown & ~body] = (100, 120, 140)
+        img[body] = (143, 163, 184)
+        r, c = rng.integers(2, 38, 2)
+        img[r : r + 8, c : c + 8] = (65, 105, 225)
+        frames.append(img)
+    x = PixelPreprocess(48)(np.stack(frames))
+    mm = ColourMassMaps(4, keep=3)
+    mm.fit(x, seed=0)
+    rgb = (mm.centres.numpy() * np.array(IMAGENET_STD) + np.array(IMAGENET_MEAN)) * 255
+    shades = sorted(tuple(int(v) for v in np.round(c)) for c in rgb)
+    assert (100, 120, 140) in shades and (143, 163, 184) in shades  # k-means did find both shades
+    used = mm.slot_used.numpy()
+    kept = {tuple(int(v) for v in np.round(rgb[i])) for i, u in zip(mm.keep_index.tolist(), used) if u}
+    assert len(kept) == 2 and (65, 105, 225) in kept and used.tolist() == [1.0, 1.0, 0.0]
+    assert (100, 120, 140) not in kept or (143, 163, 184) not in kept
