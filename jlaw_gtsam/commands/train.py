@@ -120,6 +120,12 @@ def register(sub) -> None:
         "(linear, default) or the standardised moments as they are (fixed)",
     )
     q.add_argument(
+        "--mass-merge",
+        action="store_true",
+        help="keypoint: a mass-map slot sums every colour class that moves with its object (the T's fill and "
+        "outline shades) instead of keeping its largest class alone",
+    )
+    q.add_argument(
         "--mass-clip",
         type=float,
         default=3.0,
@@ -275,6 +281,7 @@ def run_pusht(args) -> int:
                 "mass_keep": args.mass_keep,
                 "mass_head": args.mass_head,
                 "mass_clip": args.mass_clip,
+                "mass_merge": args.mass_merge,
             },
             decoder_steps=args.decoder_steps,
             split_seed=args.split_seed,
@@ -376,6 +383,7 @@ def _refuse_keypoint_options(args) -> None:
             ("--mass-keep", args.mass_keep, 2),
             ("--mass-head", args.mass_head, "linear"),
             ("--mass-clip", args.mass_clip, 3.0),
+            ("--mass-merge", args.mass_merge, False),
             ("--rollout", args.rollout, 4),
             ("--sigreg", args.sigreg, 0.02),
             ("--sigreg-mode", args.sigreg_mode, "both"),

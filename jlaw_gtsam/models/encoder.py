@@ -380,7 +380,13 @@ class ColourMassMaps(nn.Module):
     """
 
     def __init__(
-        self, maps: int, keep: int | None = None, temperature: float = 0.05, scale: float = 0.1, clip: float = 0.0
+        self,
+        maps: int,
+        keep: int | None = None,
+        temperature: float = 0.05,
+        scale: float = 0.1,
+        clip: float = 0.0,
+        merge: bool = False,
     ):
         super().__init__()
         keep = int(maps) if keep is None else int(keep)
@@ -390,7 +396,10 @@ class ColourMassMaps(nn.Module):
                 f"{temperature}"
             )
         self.register_buffer("centres", torch.zeros(int(maps), 3))
-        self.register_buffer("keep_index", torch.arange(keep))
+        self.register_buffer("keep_index", torch.arange(keep))  # each slot's largest class
+        self.merge = bool(merge)
+        if self.merge:  # (keep, maps): the classes whose maps a slot sums (the shades of one object)
+            self.register_buffer("members", torch.eye(keep, int(maps)))
         self.register_buffer("slot_used", torch.ones(keep))  # 0: no object large enough for this slot
         self.register_buffer("feature_mean", torch.zeros(9 * keep))
         self.register_buffer("feature_std", torch.ones(9 * keep))
@@ -408,7 +417,8 @@ class ColourMassMaps(nn.Module):
         the up to ``keep`` maps of the largest moving objects (a centroid spread over ``x`` of at least a
         quarter of the largest, and a mass of at least a quarter of the largest moving one's: the background,
         the border and the goal stay put, the agent is small; a class whose centroid stays within a quarter of
-        its spread of a larger kept one's is the same object and is skipped; unused slots give 0) and the mean and
+        its spread of a larger kept one's is the same object: with ``merge`` it joins that slot's map, else it is
+        skipped; unused slots give 0) and the mean and
         standard deviation (at least 0.05) of their features."""
         pix = x.float().permute(0, 2, 3, 1).reshape(-1, 3)
         g = torch.Generator().manual_seed(int(seed))
@@ -449,22 +459,35 @@ class ColourMassMaps(nn.Module):
         order = [int(j) for j in torch.argsort(torch.where(large, mass, torch.full_like(mass, -1.0)), descending=True)]
         slots = self.keep_index.numel()
         # one object, one slot: a class whose centroid stays with a larger chosen one's (an object's second shade,
-        # its anti-aliased rim) is that object again, and its moments are mostly rim noise
+        # its outline) is that object again; with ``merge`` it joins that slot's map, so the slot sees the whole
+        # object, else it is skipped
         centroid = every[:, :, :2]
-        chosen: list[int] = []
+        groups: list[list[int]] = []
         for j in order[: int(large.sum())]:
-            if len(chosen) == slots:
-                break
-            gap = [float((centroid[:, j] - centroid[:, i]).norm(dim=-1).mean()) for i in chosen]
-            if all(g >= 0.25 * float(min(spread[i], spread[j])) for g, i in zip(gap, chosen)):
-                chosen.append(j)
-        chosen = sorted(chosen)
+            same = [
+                g
+                for g in groups
+                if float((centroid[:, j] - centroid[:, g[0]]).norm(dim=-1).mean())
+                < 0.25 * float(min(spread[g[0]], spread[j]))
+            ]
+            if same:
+                if self.merge:
+                    same[0].append(j)
+            elif len(groups) < slots:
+                groups.append([j])
+        groups.sort(key=lambda g: g[0])
         used = torch.zeros(slots)
-        used[: len(chosen)] = 1.0
-        keep = torch.tensor(chosen + [chosen[0]] * (slots - len(chosen)), dtype=self.keep_index.dtype)
-        self.keep_index.copy_(keep)
+        used[: len(groups)] = 1.0
+        keep = [g[0] for g in groups] + [groups[0][0]] * (slots - len(groups))
+        self.keep_index.copy_(torch.tensor(keep, dtype=self.keep_index.dtype))
+        if self.merge:
+            members = torch.zeros_like(self.members)
+            for i, g in enumerate(groups):
+                members[i, g] = 1.0
+            members[len(groups) :] = members[0]  # unused slots repeat the first (their features are zeroed)
+            self.members.copy_(members)
         self.slot_used.copy_(used)
-        f = every[:, keep].reshape(len(x), -1)
+        f = torch.cat([self.slot_moments(x[i : i + 256].to(self.centres)) for i in range(0, len(x), 256)])
         self.feature_mean.copy_(f.mean(0) * used.repeat_interleave(9))
         std = f.std(0).clamp_min(0.05) if len(f) > 1 else torch.ones_like(self.feature_std)
         self.feature_std.copy_(torch.where(used.repeat_interleave(9) > 0, std, torch.ones_like(std)))
@@ -484,8 +507,15 @@ class ColourMassMaps(nn.Module):
         p = w / (w.sum((2, 3), keepdim=True) + 1e-6)
         return mass_moments(p, self.scale)
 
+    def slot_moments(self, x: torch.Tensor) -> torch.Tensor:
+        """Un-standardised `mass_moments` of each slot's map (with ``merge``, the sum of its classes' maps)."""
+        if not self.merge:
+            return self.moments(x, self.keep_index)
+        w = torch.einsum("bmhw,sm->bshw", self.weights(x), self.members.to(x.dtype))
+        return mass_moments(w / (w.sum((2, 3), keepdim=True) + 1e-6), self.scale)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        f = self.moments(x, self.keep_index) * self.slot_used.to(x.dtype).repeat_interleave(9)
+        f = self.slot_moments(x) * self.slot_used.to(x.dtype).repeat_interleave(9)
         f = (f - self.feature_mean.to(x.dtype)) / self.feature_std.to(x.dtype)
         # a shape cut by the image border, or a nearly empty map, gives moments far out; bound them smoothly
         return self.clip * torch.tanh(f / self.clip) if self.clip > 0 else f
@@ -506,7 +536,8 @@ class KeypointEncoder(nn.Module):
     training recipe with ``fit_mass_maps``), of which the ``mass_keep`` largest moving ones give their standardised
     centroids and moments up to order 3 as a third latent part of 9 x ``mass_keep`` dimensions (``mass_head``
     "linear": through a square linear head that starts as the identity; "fixed": as they are; ``mass_clip``: see
-    `ColourMassMaps`); the other two parts share the rest of ``latent_dim``. Why: the block's angle, which no soft-
+    `ColourMassMaps`; ``mass_merge``: a slot's map sums every class that moves with its object, as its fill and
+    outline shades); the other two parts share the rest of ``latent_dim``. Why: the block's angle, which no soft-
     argmax feature carries, is linear in those moments, and a head narrower than them loses it.
     """
 
@@ -532,6 +563,7 @@ class KeypointEncoder(nn.Module):
         mass_temperature: float = 0.05,
         mass_head: str = "linear",
         mass_clip: float = 0.0,
+        mass_merge: bool = False,
         mean=IMAGENET_MEAN,
         std=IMAGENET_STD,
     ):
@@ -583,6 +615,8 @@ class KeypointEncoder(nn.Module):
                 mass_head=mass_head,
                 mass_clip=float(mass_clip),
             )
+            if mass_merge:  # only then: older configs have no such key and keep one class per slot
+                self._cfg["mass_merge"] = True
         self.image_size, self.latent_dim = int(image_size), D
         self.preprocess = PixelPreprocess(image_size, mean, std)
         layers: list[nn.Module] = []
@@ -621,7 +655,11 @@ class KeypointEncoder(nn.Module):
         # only dilute the others' (each part's test is averaged)
         self.regularized_parts = self.parts[:2] if (d_mass and mass_head == "fixed") else list(self.parts)
         # built last, so that without mass maps the other layers draw the same initial weights as before
-        self.mass = ColourMassMaps(n_mass, n_keep, float(mass_temperature), clip=float(mass_clip)) if n_mass else None
+        self.mass = (
+            ColourMassMaps(n_mass, n_keep, float(mass_temperature), clip=float(mass_clip), merge=bool(mass_merge))
+            if n_mass
+            else None
+        )
         self.head_c = None
         if n_mass and mass_head == "linear":
             self.head_c = nn.Linear(d_mass, d_mass)

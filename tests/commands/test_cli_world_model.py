@@ -79,6 +79,12 @@ def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_pa
     with Recording.open(rec) as r:
         z = wm.encode(r.column("pixels")[:5])
     assert z.shape == (5, 24) and np.isfinite(z).all()
+    assert "mass_merge" not in cfg and "members" not in wm.encoder.mass.state_dict()
+    rc, _, err = cli([*args, "--latent-dim", "24", "--mass-merge", "-o", tmp_path / "merged"])
+    assert rc == 0, err
+    merged = load_world_model(tmp_path / "merged")
+    assert merged.encoder.config()["mass_merge"] is True and merged.encoder.mass.merge
+    assert merged.encoder.mass.members.shape == (2, 3) and float(merged.encoder.mass.members.sum()) >= 2
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", "--mass-maps", "-1", *TINY])
     one_line_error(rc, err, "--mass-maps must be at least 0", command="train")
 
@@ -88,6 +94,8 @@ def test_train_cnn_recipe_stays_reachable_and_refuses_keypoint_options(rec, tmp_
     one_line_error(rc, err, "--plot", "only for --encoder keypoint", command="train")
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--mass-maps", "2"])
     one_line_error(rc, err, "--mass-maps", "only for --encoder keypoint", command="train")
+    rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--mass-merge"])
+    one_line_error(rc, err, "--mass-merge", "only for --encoder keypoint", command="train")
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--quiet", *TINY])
     assert rc == 0, err
     assert type(load_checkpoint(tmp_path / "ck").encoder).__name__ == "CNNEncoder"

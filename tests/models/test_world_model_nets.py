@@ -334,32 +334,46 @@ def test_colour_mass_maps_keep_the_large_moving_objects():
 
 
 def test_colour_mass_maps_give_one_object_one_slot():
-    """A T drawn in two shades (its body and a one-pixel rim of another colour, as anti-aliasing makes) and a
-    blue square that moves on its own: the rim's centroid stays with the body's, so it is the same object and
-    takes no slot; the square does."""
+    """A T drawn in two shades (its body and a one-pixel outline of another colour, as the renderer draws it)
+    and a blue square that moves on its own: the outline's centroid stays with the body's, so both shades form
+    one slot whose map is the whole T; the square takes the second slot and the third stays empty."""
     from jlaw_gtsam.models.encoder import IMAGENET_MEAN, IMAGENET_STD, ColourMassMaps, PixelPreprocess
 
+    def grow(mask):
+        out = mask.copy()
+        for axis in (0, 1):
+            for step in (-1, 1):
+                out |= np.roll(mask, step, axis=axis)
+        return out
+
     rng = np.random.default_rng(1)
-    frames = []
+    frames, wholes = [], []
     for _ in range(16):
         img = np.full((48, 48, 3), 255, np.uint8)
         body = _t_mask(48, rng.uniform(-3, 3), centre=tuple(rng.uniform(-0.4, 0.4, 2))) > 0
-        grown = body.copy()
-        for axis in (0, 1):
-            for step in (-1, 1):
-                grown |= np.roll(body, step, axis=axis)
-        img[grown & ~body] = (100, 120, 140)
+        whole = grow(body)
+        img[whole & ~body] = (100, 120, 140)
         img[body] = (143, 163, 184)
         r, c = rng.integers(2, 38, 2)
         img[r : r + 8, c : c + 8] = (65, 105, 225)
+        whole[r : r + 8, c : c + 8] = False  # the square hides what it covers
         frames.append(img)
+        wholes.append(whole)
     x = PixelPreprocess(48)(np.stack(frames))
-    mm = ColourMassMaps(4, keep=3)
+    mm = ColourMassMaps(4, keep=3, merge=True)
     mm.fit(x, seed=0)
-    rgb = (mm.centres.numpy() * np.array(IMAGENET_STD) + np.array(IMAGENET_MEAN)) * 255
-    shades = sorted(tuple(int(v) for v in np.round(c)) for c in rgb)
-    assert (100, 120, 140) in shades and (143, 163, 184) in shades  # k-means did find both shades
-    used = mm.slot_used.numpy()
-    kept = {tuple(int(v) for v in np.round(rgb[i])) for i, u in zip(mm.keep_index.tolist(), used) if u}
-    assert len(kept) == 2 and (65, 105, 225) in kept and used.tolist() == [1.0, 1.0, 0.0]
-    assert (100, 120, 140) not in kept or (143, 163, 184) not in kept
+    rgb = [tuple(int(v) for v in np.round(c)) for c in (mm.centres.numpy() * IMAGENET_STD + IMAGENET_MEAN) * 255]
+    assert {(100, 120, 140), (143, 163, 184), (65, 105, 225)} <= set(rgb)  # k-means found both shades
+    assert mm.slot_used.tolist() == [1.0, 1.0, 0.0]
+    slots = [{rgb[m] for m in np.flatnonzero(row)} for row in mm.members.numpy()[:2]]
+    assert sorted(slots, key=len) == [{(65, 105, 225)}, {(100, 120, 140), (143, 163, 184)}]
+    t_slot = [i for i, s in enumerate(slots) if len(s) == 2][0]
+    with torch.no_grad():
+        raw = mm.slot_moments(x)[:, 9 * t_slot : 9 * t_slot + 9].double().numpy()
+    want = np.stack([_moments_of(w.astype(np.float64)) for w in wholes])
+    np.testing.assert_allclose(raw, want, rtol=0, atol=5e-3)  # the slot's moments are the whole T's
+    # without merge the outline is skipped: the T's slot is its larger shade alone
+    skip = ColourMassMaps(4, keep=3)
+    skip.fit(x, seed=0)
+    assert "members" not in skip.state_dict() and skip.slot_used.tolist() == [1.0, 1.0, 0.0]
+    assert {rgb[int(i)] for i in skip.keep_index[:2]} == {(143, 163, 184), (65, 105, 225)}
