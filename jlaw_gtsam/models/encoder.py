@@ -418,8 +418,7 @@ class ColourMassMaps(nn.Module):
         quarter of the largest, and a mass of at least a quarter of the largest moving one's: the background,
         the border and the goal stay put, the agent is small; a class whose centroid stays within a quarter of
         its spread of a larger kept one's is the same object: with ``merge`` it joins that slot's map, else it is
-        skipped; unused slots give 0) and the mean and
-        standard deviation (at least 0.05) of their features."""
+        skipped; unused slots give 0) and the mean and standard deviation (at least 0.05) of their features."""
         pix = x.float().permute(0, 2, 3, 1).reshape(-1, 3)
         g = torch.Generator().manual_seed(int(seed))
         if len(pix) > sample:
@@ -506,6 +505,13 @@ class ColourMassMaps(nn.Module):
             w = w[:, index]
         p = w / (w.sum((2, 3), keepdim=True) + 1e-6)
         return mass_moments(p, self.scale)
+
+    def slot_classes(self) -> list[list[int]]:
+        """The colour classes of each used slot (one each without ``merge``)."""
+        used = [i for i, u in enumerate(self.slot_used.tolist()) if u]
+        if not self.merge:
+            return [[int(self.keep_index[i])] for i in used]
+        return [[int(m) for m in self.members[i].nonzero().flatten()] for i in used]
 
     def slot_moments(self, x: torch.Tensor) -> torch.Tensor:
         """Un-standardised `mass_moments` of each slot's map (with ``merge``, the sum of its classes' maps)."""

@@ -309,8 +309,7 @@ def train_pusht_world_model(
             rows = np.sort(np.random.default_rng(cfg.seed).choice(n_rows, min(400, n_rows), replace=False))
             model.encoder.fit_mass_maps(data["pixels"][rows], seed=cfg.seed)
             mm = model.encoder.mass
-            slots = mm.members.nonzero().tolist() if mm.merge else [[i, int(k)] for i, k in enumerate(mm.keep_index)]
-            kept = [[k for s, k in slots if s == i] for i, u in enumerate(mm.slot_used.tolist()) if u]
+            kept = mm.slot_classes()
             say(f"mass maps: {mm.centres.shape[0]} colour centres fitted on {len(rows)} frames; kept {kept}")
         for held in val_sets:
             if held["action"].shape[1] != data["action"].shape[1]:
