@@ -689,13 +689,31 @@ class KeypointEncoder(nn.Module):
     def _keypoints(self, x: torch.Tensor) -> torch.Tensor:
         return self.softargmax(self.heat(self.convs(x)))
 
-    def forward(self, pixels) -> torch.Tensor:
+    @torch.no_grad()
+    def constant_features(self, pixels) -> torch.Tensor | None:
+        """The mass maps' features (B, 9 x mass_keep) of images; None without mass maps.
+
+        They have no trainable weights, so a training run computes them once per frame and passes them to
+        `forward` as ``mass_features`` (the 16 full-resolution maps were a third of a training step)."""
+        if self.mass is None:
+            return None
+        return self.mass(self.preprocess(pixels))
+
+    def forward(self, pixels, mass_features: torch.Tensor | None = None) -> torch.Tensor:
+        """Latents (B, D); ``mass_features``: `constant_features` of the same images, computed before."""
         x = self.preprocess(pixels)  # once: the mass maps read it too
         kp = self._keypoints(x).flatten(1)
+        if mass_features is not None:
+            want = (x.shape[0], self.mass.out_features if self.mass is not None else 0)
+            if self.mass is None or tuple(mass_features.shape) != want:
+                raise JlawError(
+                    f"mass_features must have shape {want} (constant_features of the same images), got "
+                    f"{tuple(mass_features.shape)}"
+                )
         if self.split_heads:  # features: [mu of all K maps | moments of the soft maps]; the sharp maps come first
             parts = [self.head_a(kp[:, : 2 * self.n_sharp]), self.head_b(kp[:, 2 * self.n_sharp :])]
             if self.mass is not None:
-                m = self.mass(x)
+                m = self.mass(x) if mass_features is None else mass_features.to(x.dtype)
                 parts.append(m if self.head_c is None else self.head_c(m))
             return torch.cat(parts, -1)
         return self.head(kp)
@@ -802,7 +820,22 @@ def encode(encoder: nn.Module, pixels, batch_size: int = 256, device=None) -> np
     return np.concatenate(out, axis=0)
 
 
+def constant_features(encoder: nn.Module, pixels, batch_size: int = 256) -> np.ndarray | None:
+    """(N, F) float32 of an encoder's weight-free features of every image (`KeypointEncoder.constant_features`),
+    for a training run to compute once; None for an encoder without any."""
+    if getattr(encoder, "constant_features", None) is None or encoder.constant_features(pixels[:1]) is None:
+        return None
+    out = []
+    for i in range(0, len(pixels), max(1, int(batch_size))):
+        chunk = pixels[i : i + batch_size]
+        if isinstance(chunk, np.ndarray):
+            chunk = torch.from_numpy(np.ascontiguousarray(chunk))
+        out.append(encoder.constant_features(chunk).to("cpu", torch.float32).numpy())
+    return np.concatenate(out, axis=0)
+
+
 __all__ = [
+    "constant_features",
     "CNNEncoder",
     "ViTEncoder",
     "KeypointEncoder",

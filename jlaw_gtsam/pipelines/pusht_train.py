@@ -22,7 +22,7 @@ from jlaw_gtsam.data.actions import common_convention, contradiction, convention
 from jlaw_gtsam.data.recording import Recording
 from jlaw_gtsam.data.windows import Episode, split_episodes
 from jlaw_gtsam.models.checkpoint import save_checkpoint
-from jlaw_gtsam.models.encoder import encode, resize_frames
+from jlaw_gtsam.models.encoder import constant_features, encode, resize_frames
 from jlaw_gtsam.models.loops import LoopModel, choose_threshold, fit_loop_model
 from jlaw_gtsam.models.world_model import build_world_model
 from jlaw_gtsam.pipelines.places import loop_pairs
@@ -317,7 +317,15 @@ def train_pusht_world_model(
                     f"validation recording {held['name']} has {held['action'].shape[1]}-d actions, the training "
                     f"recordings {data['action'].shape[1]}-d"
                 )
-        seg = Segments(data["pixels"], data["action"], data["ep_len"], cfg.seg_len, k, data["state"], cfg.push_weight)
+        feats, cache_s = None, 0.0
+        if getattr(model.encoder, "mass", None) is not None:  # weight-free: once per frame, not every step
+            t_cache = time.perf_counter()
+            feats = constant_features(model.encoder, data["pixels"])
+            cache_s = time.perf_counter() - t_cache
+            say(f"mass-map features of {len(feats)} frames computed once in {cache_s:.0f} s")
+        seg = Segments(
+            data["pixels"], data["action"], data["ep_len"], cfg.seg_len, k, data["state"], cfg.push_weight, feats
+        )
         n_eps, n_frames = len(data["ep_len"]), int(data["ep_len"].sum())
         budget = f"{cfg.minutes:g} CPU minutes" if cfg.minutes is not None else f"{cfg.steps} steps"
         say(
@@ -375,6 +383,7 @@ def train_pusht_world_model(
             "train_cpu_seconds": res.cpu_seconds,
             "train_wall_seconds": res.wall_seconds,
             "phase2_seconds": phase2,
+            "feature_cache_seconds": cache_s,
             "eval_seconds": res.eval_seconds,
             "stopped_early": res.stopped_early,
             "train_frames": n_frames,

@@ -130,8 +130,12 @@ class Segments:
         frameskip: int,
         state: np.ndarray | None = None,
         push_weight: float = 1.0,
+        features: np.ndarray | None = None,
     ):
         self.pixels, self.actions, self.L, self.k = pixels, actions, int(length), int(frameskip)
+        if features is not None and len(features) != len(pixels):
+            raise JlawError(f"features has {len(features)} rows for {len(pixels)} frames")
+        self.features = features
         ep_len = np.asarray(ep_len, dtype=np.int64)
         offs = np.r_[0, np.cumsum(ep_len)[:-1]]
         span = self.k * (self.L - 1)
@@ -158,14 +162,16 @@ class Segments:
     def __len__(self) -> int:
         return len(self.starts)
 
-    def sample(self, count: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-        """(count * L, H, W, 3) uint8 frames and (count, L - 1, k * A) actions of ``count`` random segments."""
+    def sample(self, count: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(count * L, H, W, 3) uint8 frames, (count, L - 1, k * A) actions and the frames' precomputed
+        ``features`` rows (None without) of ``count`` random segments."""
         s = rng.choice(self.starts, size=count, p=self.p)
         frames = s[:, None] + self.k * np.arange(self.L)[None]
         pix = torch.from_numpy(np.ascontiguousarray(self.pixels[frames.reshape(-1)]))
         a_idx = s[:, None] + np.arange(self.k * (self.L - 1))[None]
         act = torch.from_numpy(np.ascontiguousarray(self.actions[a_idx].reshape(count, self.L - 1, -1)))
-        return pix, act
+        feats = None if self.features is None else torch.from_numpy(self.features[frames.reshape(-1)])
+        return pix, act, feats
 
 
 # ---------------------------------------------------------------------------
@@ -190,12 +196,13 @@ def part_sigreg(emb: torch.Tensor, parts, num_proj: int, mode: str) -> torch.Ten
 
 
 def rollout_loss(
-    model: WorldModel, pix: torch.Tensor, act: torch.Tensor, cfg: RecipeConfig
+    model: WorldModel, pix: torch.Tensor, act: torch.Tensor, cfg: RecipeConfig, features: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[float]]:
-    """(total, prediction, SIGReg, per-horizon prediction losses) for one batch of segments."""
+    """(total, prediction, SIGReg, per-horizon prediction losses) for one batch of segments; ``features``: the
+    frames' precomputed mass-map features (`KeypointEncoder.constant_features`)."""
     S, L = act.shape[0], act.shape[1] + 1
     D = model.encoder.latent_dim
-    emb = model.encoder(pix).reshape(S, L, D)
+    emb = (model.encoder(pix) if features is None else model.encoder(pix, mass_features=features)).reshape(S, L, D)
     parts = getattr(model.encoder, "regularized_parts", getattr(model.encoder, "parts", [(0, D)]))
     reg = part_sigreg(emb, parts, cfg.num_proj, cfg.sigreg_mode)
     cur = emb[:, :-1]
@@ -272,8 +279,8 @@ def train_world_model(
             lr = cfg.lr * lr_factor(step, frac, cfg)
             for g in opt.param_groups:
                 g["lr"] = lr
-            pix, act = segments.sample(cfg.segments, rng)
-            loss, pred_l, reg, per_h = rollout_loss(model, pix, act, cfg)
+            pix, act, feats = segments.sample(cfg.segments, rng)
+            loss, pred_l, reg, per_h = rollout_loss(model, pix, act, cfg, feats)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:

@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.data.recording import write_recording
@@ -111,6 +112,56 @@ def test_stop_if_no_gain_stops_and_validation_time_is_not_budgeted():
     assert res.stopped_early and res.steps == 3 and calls == [False] * 3
     assert len(res.val_curve) == len(calls) and res.eval_seconds > 0
     assert all(math.isfinite(x) for x in res.losses)
+
+
+def test_precomputed_mass_features_train_exactly_as_computing_them_every_step():
+    """The weight-free mass-map part, computed once per frame (`constant_features`), must give the run that
+    computes it in every step: same losses, same weights."""
+    from jlaw_gtsam.models.encoder import constant_features
+
+    d = moving_squares(n_episodes=4, length=LENGTH, size=32, square=8, seed=5)
+    enc = {
+        "kind": "keypoint",
+        **TINY_ENCODER,
+        "latent_dim": 13,
+        "normalize_heatmaps": True,
+        "moments": True,
+        "split_heads": True,
+        "mass_maps": 3,
+        "mass_keep": 1,
+    }
+    runs, models = [], []
+    for cached in (False, True):
+        model = build_world_model(
+            2, encoder={**enc, "mass_head": "fixed"}, predictor={"kind": "resmlp", **TINY_PREDICTOR}, frameskip=2
+        )
+        model.encoder.fit_mass_maps(d["pixels"][::7], seed=0)
+        feats = constant_features(model.encoder, d["pixels"], batch_size=13) if cached else None
+        if cached:
+            assert feats.shape == (len(d["pixels"]), 9) and feats.dtype == np.float32 and feats.std() > 0.1
+        seg = Segments(d["pixels"], d["action"], d["ep_len"], 3, 2, features=feats)
+        cfg = RecipeConfig(minutes=None, steps=6, frameskip=2, segments=4, seg_len=3, rollout=2, warmup=2)
+        runs.append((train_world_model(model, seg, cfg, progress=False).losses, model.state_dict()))
+        models.append(model)
+    (plain, w0), (cached, w1) = runs
+    np.testing.assert_allclose(cached, plain, rtol=1e-5)
+    # the heatmaps' biases are softmax-invariant: their gradient is round-off that Adam scales up, so compare
+    # what the two models compute, not every weight
+    probe = torch.from_numpy(d["pixels"][::5])
+    with torch.no_grad():
+        torch.testing.assert_close(models[0].encoder(probe), models[1].encoder(probe), atol=1e-5, rtol=0)
+        assert max(float((w0[k] - w1[k]).abs().max()) for k in w0 if not k.endswith("heat.bias")) < 1e-6
+    model = build_world_model(2, encoder=enc, predictor={"kind": "resmlp", **TINY_PREDICTOR}, frameskip=2)
+    model.encoder.fit_mass_maps(d["pixels"][::7], seed=0)
+    frames = torch.from_numpy(d["pixels"][:6])
+    given = model.encoder(frames, mass_features=model.encoder.constant_features(frames))
+    torch.testing.assert_close(given, model.encoder(frames))
+    with pytest.raises(JlawError, match="mass_features must have shape"):
+        model.encoder(frames, mass_features=torch.zeros(6, 4))
+    with pytest.raises(JlawError, match="rows"):
+        Segments(d["pixels"], d["action"], d["ep_len"], 3, 2, features=feats[:-1])
+    plain_enc = build_world_model(2, encoder={"kind": "keypoint", **TINY_ENCODER}, frameskip=2).encoder
+    assert constant_features(plain_enc, d["pixels"][:4]) is None
 
 
 def test_bad_settings_are_named():
