@@ -131,6 +131,20 @@ def register(sub) -> None:
         default=3.0,
         help="keypoint: bound the standardised mass-map features as c tanh(f / c) (default 3; 0: no bound)",
     )
+    q.add_argument(
+        "--predictor-minutes",
+        type=float,
+        default=0.0,
+        help="keypoint: phase 1b, CPU minutes of training the predictor alone on the frozen encoder's latents of "
+        "every training frame (encoding them costs about 3 ms a frame more; default 0: none)",
+    )
+    q.add_argument(
+        "--predictor-batch",
+        type=int,
+        default=256,
+        help="keypoint: segments per phase-1b batch (default 256)",
+    )
+    q.add_argument("--predictor-lr", type=float, default=3e-4, help="keypoint: phase-1b peak lr (default 3e-4)")
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
     q.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -364,6 +378,9 @@ def _recipe_config(args):
         eval_every=args.eval_every,
         stop_if_no_gain=args.stop_if_no_gain,
         seed=args.seed,
+        predictor_minutes=args.predictor_minutes,
+        predictor_segments=args.predictor_batch,
+        predictor_lr=args.predictor_lr,
     ).validate()
 
 
@@ -390,6 +407,9 @@ def _refuse_keypoint_options(args) -> None:
             ("--lr", args.lr, 1e-3),
             ("--push-weight", args.push_weight, 1.0),
             ("--eval-every", args.eval_every, 150.0),
+            ("--predictor-minutes", args.predictor_minutes, 0.0),
+            ("--predictor-batch", args.predictor_batch, 256),
+            ("--predictor-lr", args.predictor_lr, 3e-4),
         )
         if value != default
     ]

@@ -796,10 +796,11 @@ def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def encode(encoder: nn.Module, pixels, batch_size: int = 256, device=None) -> np.ndarray:
+def encode(encoder: nn.Module, pixels, batch_size: int = 256, device=None, features=None) -> np.ndarray:
     """Embeddings (N, D) as float64 numpy of a stack of images, in eval mode and without gradients.
 
-    The encoder's train/eval mode is restored afterwards.
+    ``features``: the images' `constant_features` (N, F), computed before. The encoder's train/eval mode is
+    restored afterwards.
     """
     was_training = encoder.training
     encoder.eval()
@@ -812,7 +813,12 @@ def encode(encoder: nn.Module, pixels, batch_size: int = 256, device=None) -> np
                 chunk = pixels[i : i + batch_size]
                 if isinstance(chunk, np.ndarray):
                     chunk = torch.from_numpy(np.ascontiguousarray(chunk))
-                out.append(encoder(chunk.to(dev)).to("cpu", torch.float64).numpy())
+                if features is None:
+                    z = encoder(chunk.to(dev))
+                else:
+                    f = torch.as_tensor(np.asarray(features[i : i + batch_size]), device=dev)
+                    z = encoder(chunk.to(dev), mass_features=f)
+                out.append(z.to("cpu", torch.float64).numpy())
     finally:
         encoder.train(was_training)
     if not out:

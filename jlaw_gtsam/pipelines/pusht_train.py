@@ -29,7 +29,7 @@ from jlaw_gtsam.pipelines.places import loop_pairs
 from jlaw_gtsam.pipelines.pusht import WINDOW_LENGTH, make_windows
 from jlaw_gtsam.training.decoder import train_decoder
 from jlaw_gtsam.training.jepa import TrainConfig, evaluate_jepa, train_jepa
-from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, train_world_model
+from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit_predictor, train_world_model
 
 #: the keypoint encoder of the recipe (96 px; 16 sharp + 16 soft heatmaps, moments, split heads)
 KEYPOINT_ENCODER = dict(
@@ -339,6 +339,15 @@ def train_pusht_world_model(
 
         res = train_world_model(model, seg, cfg, validate=validate if val_sets else None, progress=progress, say=say)
         say(f"phase 1 done: {res.steps} steps, {res.cpu_seconds:.0f} CPU-s ({res.wall_seconds:.0f} s wall)")
+        phase1b: dict = {}
+        if cfg.predictor_minutes > 0:  # the predictor alone on the frozen encoder's latents of every frame
+            t_1b, c_1b = time.perf_counter(), time.process_time()
+            say(f"phase 1b: encoding {n_frames} training frames")
+            latents = encode(model.encoder, data["pixels"], features=feats).astype(np.float32)
+            enc_cpu = time.process_time() - c_1b
+            phase1b = fit_predictor(model, seg, latents, cfg, progress=progress, say=say)
+            phase1b.update(encode_cpu_seconds=enc_cpu, wall_seconds=time.perf_counter() - t_1b)
+            del latents
         # Phase 2: the proprio decoder h(s) on training frames, the encoder frozen
         t2 = time.perf_counter()
         dec, dec_info = None, {}
@@ -384,6 +393,7 @@ def train_pusht_world_model(
             "train_wall_seconds": res.wall_seconds,
             "phase2_seconds": phase2,
             "feature_cache_seconds": cache_s,
+            **({"phase1b": phase1b} if phase1b else {}),
             "eval_seconds": res.eval_seconds,
             "stopped_early": res.stopped_early,
             "train_frames": n_frames,

@@ -68,6 +68,10 @@ class RecipeConfig:
     stop_if_no_gain: bool = False  # stop at a validation past a quarter of the budget that does not beat identity
     log_every: int = 50
     seed: int = 0
+    # phase 1b: the predictor alone on the frozen encoder's latents of every training frame (0: none)
+    predictor_minutes: float = 0.0
+    predictor_segments: int = 256
+    predictor_lr: float = 3e-4
 
     def validate(self) -> RecipeConfig:
         if (self.minutes is None) == (self.steps is None):
@@ -85,12 +89,20 @@ class RecipeConfig:
             raise JlawError(f"seg_len ({self.seg_len}) must exceed the rollout horizon ({self.rollout})")
         if self.sigreg_mode not in SIGREG_MODES:
             raise JlawError(f"sigreg_mode must be one of {', '.join(SIGREG_MODES)}, got {self.sigreg_mode!r}")
+        if self.predictor_segments < 1:
+            raise JlawError(f"predictor_segments must be at least 1, got {self.predictor_segments}")
         for name in ("sigreg", "lr", "wd_enc", "wd_pred", "grad_clip", "push_weight", "eval_every"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise JlawError(f"{name} must be a finite number >= 0, got {v}")
         if self.lr <= 0 or self.push_weight <= 0 or self.eval_every <= 0:
             raise JlawError("lr, push_weight and eval_every must be positive")
+        for name in ("predictor_minutes", "predictor_lr"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0) or (name == "predictor_lr" and v == 0):
+                raise JlawError(
+                    f"{name} must be a finite number {'>= 0' if name == 'predictor_minutes' else '> 0'}, got {v}"
+                )
         return self
 
 
@@ -343,7 +355,84 @@ def train_world_model(
     return res
 
 
+def fit_predictor(
+    model: WorldModel,
+    segments: Segments,
+    latents: np.ndarray,
+    config: RecipeConfig,
+    *,
+    progress: bool = True,
+    say: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Phase 1b: the predictor alone, on ``latents`` (N, D) of every frame of ``segments`` by the frozen encoder.
+
+    Why: a joint step pays the encoder for every frame, so phase 1 shows the predictor few transitions (16
+    segments a step); on cached latents a step of ``predictor_segments`` segments costs about as much, and the
+    latents it must predict no longer move. Same rollout loss (no SIGReg: the encoder is fixed), AdamW at
+    ``predictor_lr`` (warm-up, cosine to 5 %) for ``predictor_minutes`` CPU minutes; batches from the same
+    segment distribution (``push_weight``). Returns the steps, CPU seconds and the training curve."""
+    cfg = config.validate()
+    if len(latents) != len(segments.pixels):
+        raise JlawError(f"latents has {len(latents)} rows for {len(segments.pixels)} frames")
+    say = say or (lambda m: None)
+    pred = model.predictor
+    Z = torch.as_tensor(np.asarray(latents, dtype=np.float32))
+    A = torch.as_tensor(np.asarray(segments.actions, dtype=np.float32))
+    opt = torch.optim.AdamW(pred.parameters(), lr=cfg.predictor_lr, weight_decay=cfg.wd_pred)
+    rng = np.random.default_rng([cfg.seed, 1])
+    budget, L, k, S = cfg.predictor_minutes * 60.0, segments.L, segments.k, cfg.predictor_segments
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=int(math.ceil(budget)), unit="cpu-s", desc="predictor", leave=False, dynamic_ncols=True)
+    cpu, step, curve, acc = 0.0, 0, [], []
+    pred.train()
+    try:
+        while cpu < budget:
+            t0 = time.process_time()
+            lr = cfg.predictor_lr * lr_factor(step, cpu / budget, cfg)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            s = rng.choice(segments.starts, size=S, p=segments.p)
+            emb = Z[s[:, None] + k * np.arange(L)[None]]
+            act = A[s[:, None] + np.arange(k * (L - 1))[None]].reshape(S, L - 1, -1)
+            cur, losses = emb[:, :-1], []
+            for h in range(1, cfg.rollout + 1):
+                if h > 1:
+                    cur = cur[:, :-1]
+                cur = pred(cur, act[:, h - 1 :])
+                losses.append(F.mse_loss(cur, emb[:, h:]))
+            loss = sum(losses) / len(losses)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(pred.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            cpu += time.process_time() - t0
+            value = float(loss.detach())
+            if not math.isfinite(value):
+                raise JlawError(f"phase 1b diverged at step {step}: loss is {value} (lower --predictor-lr)")
+            acc.append([value, float(losses[0].detach()), float(losses[-1].detach())])
+            if step % cfg.log_every == 0 or cpu >= budget:
+                m = np.mean(acc, 0)
+                acc = []
+                curve.append(dict(step=step, cpu_s=cpu, pred=float(m[0]), h1=float(m[1]), hK=float(m[2]), lr=lr))
+                if bar is not None:
+                    bar.set_postfix(pred=f"{m[0]:.4f}")
+            if bar is not None:
+                bar.update(max(0, min(int(cpu), bar.total) - bar.n))
+    finally:
+        if bar is not None:
+            bar.close()
+    pred.eval()
+    say(f"phase 1b done: {step} predictor steps of {S} segments, {cpu:.0f} CPU-s")
+    return {"steps": step, "cpu_seconds": cpu, "curve": curve}
+
+
 __all__ = [
+    "fit_predictor",
     "RecipeConfig",
     "RecipeResult",
     "Segments",

@@ -80,13 +80,21 @@ def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_pa
         z = wm.encode(r.column("pixels")[:5])
     assert z.shape == (5, 24) and np.isfinite(z).all()
     assert "mass_merge" not in cfg and "members" not in wm.encoder.mass.state_dict()
-    rc, _, err = cli([*args, "--latent-dim", "24", "--mass-merge", "-o", tmp_path / "merged"])
+    # with phase 1b: the predictor alone on the frozen encoder's latents, recorded in the meta
+    rc, _, err = cli(
+        [*args, "--latent-dim", "24", "--mass-merge", "--predictor-minutes", "0.02", "-o", tmp_path / "merged"]
+    )
     assert rc == 0, err
+    meta = load_checkpoint(tmp_path / "merged").meta
+    assert meta["phase1b"]["steps"] > 0 and meta["phase1b"]["encode_cpu_seconds"] > 0
+    assert meta["args"]["predictor_minutes"] == 0.02 and meta["feature_cache_seconds"] > 0
     merged = load_world_model(tmp_path / "merged")
     assert merged.encoder.config()["mass_merge"] is True and merged.encoder.mass.merge
     assert merged.encoder.mass.members.shape == (2, 3) and float(merged.encoder.mass.members.sum()) >= 2
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", "--mass-maps", "-1", *TINY])
     one_line_error(rc, err, "--mass-maps must be at least 0", command="train")
+    rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", "--predictor-minutes", "-1", *TINY])
+    one_line_error(rc, err, "predictor_minutes must be a finite number >= 0", command="train")
 
 
 def test_train_cnn_recipe_stays_reachable_and_refuses_keypoint_options(rec, tmp_path):
@@ -96,6 +104,8 @@ def test_train_cnn_recipe_stays_reachable_and_refuses_keypoint_options(rec, tmp_
     one_line_error(rc, err, "--mass-maps", "only for --encoder keypoint", command="train")
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--mass-merge"])
     one_line_error(rc, err, "--mass-merge", "only for --encoder keypoint", command="train")
+    rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--predictor-minutes", "1"])
+    one_line_error(rc, err, "--predictor-minutes", "only for --encoder keypoint", command="train")
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--quiet", *TINY])
     assert rc == 0, err
     assert type(load_checkpoint(tmp_path / "ck").encoder).__name__ == "CNNEncoder"

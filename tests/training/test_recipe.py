@@ -164,6 +164,37 @@ def test_precomputed_mass_features_train_exactly_as_computing_them_every_step():
     assert constant_features(plain_enc, d["pixels"][:4]) is None
 
 
+def test_phase_1b_fits_the_predictor_on_frozen_latents_and_lowers_its_held_out_error(tmp_path):
+    """A short joint run leaves the predictor under-fitted; phase 1b (`fit_predictor`) must lower its one-step
+    error on held-out episodes (scored by `evaluate_world_model`, the same metric as eval-model) and must not
+    touch the encoder."""
+    from jlaw_gtsam.models.encoder import encode
+    from jlaw_gtsam.training.recipe import fit_predictor
+
+    d = moving_squares(n_episodes=16, length=LENGTH, size=32, square=8, max_step=3.0, seed=7)
+    val = moving_squares(n_episodes=6, length=LENGTH, size=32, square=8, max_step=3.0, seed=8)
+    model = build_world_model(
+        2, encoder={"kind": "keypoint", **TINY_ENCODER}, predictor={"kind": "resmlp", **TINY_PREDICTOR}, frameskip=2
+    )
+    seg = Segments(d["pixels"], d["action"], d["ep_len"], 3, 2)
+    cfg = RecipeConfig(minutes=None, steps=60, frameskip=2, segments=8, seg_len=3, rollout=2, warmup=10, lr=3e-3)
+    train_world_model(model, seg, cfg, progress=False)
+    rec = {k: val[k] for k in ("pixels", "action", "ep_len")}
+    before = evaluate_world_model(model, rec, steps=(1,))["one_step_ratio"]
+    enc_before = {k: v.clone() for k, v in model.encoder.state_dict().items()}
+    z = encode(model.encoder, d["pixels"]).astype(np.float32)
+    cfg_1b = RecipeConfig(**{**cfg.__dict__, "predictor_minutes": 0.1, "predictor_segments": 64, "warmup": 10})
+    info = fit_predictor(model, seg, z, cfg_1b, progress=False)
+    after = evaluate_world_model(model, rec, steps=(1,))["one_step_ratio"]
+    assert info["steps"] > 20 and info["cpu_seconds"] >= 6.0 and info["curve"]
+    assert after < 0.8 * before, (before, after)
+    assert all(torch.equal(enc_before[k], v) for k, v in model.encoder.state_dict().items())
+    with pytest.raises(JlawError, match="rows"):
+        fit_predictor(model, seg, z[:-1], cfg_1b, progress=False)
+    with pytest.raises(JlawError, match="predictor_lr"):
+        RecipeConfig(predictor_lr=0.0).validate()
+
+
 def test_bad_settings_are_named():
     with pytest.raises(JlawError, match="exactly one"):
         RecipeConfig(minutes=1.0, steps=5).validate()
