@@ -20,6 +20,12 @@ it) or a number of ``steps``; ``validate`` (a callback) runs every ``eval_every`
 not counted. ``push_weight`` w > 1 draws a segment whose block path exceeds 5 units w times as often (the
 recorded state chooses data only; the recipe's default is 1).
 
+Weight-free encoder features (the colour mass maps, `KeypointEncoder.constant_features`) can be computed once per
+frame and handed to `Segments` (``features``); a step then reads them instead of recomputing them, with the same
+result. Phase 1b (`fit_predictor`, ``predictor_minutes`` > 0) trains the predictor alone on the frozen encoder's
+latents of every training frame, in batches of ``predictor_segments`` segments: a joint step pays the encoder
+for each of its 80 frames, so phase 1 shows the predictor few transitions.
+
 Defaults are the recipe of docs/pusht.md ("World model"), which reproduces the research runs step for step
 (same random streams: ``numpy.random.default_rng(seed)`` for the batches, torch's global generator for the
 SIGReg directions).

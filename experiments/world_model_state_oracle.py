@@ -1,0 +1,122 @@
+"""The state oracle of docs/world_model.md ("How far the predictor can go"): the recipe's predictor on the TRUE state.
+
+    python experiments/world_model_state_oracle.py --train train_a.h5 train_b.h5 train_s0.h5 train_s1.h5 \
+        --test test_goal.h5 test_jab.h5 --minutes 3 6 12 -o docs/results/world-model/state-oracle.json
+
+The latent is replaced by the recorded state (agent x, y, block x, y, cos and sin of the block angle, each
+z-scored on the training frames), and the predictor of the recipe (`ResMLPPredictor`, 3 x 512) is trained on it
+by phase 1b of the recipe (`jlaw_gtsam.training.recipe.fit_predictor`: the 1..4-step rollout loss on segments
+of 5 frames, frameskip 5) for each CPU budget in ``--minutes``. On each test recording it reports the one-step
+error against the identity and the block position after a 16-step open-loop rollout against holding it still
+(where it moved more than 10 units), as `jlaw eval-model` defines them. An encoder cannot give the predictor
+more than the state, so these figures bound what a history-1 predictor of this size and budget can reach.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import h5py
+import numpy as np
+import torch
+
+from jlaw_gtsam.models.predictor import build_predictor
+from jlaw_gtsam.pipelines.pusht_train import RESMLP_PREDICTOR
+from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit_predictor
+
+FRAMESKIP, HORIZON, MOVED = 5, 16, 10.0
+
+
+def load(path):
+    with h5py.File(path, "r") as f:
+        return f["state"][:].astype(np.float64), f["action"][:].astype(np.float32), f["ep_len"][:].astype(np.int64)
+
+
+def state_features(state: np.ndarray) -> np.ndarray:
+    return np.c_[state[:, :4], np.cos(state[:, 4]), np.sin(state[:, 4])]
+
+
+def starts_within(ep_len: np.ndarray, span: int) -> np.ndarray:
+    offs = np.r_[0, np.cumsum(ep_len)[:-1]]
+    return np.concatenate([o + np.arange(n - span) for o, n in zip(offs, ep_len) if n > span])
+
+
+def step_actions(actions: np.ndarray, idx: np.ndarray, h: int) -> np.ndarray:
+    return np.concatenate([actions[idx + h * FRAMESKIP + j] for j in range(FRAMESKIP)], 1)
+
+
+def score(pred, z: np.ndarray, state: np.ndarray, actions: np.ndarray, ep_len: np.ndarray, mean, std) -> dict:
+    P = lambda x, a: pred(torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(a)).numpy()  # noqa: E731
+    with torch.no_grad():
+        i1 = starts_within(ep_len, FRAMESKIP)
+        one = P(z[i1], step_actions(actions, i1, 0))
+        ratio = float(((one - z[i1 + FRAMESKIP]) ** 2).sum() / ((z[i1] - z[i1 + FRAMESKIP]) ** 2).sum())
+        span = FRAMESKIP * HORIZON
+        idx = starts_within(ep_len, span)
+        cur = z[idx]
+        for h in range(HORIZON):
+            cur = P(cur, step_actions(actions, idx, h))
+    end = z[idx + span]
+    block_hat = cur[:, 2:4] * std[2:4] + mean[2:4]
+    b0, b1 = state[idx, 2:4], state[idx + span, 2:4]
+    moved = np.linalg.norm(b1 - b0, axis=1) > MOVED
+    return {
+        "one_step_ratio": ratio,
+        "rollout_ratio_16": float(((cur - end) ** 2).sum() / ((z[idx] - end) ** 2).sum()),
+        "block_after_16": float(
+            np.linalg.norm(block_hat[moved] - b1[moved], axis=1).mean()
+            / np.linalg.norm(b0[moved] - b1[moved], axis=1).mean()
+        ),
+        "moved_windows_16": int(moved.sum()),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--train", nargs="+", required=True, metavar="REC.h5")
+    ap.add_argument("--test", nargs="+", required=True, metavar="REC.h5")
+    ap.add_argument("--minutes", nargs="+", type=float, default=[3.0, 6.0, 12.0], help="CPU budgets (a run each)")
+    ap.add_argument("-o", "--output", required=True, metavar="OUT.json")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    train = [load(p) for p in args.train]
+    state = np.concatenate([t[0] for t in train])
+    actions = np.concatenate([t[1] for t in train])
+    ep_len = np.concatenate([t[2] for t in train])
+    feats = state_features(state)
+    mean, std = feats.mean(0), feats.std(0)
+    z = ((feats - mean) / std).astype(np.float32)
+    seg = Segments(np.zeros((len(z), 1, 1, 3), np.uint8), actions, ep_len, 5, FRAMESKIP, state)
+    tests = {p: load(p) for p in args.test}
+    out = {
+        "train": [Path(p).name for p in args.train],
+        "latent": "z-scored agent x, y, block x, y, cos, sin (recorded state)",
+        "runs": [],
+    }
+    for minutes in args.minutes:
+        torch.manual_seed(0)
+        cfg = {**RESMLP_PREDICTOR, "latent_dim": 6, "action_dim": actions.shape[1] * FRAMESKIP}
+        pred = build_predictor(cfg)
+        pred.set_action_stats(*action_stats(actions, FRAMESKIP))
+        t0 = time.process_time()
+        info = fit_predictor(
+            SimpleNamespace(predictor=pred), seg, z, RecipeConfig(predictor_minutes=minutes), progress=False
+        )
+        pred.eval()
+        run = {"minutes": minutes, "steps": info["steps"], "cpu_seconds": time.process_time() - t0, "test": {}}
+        for p, (s, a, n) in tests.items():
+            zt = ((state_features(s) - mean) / std).astype(np.float32)
+            run["test"][Path(p).name] = score(pred, zt, s, a, n, mean, std)
+        out["runs"].append(run)
+        print(json.dumps(run), flush=True)
+    with open(args.output, "w") as f:
+        json.dump(out, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
