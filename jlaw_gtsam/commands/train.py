@@ -27,7 +27,9 @@ def register(sub) -> None:
         "--frameskip raw steps apart (the predictor sees the 5 raw actions concatenated, 10 inputs), trained on "
         "batches of --batch-size segments of --seg-len frames with the mean MSE of 1..--rollout-step open-loop "
         "rollouts + --sigreg x SIGReg (per latent part, pooled and per step), AdamW lr --lr (warm-up 100 steps, "
-        "cosine to 5 %), for --minutes of CPU time (torch on --threads threads; or --steps). Every "
+        "cosine to 5 %), for --minutes of CPU time (torch on --threads threads; or --steps); with "
+        "--predictor-minutes, phase 1b then trains the predictor alone on the frozen encoder's latents of every "
+        "training frame (batches of --predictor-batch segments). Every "
         "--eval-every CPU seconds the model is scored on the first --val recording (jlaw eval-model's "
         "metrics; not counted in the budget), at the end on all of them; without --val the split's val "
         "episodes of each training recording are held out. Phase 2 fits h(proprio) ~ E(o_t) on up to 20,000 "
@@ -312,7 +314,14 @@ def run_pusht(args) -> int:
         print(
             f"wrote {out}: phase 1 {meta['steps']} steps in {meta['train_cpu_seconds']:.0f} CPU-s "
             f"({meta['train_wall_seconds']:.0f} s wall){' (stopped early)' if meta['stopped_early'] else ''}, "
-            f"phase 2 {meta['phase2_seconds']:.0f} s" + (f"; validation {val}" if val else "")
+            + (
+                f"phase 1b {meta['phase1b']['steps']} predictor steps in {meta['phase1b']['cpu_seconds']:.0f} "
+                f"CPU-s (+{meta['phase1b']['encode_cpu_seconds']:.0f} to encode the frames), "
+                if "phase1b" in meta
+                else ""
+            )
+            + f"phase 2 {meta['phase2_seconds']:.0f} s"
+            + (f"; validation {val}" if val else "")
         )
         return 0
 
