@@ -80,6 +80,8 @@ def main(argv=None) -> int:
     ap.add_argument("--train", nargs="+", required=True, metavar="REC.h5")
     ap.add_argument("--test", nargs="+", required=True, metavar="REC.h5")
     ap.add_argument("--minutes", nargs="+", type=float, default=[3.0, 6.0, 12.0], help="CPU budgets (a run each)")
+    ap.add_argument("--batch", type=int, default=256, help="segments per step (default 256, the recipe's)")
+    ap.add_argument("--lr", type=float, default=3e-4, help="peak learning rate (default 3e-4, the recipe's)")
     ap.add_argument("-o", "--output", required=True, metavar="OUT.json")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -104,10 +106,21 @@ def main(argv=None) -> int:
         pred.set_action_stats(*action_stats(actions, FRAMESKIP))
         t0 = time.process_time()
         info = fit_predictor(
-            SimpleNamespace(predictor=pred), seg, z, RecipeConfig(predictor_minutes=minutes), progress=False
+            SimpleNamespace(predictor=pred),
+            seg,
+            z,
+            RecipeConfig(predictor_minutes=minutes, predictor_segments=args.batch, predictor_lr=args.lr),
+            progress=False,
         )
         pred.eval()
-        run = {"minutes": minutes, "steps": info["steps"], "cpu_seconds": time.process_time() - t0, "test": {}}
+        run = {
+            "minutes": minutes,
+            "batch": args.batch,
+            "lr": args.lr,
+            "steps": info["steps"],
+            "cpu_seconds": time.process_time() - t0,
+            "test": {},
+        }
         for p, (s, a, n) in tests.items():
             zt = ((state_features(s) - mean) / std).astype(np.float32)
             run["test"][Path(p).name] = score(pred, zt, s, a, n, mean, std)

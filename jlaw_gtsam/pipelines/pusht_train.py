@@ -296,6 +296,7 @@ def train_pusht_world_model(
                 warn(odd)
             val_sets.append(held)
         data = _concat(parts)
+        del parts, cols  # keep the concatenated copy only (127,848 frames of 96 px are 3.5 GB)
         k = cfg.frameskip
         mean, std = action_stats(data["action"], k)
         enc_cfg = {**KEYPOINT_ENCODER, **(encoder or {})}
