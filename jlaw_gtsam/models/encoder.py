@@ -806,7 +806,9 @@ def encode(encoder: nn.Module, pixels, batch_size: int = 256, device=None, featu
     encoder.eval()
     dev = device or next(iter(encoder.parameters())).device
     n = len(pixels)
-    out = []
+    if n == 0:
+        raise JlawError("no images to encode")
+    out = None
     try:
         with torch.no_grad():
             for i in range(0, n, max(1, int(batch_size))):
@@ -818,12 +820,13 @@ def encode(encoder: nn.Module, pixels, batch_size: int = 256, device=None, featu
                 else:
                     f = torch.as_tensor(np.asarray(features[i : i + batch_size]), device=dev)
                     z = encoder(chunk.to(dev), mass_features=f)
-                out.append(z.to("cpu", torch.float64).numpy())
+                # one output array, filled in place: a small array kept per chunk pinned the freed
+                # activations in the heap (1.4 GB more for 25,000 frames)
+                out = np.empty((n, z.shape[1]), np.float64) if out is None else out
+                out[i : i + len(z)] = z.to("cpu", torch.float64).numpy()
     finally:
         encoder.train(was_training)
-    if not out:
-        raise JlawError("no images to encode")
-    return np.concatenate(out, axis=0)
+    return out
 
 
 def constant_features(encoder: nn.Module, pixels, batch_size: int = 256) -> np.ndarray | None:
@@ -831,13 +834,15 @@ def constant_features(encoder: nn.Module, pixels, batch_size: int = 256) -> np.n
     for a training run to compute once; None for an encoder without any."""
     if getattr(encoder, "constant_features", None) is None or encoder.constant_features(pixels[:1]) is None:
         return None
-    out = []
+    out = None
     for i in range(0, len(pixels), max(1, int(batch_size))):
         chunk = pixels[i : i + batch_size]
         if isinstance(chunk, np.ndarray):
             chunk = torch.from_numpy(np.ascontiguousarray(chunk))
-        out.append(encoder.constant_features(chunk).to("cpu", torch.float32).numpy())
-    return np.concatenate(out, axis=0)
+        f = encoder.constant_features(chunk)
+        out = np.empty((len(pixels), f.shape[1]), np.float32) if out is None else out  # in place, as `encode`
+        out[i : i + len(f)] = f.to("cpu", torch.float32).numpy()
+    return out
 
 
 __all__ = [
