@@ -213,6 +213,17 @@ def part_sigreg(emb: torch.Tensor, parts, num_proj: int, mode: str) -> torch.Ten
     )
 
 
+def horizon_losses(predictor, emb: torch.Tensor, act: torch.Tensor, rollout: int) -> list[torch.Tensor]:
+    """MSE of the h-step open-loop rollout from every frame of (S, L, D) segments, for h = 1..``rollout``."""
+    cur, losses = emb[:, :-1], []
+    for h in range(1, rollout + 1):
+        if h > 1:
+            cur = cur[:, :-1]
+        cur = predictor(cur, act[:, h - 1 :])
+        losses.append(F.mse_loss(cur, emb[:, h:]))
+    return losses
+
+
 def rollout_loss(
     model: WorldModel, pix: torch.Tensor, act: torch.Tensor, cfg: RecipeConfig, features: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[float]]:
@@ -223,13 +234,7 @@ def rollout_loss(
     emb = (model.encoder(pix) if features is None else model.encoder(pix, mass_features=features)).reshape(S, L, D)
     parts = getattr(model.encoder, "regularized_parts", getattr(model.encoder, "parts", [(0, D)]))
     reg = part_sigreg(emb, parts, cfg.num_proj, cfg.sigreg_mode)
-    cur = emb[:, :-1]
-    losses = []
-    for h in range(1, cfg.rollout + 1):
-        if h > 1:
-            cur = cur[:, :-1]
-        cur = model.predictor(cur, act[:, h - 1 :])
-        losses.append(F.mse_loss(cur, emb[:, h:]))
+    losses = horizon_losses(model.predictor, emb, act, cfg.rollout)
     pred = sum(losses) / len(losses)
     return pred + cfg.sigreg * reg, pred, reg, [float(x.detach()) for x in losses]
 
@@ -403,12 +408,7 @@ def fit_predictor(
             s = rng.choice(segments.starts, size=S, p=segments.p)
             emb = Z[s[:, None] + k * np.arange(L)[None]]
             act = A[s[:, None] + np.arange(k * (L - 1))[None]].reshape(S, L - 1, -1)
-            cur, losses = emb[:, :-1], []
-            for h in range(1, cfg.rollout + 1):
-                if h > 1:
-                    cur = cur[:, :-1]
-                cur = pred(cur, act[:, h - 1 :])
-                losses.append(F.mse_loss(cur, emb[:, h:]))
+            losses = horizon_losses(pred, emb, act, cfg.rollout)
             loss = sum(losses) / len(losses)
             opt.zero_grad(set_to_none=True)
             loss.backward()
