@@ -143,10 +143,10 @@ def register(sub) -> None:
     q.add_argument(
         "--predictor-batch",
         type=int,
-        default=256,
-        help="keypoint: segments per phase-1b batch (default 256)",
+        default=64,
+        help="keypoint: segments per phase-1b batch (default 64)",
     )
-    q.add_argument("--predictor-lr", type=float, default=3e-4, help="keypoint: phase-1b peak lr (default 3e-4)")
+    q.add_argument("--predictor-lr", type=float, default=1e-3, help="keypoint: phase-1b peak lr (default 1e-3)")
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
     q.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -417,8 +417,8 @@ def _refuse_keypoint_options(args) -> None:
             ("--push-weight", args.push_weight, 1.0),
             ("--eval-every", args.eval_every, 150.0),
             ("--predictor-minutes", args.predictor_minutes, 0.0),
-            ("--predictor-batch", args.predictor_batch, 256),
-            ("--predictor-lr", args.predictor_lr, 3e-4),
+            ("--predictor-batch", args.predictor_batch, 64),
+            ("--predictor-lr", args.predictor_lr, 1e-3),
         )
         if value != default
     ]

@@ -76,8 +76,8 @@ class RecipeConfig:
     seed: int = 0
     # phase 1b: the predictor alone on the frozen encoder's latents of every training frame (0: none)
     predictor_minutes: float = 0.0
-    predictor_segments: int = 256
-    predictor_lr: float = 3e-4
+    predictor_segments: int = 64  # small batches, more updates: faster per CPU-minute (docs/world_model.md)
+    predictor_lr: float = 1e-3
 
     def validate(self) -> RecipeConfig:
         if (self.minutes is None) == (self.steps is None):
