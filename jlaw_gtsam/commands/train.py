@@ -138,7 +138,7 @@ def register(sub) -> None:
         type=float,
         default=0.0,
         help="keypoint: phase 1b, CPU minutes of training the predictor alone on the frozen encoder's latents of "
-        "every training frame (encoding them costs about 3 ms a frame more; default 0: none)",
+        "every training frame (encoding them first costs about 0.7 CPU-ms a frame; default 0: none)",
     )
     q.add_argument(
         "--predictor-batch",

@@ -355,7 +355,7 @@ def train_pusht_world_model(
         if decoder_steps > 0:
             rows = np.random.default_rng(1).choice(n_frames, size=min(n_frames, DECODER_FRAMES), replace=False)
             rows.sort()
-            z = encode(model.encoder, data["pixels"][rows])
+            z = encode(model.encoder, data["pixels"][rows], features=None if feats is None else feats[rows])
             r = train_decoder(None, data["proprio"][rows], targets=z, steps=decoder_steps, progress=False, seed=0)
             dec = r.model.eval()
             dec_info = {"decoder_val_mse": r.final.get("val_mse"), "decoder_target_var": r.final.get("target_var")}

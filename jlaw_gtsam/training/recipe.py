@@ -183,13 +183,25 @@ class Segments:
     def sample(self, count: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(count * L, H, W, 3) uint8 frames, (count, L - 1, k * A) actions and the frames' precomputed
         ``features`` rows (None without) of ``count`` random segments."""
-        s = rng.choice(self.starts, size=count, p=self.p)
-        frames = s[:, None] + self.k * np.arange(self.L)[None]
+        s = self.draw(count, rng)
+        frames = self.frame_rows(s)
         pix = torch.from_numpy(np.ascontiguousarray(self.pixels[frames.reshape(-1)]))
-        a_idx = s[:, None] + np.arange(self.k * (self.L - 1))[None]
-        act = torch.from_numpy(np.ascontiguousarray(self.actions[a_idx].reshape(count, self.L - 1, -1)))
+        act = torch.from_numpy(self.segment_actions(s))
         feats = None if self.features is None else torch.from_numpy(self.features[frames.reshape(-1)])
         return pix, act, feats
+
+    def draw(self, count: int, rng: np.random.Generator) -> np.ndarray:
+        """The first rows of ``count`` random segments (``push_weight`` applied)."""
+        return rng.choice(self.starts, size=count, p=self.p)
+
+    def frame_rows(self, starts: np.ndarray) -> np.ndarray:
+        """(count, L) rows of the segments' frames."""
+        return starts[:, None] + self.k * np.arange(self.L)[None]
+
+    def segment_actions(self, starts: np.ndarray) -> np.ndarray:
+        """(count, L - 1, k * A) actions of the segments' steps (each step's k raw actions concatenated)."""
+        rows = starts[:, None] + np.arange(self.k * (self.L - 1))[None]
+        return np.ascontiguousarray(self.actions[rows].reshape(len(starts), self.L - 1, -1))
 
 
 # ---------------------------------------------------------------------------
@@ -388,10 +400,9 @@ def fit_predictor(
     say = say or (lambda m: None)
     pred = model.predictor
     Z = torch.as_tensor(np.asarray(latents, dtype=np.float32))
-    A = torch.as_tensor(np.asarray(segments.actions, dtype=np.float32))
     opt = torch.optim.AdamW(pred.parameters(), lr=cfg.predictor_lr, weight_decay=cfg.wd_pred)
     rng = np.random.default_rng([cfg.seed, 1])
-    budget, L, k, S = cfg.predictor_minutes * 60.0, segments.L, segments.k, cfg.predictor_segments
+    budget, S = cfg.predictor_minutes * 60.0, cfg.predictor_segments
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -405,9 +416,9 @@ def fit_predictor(
             lr = cfg.predictor_lr * lr_factor(step, cpu / budget, cfg)
             for g in opt.param_groups:
                 g["lr"] = lr
-            s = rng.choice(segments.starts, size=S, p=segments.p)
-            emb = Z[s[:, None] + k * np.arange(L)[None]]
-            act = A[s[:, None] + np.arange(k * (L - 1))[None]].reshape(S, L - 1, -1)
+            s = segments.draw(S, rng)
+            emb = Z[segments.frame_rows(s)]
+            act = torch.from_numpy(segments.segment_actions(s)).float()
             losses = horizon_losses(pred, emb, act, cfg.rollout)
             loss = sum(losses) / len(losses)
             opt.zero_grad(set_to_none=True)
