@@ -3,11 +3,37 @@ TUM-layout SE(3) sequences (plus their place model)."""
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 from pathlib import Path
 
 from jlaw_gtsam.core.errors import JlawError
+
+#: the options only the keypoint recipe has, with their defaults (`--encoder cnn` refuses any other value); the
+#: defaults are `RecipeConfig()` / `KEYPOINT_ENCODER`'s, which made the shipped checkpoint (a test checks)
+KEYPOINT_DEFAULTS = {
+    "minutes": None,  # 25 unless --steps is given
+    "val": [],
+    "plot": None,
+    "stop_if_no_gain": False,
+    "seg_len": 5,
+    "mass_maps": 16,
+    "mass_keep": 2,
+    "mass_head": "fixed",
+    "mass_clip": 3.0,
+    "mass_merge": True,
+    "rollout": 4,
+    "sigreg": 0.02,
+    "sigreg_mode": "both",
+    "lr": 1e-3,
+    "push_weight": 1.0,
+    "eval_every": 300.0,
+    "predictor_minutes": None,  # 0.6 x --minutes, none with --steps
+    "predictor_batch": 256,
+    "predictor_lr": 3e-4,
+}
+K = KEYPOINT_DEFAULTS
 
 
 def register(sub) -> None:
@@ -27,9 +53,10 @@ def register(sub) -> None:
         "--frameskip raw steps apart (the predictor sees the 5 raw actions concatenated, 10 inputs), trained on "
         "batches of --batch-size segments of --seg-len frames with the mean MSE of 1..--rollout-step open-loop "
         "rollouts + --sigreg x SIGReg (per latent part, pooled and per step), AdamW lr --lr (warm-up 100 steps, "
-        "cosine to 5 %), for --minutes of CPU time (torch on --threads threads; or --steps); with "
-        "--predictor-minutes, phase 1b then trains the predictor alone on the frozen encoder's latents of every "
-        "training frame (batches of --predictor-batch segments). Every "
+        "cosine to 5 %), for --minutes of CPU time (torch on --threads threads; or --steps); phase 1b then trains "
+        "the predictor alone for --predictor-minutes on the frozen encoder's latents of every training frame "
+        "(batches of --predictor-batch segments). The encoder's latent also carries 16 colour mass maps "
+        "(--mass-maps), whose moments give the block's angle. Every "
         "--eval-every CPU seconds the model is scored on the first --val recording (jlaw eval-model's "
         "metrics; not counted in the budget), at the end on all of them; without --val the split's val "
         "episodes of each training recording are held out. Phase 2 fits h(proprio) ~ E(o_t) on up to 20,000 "
@@ -55,7 +82,7 @@ def register(sub) -> None:
     q.add_argument(
         "--val",
         nargs="+",
-        default=[],
+        default=K["val"],
         metavar="VAL.h5",
         help="keypoint: held-out recordings scored during and after training (default: the split's val "
         "episodes of each training recording)",
@@ -63,8 +90,8 @@ def register(sub) -> None:
     q.add_argument(
         "--eval-every",
         type=float,
-        default=150.0,
-        help="keypoint: CPU seconds of training between validations (default 150)",
+        default=K["eval_every"],
+        help="keypoint: CPU seconds of training between validations (default 300)",
     )
     q.add_argument("--plot", metavar="CURVES.png", help="keypoint: draw the training and validation curves")
     q.add_argument(
@@ -79,20 +106,22 @@ def register(sub) -> None:
         type=int,
         help="keypoint: segments per batch (default 16); cnn: windows per batch (default 64)",
     )
-    q.add_argument("--seg-len", type=int, default=5, help="keypoint: frames per segment (default 5)")
-    q.add_argument("--rollout", type=int, default=4, help="keypoint: rollout horizon of the loss (default 4)")
-    q.add_argument("--sigreg", type=float, default=0.02, help="keypoint: SIGReg weight (default 0.02)")
+    q.add_argument("--seg-len", type=int, default=K["seg_len"], help="keypoint: frames per segment (default 5)")
+    q.add_argument(
+        "--rollout", type=int, default=K["rollout"], help="keypoint: rollout horizon of the loss (default 4)"
+    )
+    q.add_argument("--sigreg", type=float, default=K["sigreg"], help="keypoint: SIGReg weight (default 0.02)")
     q.add_argument(
         "--sigreg-mode",
         choices=("both", "pooled", "per_step"),
-        default="both",
+        default=K["sigreg_mode"],
         help="keypoint: SIGReg over the pooled batch, per time step, or the mean of both (default)",
     )
-    q.add_argument("--lr", type=float, default=1e-3, help="keypoint: peak learning rate (default 1e-3)")
+    q.add_argument("--lr", type=float, default=K["lr"], help="keypoint: peak learning rate (default 1e-3)")
     q.add_argument(
         "--push-weight",
         type=float,
-        default=1.0,
+        default=K["push_weight"],
         help="keypoint: draw segments where the block moves this many times as often (default 1)",
     )
     q.add_argument("--frameskip", type=int, default=5, help="raw steps between frames (default 5, as LeWM)")
@@ -101,15 +130,16 @@ def register(sub) -> None:
     q.add_argument(
         "--mass-maps",
         type=int,
-        default=0,
+        default=K["mass_maps"],
         help="keypoint: also this many colour-class mass maps (centres fitted by k-means on training frames); the "
         "centroids and moments up to order 3 of the largest moving ones (--mass-keep) form a third latent part, so "
-        "that the block's angle can be represented (default 0, as the shipped checkpoint; docs/world_model.md)",
+        "that the block's angle can be represented (default 16, as the shipped checkpoint; 0: none; "
+        "docs/world_model.md)",
     )
     q.add_argument(
         "--mass-keep",
         type=int,
-        default=2,
+        default=K["mass_keep"],
         help="keypoint: at most this many of the mass maps, those of the largest moving objects on the training "
         "frames, enter the latent as a third part of 9 dimensions each (default 2; --latent-dim must exceed 9 x "
         "this by 2)",
@@ -117,36 +147,39 @@ def register(sub) -> None:
     q.add_argument(
         "--mass-head",
         choices=("linear", "fixed"),
-        default="linear",
+        default=K["mass_head"],
         help="keypoint: the mass part of the latent through a learned square head that starts as the identity "
-        "(linear, default) or the standardised moments as they are (fixed)",
+        "(linear) or the standardised moments as they are (fixed, default)",
     )
     q.add_argument(
         "--mass-merge",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=K["mass_merge"],
         help="keypoint: a mass-map slot sums every colour class that moves with its object (the T's fill and "
-        "outline shades) instead of keeping its largest class alone",
+        "outline shades; default) instead of keeping its largest class alone (--no-mass-merge)",
     )
     q.add_argument(
         "--mass-clip",
         type=float,
-        default=3.0,
+        default=K["mass_clip"],
         help="keypoint: bound the standardised mass-map features as c tanh(f / c) (default 3; 0: no bound)",
     )
     q.add_argument(
         "--predictor-minutes",
         type=float,
-        default=0.0,
         help="keypoint: phase 1b, CPU minutes of training the predictor alone on the frozen encoder's latents of "
-        "every training frame (encoding them first costs about 0.7 CPU-ms a frame; default 0: none)",
+        "every training frame (encoding them first costs about 0.7 CPU-ms a frame; default 0.6 x --minutes, 15 of "
+        "the default 25, and none with --steps; 0: none)",
     )
     q.add_argument(
         "--predictor-batch",
         type=int,
-        default=64,
-        help="keypoint: segments per phase-1b batch (default 64)",
+        default=K["predictor_batch"],
+        help="keypoint: segments per phase-1b batch (default 256)",
     )
-    q.add_argument("--predictor-lr", type=float, default=1e-3, help="keypoint: phase-1b peak lr (default 1e-3)")
+    q.add_argument(
+        "--predictor-lr", type=float, default=K["predictor_lr"], help="keypoint: phase-1b peak lr (default 3e-4)"
+    )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
     q.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -245,10 +278,11 @@ def run_pusht(args) -> int:
         raise JlawError(f"--mass-clip must be a finite number >= 0, got {args.mass_clip}")
     if args.mass_keep < 1:
         raise JlawError(f"--mass-keep must be at least 1, got {args.mass_keep}")
-    if args.mass_maps and args.latent_dim < 9 * min(args.mass_keep, args.mass_maps) + 2:
+    if keypoint and args.mass_maps and args.latent_dim < 9 * min(args.mass_keep, args.mass_maps) + 2:
         raise JlawError(
             f"--latent-dim {args.latent_dim} is too small for {min(args.mass_keep, args.mass_maps)} mass maps "
-            f"(9 dimensions each, plus 2): give at least {9 * min(args.mass_keep, args.mass_maps) + 2}"
+            f"(9 dimensions each, plus 2): give at least {9 * min(args.mass_keep, args.mass_maps) + 2}, or "
+            "--mass-maps 0"
         )
     if keypoint:
         cfg = _recipe_config(args)
@@ -397,30 +431,6 @@ def _refuse_keypoint_options(args) -> None:
     """--encoder cnn: one recording, none of the keypoint recipe's options."""
     if len(args.recordings) > 1:
         raise JlawError("--encoder cnn trains on one recording (its train split); give one")
-    given = [
-        flag
-        for flag, value, default in (
-            ("--minutes", args.minutes, None),
-            ("--val", args.val, []),
-            ("--plot", args.plot, None),
-            ("--stop-if-no-gain", args.stop_if_no_gain, False),
-            ("--seg-len", args.seg_len, 5),
-            ("--mass-maps", args.mass_maps, 0),
-            ("--mass-keep", args.mass_keep, 2),
-            ("--mass-head", args.mass_head, "linear"),
-            ("--mass-clip", args.mass_clip, 3.0),
-            ("--mass-merge", args.mass_merge, False),
-            ("--rollout", args.rollout, 4),
-            ("--sigreg", args.sigreg, 0.02),
-            ("--sigreg-mode", args.sigreg_mode, "both"),
-            ("--lr", args.lr, 1e-3),
-            ("--push-weight", args.push_weight, 1.0),
-            ("--eval-every", args.eval_every, 150.0),
-            ("--predictor-minutes", args.predictor_minutes, 0.0),
-            ("--predictor-batch", args.predictor_batch, 64),
-            ("--predictor-lr", args.predictor_lr, 1e-3),
-        )
-        if value != default
-    ]
+    given = [f"--{name.replace('_', '-')}" for name, default in K.items() if getattr(args, name) != default]
     if given:
         raise JlawError(f"{', '.join(given)}: only for --encoder keypoint")

@@ -31,7 +31,9 @@ from jlaw_gtsam.training.decoder import train_decoder
 from jlaw_gtsam.training.jepa import TrainConfig, evaluate_jepa, train_jepa
 from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit_predictor, train_world_model
 
-#: the keypoint encoder of the recipe (96 px; 16 sharp + 16 soft heatmaps, moments, split heads)
+#: the keypoint encoder of the recipe (96 px; 16 sharp + 16 soft heatmaps, moments, split heads; 16 colour mass
+#: maps whose 2 largest moving objects, each with every colour class that moves with it, enter the latent as
+#: their standardised moments, which carry the block's angle)
 KEYPOINT_ENCODER = dict(
     kind="keypoint",
     image_size=96,
@@ -42,6 +44,11 @@ KEYPOINT_ENCODER = dict(
     sharp_keypoints=16,
     moments=True,
     split_heads=True,
+    mass_maps=16,
+    mass_keep=2,
+    mass_head="fixed",
+    mass_clip=3.0,
+    mass_merge=True,
 )
 #: the recipe's predictor: 3 residual LayerNorm-MLP blocks of width 512, ordinary initialisation
 RESMLP_PREDICTOR = dict(kind="resmlp", hidden=512, depth=3, zero_init=False)

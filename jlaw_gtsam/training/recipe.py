@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -48,6 +48,8 @@ from jlaw_gtsam.models.sigreg import sigreg
 from jlaw_gtsam.models.world_model import WorldModel
 
 SIGREG_MODES = ("both", "pooled", "per_step")
+#: phase 1b's default CPU budget as a share of phase 1's: 15 of the default 25 minutes (the shipped checkpoint)
+PHASE_1B_SHARE = 0.6
 PUSH_MOVED = 5.0  # a segment counts as "pushed" when the block's path inside it is longer than this (units)
 
 
@@ -70,16 +72,18 @@ class RecipeConfig:
     wd_pred: float = 0.0
     warmup: int = 100
     grad_clip: float = 1.0
-    eval_every: float = 150.0  # CPU seconds of training between validations
+    eval_every: float = 300.0  # CPU seconds of training between validations
     stop_if_no_gain: bool = False  # stop at a validation past a quarter of the budget that does not beat identity
     log_every: int = 50
     seed: int = 0
-    # phase 1b: the predictor alone on the frozen encoder's latents of every training frame (0: none)
-    predictor_minutes: float = 0.0
-    predictor_segments: int = 64  # small batches, more updates: faster per CPU-minute (docs/world_model.md)
-    predictor_lr: float = 1e-3
+    # phase 1b: the predictor alone on the frozen encoder's latents of every training frame (0: none; None:
+    # PHASE_1B_SHARE x ``minutes``, 15 of the default 25, and none with a step budget)
+    predictor_minutes: float | None = None
+    predictor_segments: int = 256
+    predictor_lr: float = 3e-4
 
     def validate(self) -> RecipeConfig:
+        """Checks every field; returns the config with ``predictor_minutes`` resolved (never None)."""
         if (self.minutes is None) == (self.steps is None):
             raise JlawError("give exactly one of a CPU budget (minutes) and a number of steps")
         if self.minutes is not None and not (math.isfinite(self.minutes) and self.minutes > 0):
@@ -103,13 +107,17 @@ class RecipeConfig:
                 raise JlawError(f"{name} must be a finite number >= 0, got {v}")
         if self.lr <= 0 or self.push_weight <= 0 or self.eval_every <= 0:
             raise JlawError("lr, push_weight and eval_every must be positive")
+        resolved = self
+        if self.predictor_minutes is None:
+            share = PHASE_1B_SHARE * self.minutes if self.minutes is not None else 0.0
+            resolved = replace(self, predictor_minutes=share)
         for name in ("predictor_minutes", "predictor_lr"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0) or (name == "predictor_lr" and v == 0):
+            v = getattr(resolved, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name == "predictor_lr" and v == 0):
                 raise JlawError(
                     f"{name} must be a finite number {'>= 0' if name == 'predictor_minutes' else '> 0'}, got {v}"
                 )
-        return self
+        return resolved
 
 
 @dataclass

@@ -6,12 +6,13 @@ import json
 
 import numpy as np
 import pytest
+from clitools import CKPT as PKG_CKPT
 from clitools import cli, cut_sample, one_line_error
 
 from jlaw_gtsam.data.recording import Recording, write_recording
 from jlaw_gtsam.models.checkpoint import load_checkpoint
 
-TINY = ["--steps", "3", "--decoder-steps", "2", "--batch-size", "4", "--latent-dim", "8", "--image-size", "32"]
+TINY = ["--steps", "3", "--decoder-steps", "2", "--batch-size", "4", "--latent-dim", "20", "--image-size", "32"]
 
 
 @pytest.fixture(scope="module")
@@ -68,9 +69,10 @@ def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_pa
     from jlaw_gtsam.models import load_world_model
 
     ck = tmp_path / "ck"
-    rc, _, err = cli(["train", "pusht", rec, "-o", ck, "--mass-maps", "3", "--mass-keep", "2", "--quiet", *TINY])
+    merged_by_default = ["train", "pusht", rec, "-o", ck, "--mass-maps", "3", "--mass-keep", "2", "--quiet", *TINY]
+    rc, _, err = cli([*merged_by_default, "--latent-dim", "8"])
     one_line_error(rc, err, "--latent-dim 8 is too small for 2 mass maps", "at least 20", command="train")
-    args = ["train", "pusht", rec, "-o", ck, "--mass-maps", "3", "--mass-keep", "2", "--quiet", *TINY]
+    args = [*merged_by_default, "--no-mass-merge"]
     rc, _, err = cli([*args, "--latent-dim", "24"])
     assert rc == 0, err
     wm = load_world_model(ck)
@@ -82,7 +84,7 @@ def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_pa
     assert "mass_merge" not in cfg and "members" not in wm.encoder.mass.state_dict()
     # with phase 1b: the predictor alone on the frozen encoder's latents, recorded in the meta
     rc, _, err = cli(
-        [*args, "--latent-dim", "24", "--mass-merge", "--predictor-minutes", "0.02", "-o", tmp_path / "merged"]
+        [*merged_by_default, "--latent-dim", "24", "--predictor-minutes", "0.02", "-o", tmp_path / "merged"]
     )
     assert rc == 0, err
     meta = load_checkpoint(tmp_path / "merged").meta
@@ -102,7 +104,7 @@ def test_train_cnn_recipe_stays_reachable_and_refuses_keypoint_options(rec, tmp_
     one_line_error(rc, err, "--plot", "only for --encoder keypoint", command="train")
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--mass-maps", "2"])
     one_line_error(rc, err, "--mass-maps", "only for --encoder keypoint", command="train")
-    rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--mass-merge"])
+    rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--no-mass-merge"])
     one_line_error(rc, err, "--mass-merge", "only for --encoder keypoint", command="train")
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "ck", "--encoder", "cnn", "--predictor-minutes", "1"])
     one_line_error(rc, err, "--predictor-minutes", "only for --encoder keypoint", command="train")
@@ -136,3 +138,32 @@ def test_eval_model_errors_are_one_line(tmp_path, rec):
     short = cut_sample(tmp_path / "short.h5", [0, 1], 4)
     rc, _, err = cli(["eval-model", short])
     one_line_error(rc, err, "too short", command="eval-model")
+
+
+def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
+    """`jlaw train pusht` with no options, `RecipeConfig()` / `KEYPOINT_ENCODER` and the meta of the shipped
+    checkpoint must name one recipe: a default changed in one place only fails here."""
+    from dataclasses import asdict
+
+    from jlaw_gtsam.cli import build_parser
+    from jlaw_gtsam.commands.train import KEYPOINT_DEFAULTS, _recipe_config
+    from jlaw_gtsam.pipelines.pusht_train import KEYPOINT_ENCODER
+    from jlaw_gtsam.training.recipe import RecipeConfig
+
+    args = build_parser().parse_args(["train", "pusht", "r.h5", "-o", "ck"])
+    assert {name: getattr(args, name) for name in KEYPOINT_DEFAULTS} == KEYPOINT_DEFAULTS  # what cnn refuses
+    cli_cfg = _recipe_config(args)
+    lib_cfg = RecipeConfig().validate()
+    assert asdict(cli_cfg) == asdict(lib_cfg)
+    assert lib_cfg.minutes == 25.0 and lib_cfg.predictor_minutes == 15.0  # phase 1b: 0.6 x the phase-1 budget
+    assert RecipeConfig(minutes=None, steps=5).validate().predictor_minutes == 0.0  # a step budget: none
+    assert RecipeConfig(minutes=10.0).validate().predictor_minutes == 6.0
+    cli_enc = {k: getattr(args, k) for k in ("mass_maps", "mass_keep", "mass_head", "mass_clip", "mass_merge")}
+    assert cli_enc == {k: KEYPOINT_ENCODER[k] for k in cli_enc}
+    assert args.latent_dim == KEYPOINT_ENCODER["latent_dim"]
+    shipped = load_checkpoint(PKG_CKPT).meta["args"]
+    for name, value in asdict(lib_cfg).items():
+        if name not in ("log_every", "stop_if_no_gain", "seed"):
+            assert shipped[name] == value, (name, shipped[name], value)
+    assert {k: shipped["encoder"][k] for k in KEYPOINT_ENCODER} == KEYPOINT_ENCODER
+    assert shipped["seed"] == 1  # the shipped run: `jlaw train pusht ... --seed 1` (docs/pusht.md)

@@ -426,7 +426,7 @@ def test_09a_train_refuses_a_foreign_directory_first_and_writes_a_checkpoint(tmp
     foreign = tmp_path / "notes"
     foreign.mkdir()
     (foreign / "todo.txt").write_text("keep me")
-    tiny = ["--steps", "2", "--decoder-steps", "2", "--batch-size", "4", "--latent-dim", "8", "--image-size", "16"]
+    tiny = ["--steps", "2", "--decoder-steps", "2", "--batch-size", "4", "--latent-dim", "20", "--image-size", "16"]
     rc, _, err = cli(["train", "pusht", recs["four"], "-o", foreign, "--force", *tiny], deadline=30)
     assert "phase 1" not in err, f"the output was checked only after training: {err[-600:]!r}"
     one_line_error(rc, err, "not a jlaw checkpoint directory", command="train")

@@ -64,8 +64,11 @@ def test_inference_from_values_and_from_statistics():
     assert infer_convention(rng.uniform(20, 490, (50, 2))).name == ABSOLUTE
     assert infer_convention(rng.uniform(-5, 5, (50, 2))).name == UNKNOWN
     assert infer_convention(np.full((3, 2), np.nan)).name == UNKNOWN
-    shipped = load_model(DEFAULT_CHECKPOINT)  # trained before conventions were recorded: judged by its statistics
-    assert shipped.action_convention.name == ABSOLUTE and "statistics" in shipped.action_convention.source
+    shipped = load_model(DEFAULT_CHECKPOINT)  # `jlaw train` wrote the convention into its meta
+    assert shipped.action_convention.name == ABSOLUTE and "meta" in shipped.action_convention.source
+    # a checkpoint trained before conventions were recorded: judged from the same statistics
+    judged = model_convention({}, shipped.action_mean, shipped.action_std)
+    assert judged.name == ABSOLUTE and "statistics" in judged.source
     assert model_convention({}, [0.0] * 4, [0.2] * 4).name == RELATIVE
     assert model_convention({"action_convention": "relative", "action_scale": 50}, None, None).scale == 50
     with pytest.raises(JlawError, match="action_convention is 'sideways'"):

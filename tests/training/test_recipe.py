@@ -24,7 +24,14 @@ from jlaw_gtsam.training.recipe import RecipeConfig, Segments, train_world_model
 
 LENGTH = 24
 TINY_ENCODER = dict(
-    image_size=32, latent_dim=8, channels=(8, 8), strides=(2, 1), kernels=(3, 3), num_keypoints=4, sharp_keypoints=2
+    image_size=32,
+    latent_dim=8,
+    channels=(8, 8),
+    strides=(2, 1),
+    kernels=(3, 3),
+    num_keypoints=4,
+    sharp_keypoints=2,
+    mass_maps=0,  # one grey square: nothing for colour classes to separate (the CLI tests run them on PushT)
 )
 TINY_PREDICTOR = dict(hidden=32, depth=1)
 
