@@ -17,7 +17,7 @@ def register(sub) -> None:
         "training) and the shipped checkpoint: frozen-encoder targets, windows of 16 frames, latent "
         "factor graphs, and the quick versions of the paper's Table I (open-loop vs factor graph vs "
         "revisit loops) and Table III (masked: learned loops and landmarks; outage: proprio "
-        "coupling), in about seven minutes on one core. --synthetic: fits a small predictor and pose "
+        "coupling), in about 20 CPU minutes on one core. --synthetic: fits a small predictor and pose "
         "decoder on random walks of a synthetic world (seconds), then solves a held-out SE(3) "
         "circuit with revisits by open-loop rollout, the latent-only factor graph, pose-only "
         "decoding and alternating J-LAW, and prints latent RMSE, endpoint error and pose RMSE. "
