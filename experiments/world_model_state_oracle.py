@@ -80,8 +80,12 @@ def main(argv=None) -> int:
     ap.add_argument("--train", nargs="+", required=True, metavar="REC.h5")
     ap.add_argument("--test", nargs="+", required=True, metavar="REC.h5")
     ap.add_argument("--minutes", nargs="+", type=float, default=[3.0, 6.0, 12.0], help="CPU budgets (a run each)")
-    ap.add_argument("--batch", type=int, default=64, help="segments per step (default 64, the recipe's)")
-    ap.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3, the recipe's)")
+    ap.add_argument(
+        "--batch", type=int, default=64, help="segments per step (default 64; jlaw train pusht's phase 1b uses 256)"
+    )
+    ap.add_argument(
+        "--lr", type=float, default=1e-3, help="peak lr (default 1e-3; jlaw train pusht's phase 1b uses 3e-4)"
+    )
     ap.add_argument("-o", "--output", required=True, metavar="OUT.json")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
