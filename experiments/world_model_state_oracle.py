@@ -10,6 +10,13 @@ of 5 frames, frameskip 5) for each CPU budget in ``--minutes``. On each test rec
 error against the identity and the block position after a 16-step open-loop rollout against holding it still
 (where it moved more than 10 units), as `jlaw eval-model` defines them. An encoder cannot give the predictor
 more than the state, so these figures bound what a history-1 predictor of this size and budget can reach.
+
+``--memory`` adds what a history-1 predictor cannot see to the oracle's latent, to ask whether contact needs it:
+"velocity" the agent's recorded velocity (proprio vx, vy), "prev1" / "prev5" the state features of the frame 1 /
+5 raw steps earlier (a two-frame latent; an episode's first frames repeat its first state). The predictor then
+predicts those dims too, and every figure is still scored on the six state dims only. ``--hidden`` / ``--depth``
+change the predictor's size (capacity at the same CPU budget). The budget is CPU time, so a run on a loaded
+machine makes fewer steps in it: compare runs made side by side (the JSON records the steps).
 """
 
 from __future__ import annotations
@@ -29,15 +36,30 @@ from jlaw_gtsam.pipelines.pusht_train import RESMLP_PREDICTOR
 from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit_predictor
 
 FRAMESKIP, HORIZON, MOVED = 5, 16, 10.0
+MEMORY = ("none", "velocity", "prev1", "prev5")
+STATE_DIMS = 6
 
 
 def load(path):
     with h5py.File(path, "r") as f:
-        return f["state"][:].astype(np.float64), f["action"][:].astype(np.float32), f["ep_len"][:].astype(np.int64)
+        state, proprio = f["state"][:].astype(np.float64), f["proprio"][:].astype(np.float64)
+        return state, f["action"][:].astype(np.float32), f["ep_len"][:].astype(np.int64), proprio
 
 
-def state_features(state: np.ndarray) -> np.ndarray:
-    return np.c_[state[:, :4], np.cos(state[:, 4]), np.sin(state[:, 4])]
+def lagged(x: np.ndarray, ep_len: np.ndarray, lag: int) -> np.ndarray:
+    """Row t of x moved ``lag`` rows later inside each episode; an episode's first rows repeat its first."""
+    local = np.concatenate([np.arange(n) for n in ep_len])
+    rows = np.arange(len(x)) - np.minimum(local, lag)
+    return x[rows]
+
+
+def state_features(state: np.ndarray, ep_len=None, proprio=None, memory: str = "none") -> np.ndarray:
+    f = np.c_[state[:, :4], np.cos(state[:, 4]), np.sin(state[:, 4])]
+    if memory == "velocity":
+        return np.c_[f, proprio[:, 2:4]]
+    if memory in ("prev1", "prev5"):
+        return np.c_[f, lagged(f, ep_len, int(memory[4:]))]
+    return f
 
 
 def starts_within(ep_len: np.ndarray, span: int) -> np.ndarray:
@@ -54,7 +76,10 @@ def score(pred, z: np.ndarray, state: np.ndarray, actions: np.ndarray, ep_len: n
     with torch.no_grad():
         i1 = starts_within(ep_len, FRAMESKIP)
         one = P(z[i1], step_actions(actions, i1, 0))
-        ratio = float(((one - z[i1 + FRAMESKIP]) ** 2).sum() / ((z[i1] - z[i1 + FRAMESKIP]) ** 2).sum())
+        d = STATE_DIMS
+        ratio = float(
+            ((one[:, :d] - z[i1 + FRAMESKIP, :d]) ** 2).sum() / ((z[i1, :d] - z[i1 + FRAMESKIP, :d]) ** 2).sum()
+        )
         span = FRAMESKIP * HORIZON
         idx = starts_within(ep_len, span)
         cur = z[idx]
@@ -66,7 +91,7 @@ def score(pred, z: np.ndarray, state: np.ndarray, actions: np.ndarray, ep_len: n
     moved = np.linalg.norm(b1 - b0, axis=1) > MOVED
     return {
         "one_step_ratio": ratio,
-        "rollout_ratio_16": float(((cur - end) ** 2).sum() / ((z[idx] - end) ** 2).sum()),
+        "rollout_ratio_16": float(((cur[:, :d] - end[:, :d]) ** 2).sum() / ((z[idx, :d] - end[:, :d]) ** 2).sum()),
         "block_after_16": float(
             np.linalg.norm(block_hat[moved] - b1[moved], axis=1).mean()
             / np.linalg.norm(b0[moved] - b1[moved], axis=1).mean()
@@ -86,6 +111,11 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--lr", type=float, default=1e-3, help="peak lr (default 1e-3; jlaw train pusht's phase 1b uses 3e-4)"
     )
+    ap.add_argument(
+        "--memory", choices=MEMORY, default="none", help="what the latent adds to the state (default none; see above)"
+    )
+    ap.add_argument("--hidden", type=int, default=RESMLP_PREDICTOR["hidden"], help="predictor width (default 512)")
+    ap.add_argument("--depth", type=int, default=RESMLP_PREDICTOR["depth"], help="residual blocks (default 3)")
     ap.add_argument("-o", "--output", required=True, metavar="OUT.json")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -93,7 +123,8 @@ def main(argv=None) -> int:
     state = np.concatenate([t[0] for t in train])
     actions = np.concatenate([t[1] for t in train])
     ep_len = np.concatenate([t[2] for t in train])
-    feats = state_features(state)
+    proprio = np.concatenate([t[3] for t in train])
+    feats = state_features(state, ep_len, proprio, args.memory)
     mean, std = feats.mean(0), feats.std(0)
     z = ((feats - mean) / std).astype(np.float32)
     seg = Segments(np.zeros((len(z), 1, 1, 3), np.uint8), actions, ep_len, 5, FRAMESKIP, state)
@@ -101,11 +132,19 @@ def main(argv=None) -> int:
     out = {
         "train": [Path(p).name for p in args.train],
         "latent": "z-scored agent x, y, block x, y, cos, sin (recorded state)",
+        "memory": args.memory,
+        "predictor": {"hidden": args.hidden, "depth": args.depth},
         "runs": [],
     }
     for minutes in args.minutes:
         torch.manual_seed(0)
-        cfg = {**RESMLP_PREDICTOR, "latent_dim": 6, "action_dim": actions.shape[1] * FRAMESKIP}
+        cfg = {
+            **RESMLP_PREDICTOR,
+            "hidden": args.hidden,
+            "depth": args.depth,
+            "latent_dim": z.shape[1],
+            "action_dim": actions.shape[1] * FRAMESKIP,
+        }
         pred = build_predictor(cfg)
         pred.set_action_stats(*action_stats(actions, FRAMESKIP))
         t0 = time.process_time()
@@ -125,8 +164,8 @@ def main(argv=None) -> int:
             "cpu_seconds": time.process_time() - t0,
             "test": {},
         }
-        for p, (s, a, n) in tests.items():
-            zt = ((state_features(s) - mean) / std).astype(np.float32)
+        for p, (s, a, n, pr) in tests.items():
+            zt = ((state_features(s, n, pr, args.memory) - mean) / std).astype(np.float32)
             run["test"][Path(p).name] = score(pred, zt, s, a, n, mean, std)
         out["runs"].append(run)
         print(json.dumps(run), flush=True)
