@@ -11,9 +11,10 @@ its first latent). ``encode`` stores the checkpoint's latents of every frame (OU
 fresh predictor of the recipe (ResMLP 3 x 512) on them by phase 1b (`fit_predictor`, batch 256, lr 3e-4, a CPU
 budget), with ``--lag 0`` the baseline on z_t alone; ``shipped`` scores the checkpoint's own predictor, which
 checks this scoring against `jlaw eval-model`. ``--rollout R`` trains on R-step open-loop rollouts (segments of
-R + 1 frames; the recipe's 4), ``--init CKPT`` starts from a checkpoint's predictor instead of a fresh one. Figures are those of `jlaw eval-model` on the z_t part only: the
-one-step and k-step ratios (k = 1, 4, 16) and the block decoded from the k-step rollout against holding it (a ridge
-probe on z_t fitted on the first half of the episodes, scored on the second, where the block moved > 10 units).
+R + 1 frames; the recipe's 4), ``--init CKPT`` starts from a checkpoint's predictor instead of a fresh one.
+Figures are those of `jlaw eval-model` on the z_t part only: the one-step and k-step ratios (k = 1, 4, 16) and
+the block decoded from the k-step rollout against holding it (a ridge probe on z_t fitted on the first half of
+the episodes, scored on the second, where the block moved > 10 units).
 """
 
 from __future__ import annotations
