@@ -32,6 +32,7 @@ KEYPOINT_DEFAULTS = {
     "predictor_minutes": None,  # 0.6 x --minutes, none with --steps
     "predictor_batch": 256,
     "predictor_lr": 3e-4,
+    "predictor_rollout": None,  # --rollout
 }
 K = KEYPOINT_DEFAULTS
 
@@ -179,6 +180,13 @@ def register(sub) -> None:
     )
     q.add_argument(
         "--predictor-lr", type=float, default=K["predictor_lr"], help="keypoint: phase-1b peak lr (default 3e-4)"
+    )
+    q.add_argument(
+        "--predictor-rollout",
+        type=int,
+        default=K["predictor_rollout"],
+        help="keypoint: phase 1b's loss rolls the predictor out 1..this many steps open-loop, on segments of this "
+        "+ 1 frames (default: --rollout; docs/world_model.md, 'Phase 1b')",
     )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
@@ -400,6 +408,8 @@ def _recipe_config(args):
         raise JlawError(
             f"--rollout must be at least 1 and below --seg-len (got --rollout {args.rollout}, --seg-len {args.seg_len})"
         )
+    if args.predictor_rollout is not None and args.predictor_rollout < 1:
+        raise JlawError(f"--predictor-rollout must be at least 1, got {args.predictor_rollout}")
     for name in ("sigreg", "lr", "push_weight"):
         v = getattr(args, name)
         if not (v >= 0 and v < float("inf")) or (name != "sigreg" and v == 0):
@@ -424,6 +434,7 @@ def _recipe_config(args):
         predictor_minutes=args.predictor_minutes,
         predictor_segments=args.predictor_batch,
         predictor_lr=args.predictor_lr,
+        predictor_rollout=args.predictor_rollout,
     ).validate()
 
 

@@ -334,6 +334,8 @@ def train_pusht_world_model(
         seg = Segments(
             data["pixels"], data["action"], data["ep_len"], cfg.seg_len, k, data["state"], cfg.push_weight, feats
         )
+        # phase 1b's segments now, so that a horizon longer than the episodes fails before phase 1, not after
+        seg_1b = seg.with_length(max(cfg.seg_len, cfg.predictor_rollout + 1)) if cfg.predictor_minutes > 0 else None
         n_eps, n_frames = len(data["ep_len"]), int(data["ep_len"].sum())
         budget = f"{cfg.minutes:g} CPU minutes" if cfg.minutes is not None else f"{cfg.steps} steps"
         say(
@@ -353,7 +355,7 @@ def train_pusht_world_model(
             say(f"phase 1b: encoding {n_frames} training frames")
             latents = encode(model.encoder, data["pixels"], features=feats).astype(np.float32)
             enc_cpu = time.process_time() - c_1b
-            phase1b = fit_predictor(model, seg, latents, cfg, progress=progress, say=say)
+            phase1b = fit_predictor(model, seg_1b, latents, cfg, progress=progress, say=say)
             phase1b.update(encode_cpu_seconds=enc_cpu, wall_seconds=time.perf_counter() - t_1b)
             del latents
         # Phase 2: the proprio decoder h(s) on training frames, the encoder frozen

@@ -23,8 +23,9 @@ recorded state chooses data only; the recipe's default is 1).
 Weight-free encoder features (the colour mass maps, `KeypointEncoder.constant_features`) can be computed once per
 frame and handed to `Segments` (``features``); a step then reads them instead of recomputing them, with the same
 result. Phase 1b (`fit_predictor`, ``predictor_minutes`` > 0) trains the predictor alone on the frozen encoder's
-latents of every training frame, in batches of ``predictor_segments`` segments: a joint step pays the encoder
-for each of its 80 frames, so phase 1 shows the predictor few transitions.
+latents of every training frame, in batches of ``predictor_segments`` segments, with a 1..``predictor_rollout``-
+step loss (default: ``rollout``): a joint step pays the encoder for each of its 80 frames, so phase 1 shows the
+predictor few transitions, and on cached latents a longer horizon costs predictor steps only.
 
 Defaults are the recipe of docs/pusht.md ("World model"), which reproduces the research runs step for step
 (same random streams: ``numpy.random.default_rng(seed)`` for the batches, torch's global generator for the
@@ -81,9 +82,12 @@ class RecipeConfig:
     predictor_minutes: float | None = None
     predictor_segments: int = 256
     predictor_lr: float = 3e-4
+    # phase 1b's open-loop horizon (None: ``rollout``); its segments are ``predictor_rollout`` + 1 frames long
+    predictor_rollout: int | None = None
 
     def validate(self) -> RecipeConfig:
-        """Checks every field; returns the config with ``predictor_minutes`` resolved (never None)."""
+        """Checks every field; returns the config with ``predictor_minutes`` and ``predictor_rollout`` resolved
+        (never None)."""
         if (self.minutes is None) == (self.steps is None):
             raise JlawError("give exactly one of a CPU budget (minutes) and a number of steps")
         if self.minutes is not None and not (math.isfinite(self.minutes) and self.minutes > 0):
@@ -111,6 +115,10 @@ class RecipeConfig:
         if self.predictor_minutes is None:
             share = PHASE_1B_SHARE * self.minutes if self.minutes is not None else 0.0
             resolved = replace(self, predictor_minutes=share)
+        if resolved.predictor_rollout is None:
+            resolved = replace(resolved, predictor_rollout=self.rollout)
+        if not (isinstance(resolved.predictor_rollout, int) and resolved.predictor_rollout >= 1):
+            raise JlawError(f"predictor_rollout must be an integer >= 1, got {resolved.predictor_rollout!r}")
         for name in ("predictor_minutes", "predictor_lr"):
             v = getattr(resolved, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name == "predictor_lr" and v == 0):
@@ -159,6 +167,7 @@ class Segments:
         features: np.ndarray | None = None,
     ):
         self.pixels, self.actions, self.L, self.k = pixels, actions, int(length), int(frameskip)
+        self._source = dict(ep_len=ep_len, state=state, push_weight=push_weight)
         if features is not None and len(features) != len(pixels):
             raise JlawError(f"features has {len(features)} rows for {len(pixels)} frames")
         self.features = features
@@ -187,6 +196,13 @@ class Segments:
 
     def __len__(self) -> int:
         return len(self.starts)
+
+    def with_length(self, length: int) -> Segments:
+        """The same frames, actions and ``push_weight`` cut into windows of ``length`` frames (phase 1b's longer
+        horizon); no ``features``: phase 1b reads latents."""
+        if int(length) == self.L:
+            return self
+        return Segments(self.pixels, self.actions, length=length, frameskip=self.k, **self._source)
 
     def sample(self, count: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(count * L, H, W, 3) uint8 frames, (count, L - 1, k * A) actions and the frames' precomputed
@@ -399,13 +415,18 @@ def fit_predictor(
 
     Why: a joint step pays the encoder for every frame, so phase 1 shows the predictor few transitions (16
     segments a step); on cached latents a step of ``predictor_segments`` segments costs about as much, and the
-    latents it must predict no longer move. Same rollout loss (no SIGReg: the encoder is fixed), AdamW at
-    ``predictor_lr`` (warm-up, cosine to 5 %) for ``predictor_minutes`` CPU minutes; batches from the same
-    segment distribution (``push_weight``). Returns the steps, CPU seconds and the training curve."""
+    latents it must predict no longer move. The rollout loss over h = 1..``predictor_rollout`` steps (no SIGReg:
+    the encoder is fixed; a horizon beyond ``seg_len`` - 1 draws segments of ``predictor_rollout`` + 1 frames from
+    the same episodes), AdamW at ``predictor_lr`` (warm-up, cosine to 5 %) for ``predictor_minutes`` CPU minutes;
+    batches from the same segment distribution (``push_weight``). Returns the steps, CPU seconds, the horizon,
+    the segment length and the training curve."""
     cfg = config.validate()
     if len(latents) != len(segments.pixels):
         raise JlawError(f"latents has {len(latents)} rows for {len(segments.pixels)} frames")
     say = say or (lambda m: None)
+    horizon = cfg.predictor_rollout
+    if segments.L < horizon + 1:
+        segments = segments.with_length(horizon + 1)
     pred = model.predictor
     Z = torch.as_tensor(np.asarray(latents, dtype=np.float32))
     opt = torch.optim.AdamW(pred.parameters(), lr=cfg.predictor_lr, weight_decay=cfg.wd_pred)
@@ -427,7 +448,7 @@ def fit_predictor(
             s = segments.draw(S, rng)
             emb = Z[segments.frame_rows(s)]
             act = torch.from_numpy(segments.segment_actions(s)).float()
-            losses = horizon_losses(pred, emb, act, cfg.rollout)
+            losses = horizon_losses(pred, emb, act, horizon)
             loss = sum(losses) / len(losses)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -452,8 +473,8 @@ def fit_predictor(
         if bar is not None:
             bar.close()
     pred.eval()
-    say(f"phase 1b done: {step} predictor steps of {S} segments, {cpu:.0f} CPU-s")
-    return {"steps": step, "cpu_seconds": cpu, "curve": curve}
+    say(f"phase 1b done: {step} predictor steps of {S} segments ({horizon}-step rollouts), {cpu:.0f} CPU-s")
+    return {"steps": step, "cpu_seconds": cpu, "rollout": horizon, "seg_len": segments.L, "curve": curve}
 
 
 __all__ = [

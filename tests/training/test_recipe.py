@@ -202,6 +202,64 @@ def test_phase_1b_fits_the_predictor_on_frozen_latents_and_lowers_its_held_out_e
         RecipeConfig(predictor_lr=0.0).validate()
 
 
+def test_phase_1b_horizon_is_its_own_and_its_loss_matches_a_hand_rollout():
+    """``predictor_rollout`` beyond ``seg_len`` - 1: phase 1b must draw longer segments and its first logged loss
+    must be the mean over h = 1..R of the h-step open-loop MSE, computed here segment by segment with loops."""
+    from jlaw_gtsam.training.recipe import fit_predictor
+
+    class Linear(torch.nn.Module):  # P(z, a) = W z + V a on any leading shape
+        def __init__(self):
+            super().__init__()
+            self.lin = torch.nn.Linear(3 + 4, 3)
+
+        def forward(self, z, a):
+            return self.lin(torch.cat([z, a], -1))
+
+    torch.manual_seed(0)
+    d = moving_squares(n_episodes=6, length=LENGTH, size=32, square=8, max_step=3.0, seed=3)
+    z = np.cumsum(np.random.default_rng(0).normal(size=(len(d["pixels"]), 3)), 0).astype(np.float32)
+    seg = Segments(d["pixels"], d["action"], d["ep_len"], 3, 2)
+    R, S = 6, 5
+    cfg = RecipeConfig(
+        minutes=None,
+        steps=1,
+        frameskip=2,
+        seg_len=3,
+        rollout=2,
+        predictor_rollout=R,
+        predictor_minutes=0.002,
+        predictor_segments=S,
+        log_every=1,
+        warmup=1,
+    )
+    model = type("M", (), {"predictor": Linear()})()
+    pred = model.predictor
+    lin0 = {k: v.clone() for k, v in pred.state_dict().items()}
+    info = fit_predictor(model, seg, z, cfg, progress=False)
+    assert info["rollout"] == R and info["seg_len"] == R + 1
+    starts = seg.with_length(R + 1).draw(S, np.random.default_rng([cfg.seed, 1]))  # phase 1b's first batch
+    pred.load_state_dict(lin0)
+    per_h = []
+    with torch.no_grad():
+        for h in range(1, R + 1):
+            errs = []
+            for r in starts:
+                for i in range(R + 1 - h):
+                    cur = torch.from_numpy(z[r + 2 * i])
+                    for j in range(i, i + h):
+                        a = torch.from_numpy(d["action"][r + 2 * j : r + 2 * j + 2].reshape(-1))
+                        cur = pred(cur, a)
+                    errs.append(((cur - torch.from_numpy(z[r + 2 * (i + h)])) ** 2).mean())
+            per_h.append(float(torch.stack(errs).mean()))
+    first = info["curve"][0]
+    assert first["step"] == 1
+    assert math.isclose(first["pred"], sum(per_h) / R, rel_tol=1e-5), (first["pred"], per_h)
+    assert math.isclose(first["hK"], per_h[-1], rel_tol=1e-5) and math.isclose(first["h1"], per_h[0], rel_tol=1e-5)
+    assert RecipeConfig().validate().predictor_rollout == 4  # None: phase 1's rollout
+    with pytest.raises(JlawError, match="predictor_rollout"):
+        RecipeConfig(predictor_rollout=0).validate()
+
+
 def test_bad_settings_are_named():
     with pytest.raises(JlawError, match="exactly one"):
         RecipeConfig(minutes=1.0, steps=5).validate()
