@@ -15,7 +15,9 @@ more than the state, so these figures bound what a history-1 predictor of this s
 "velocity" the agent's recorded velocity (proprio vx, vy), "prev1" / "prev5" the state features of the frame 1 /
 5 raw steps earlier (a two-frame latent; an episode's first frames repeat its first state). The predictor then
 predicts those dims too, and every figure is still scored on the six state dims only. ``--hidden`` / ``--depth``
-change the predictor's size (capacity at the same CPU budget). The budget is CPU time, so a run on a loaded
+change the predictor's size (capacity at the same CPU budget). ``--rollout R`` trains on 1..R-step rollouts
+(segments of R + 1 frames; phase 1b's ``predictor_rollout``), ``--push-weight W`` draws segments where the block
+moves W times as often (the recipe's ``push_weight``). The budget is CPU time, so a run on a loaded
 machine makes fewer steps in it: compare runs made side by side (the JSON records the steps).
 """
 
@@ -114,6 +116,12 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--memory", choices=MEMORY, default="none", help="what the latent adds to the state (default none; see above)"
     )
+    ap.add_argument(
+        "--rollout", type=int, default=4, help="open-loop steps of the loss (phase 1b's predictor_rollout; default 4)"
+    )
+    ap.add_argument(
+        "--push-weight", type=float, default=1.0, help="draw segments where the block moves this many times as often"
+    )
     ap.add_argument("--hidden", type=int, default=RESMLP_PREDICTOR["hidden"], help="predictor width (default 512)")
     ap.add_argument("--depth", type=int, default=RESMLP_PREDICTOR["depth"], help="residual blocks (default 3)")
     ap.add_argument("-o", "--output", required=True, metavar="OUT.json")
@@ -127,7 +135,9 @@ def main(argv=None) -> int:
     feats = state_features(state, ep_len, proprio, args.memory)
     mean, std = feats.mean(0), feats.std(0)
     z = ((feats - mean) / std).astype(np.float32)
-    seg = Segments(np.zeros((len(z), 1, 1, 3), np.uint8), actions, ep_len, 5, FRAMESKIP, state)
+    if args.rollout < 1 or not args.push_weight > 0:
+        raise SystemExit(f"--rollout must be >= 1 and --push-weight > 0, got {args.rollout} and {args.push_weight}")
+    seg = Segments(np.zeros((len(z), 1, 1, 3), np.uint8), actions, ep_len, 5, FRAMESKIP, state, args.push_weight)
     tests = {p: load(p) for p in args.test}
     out = {
         "train": [Path(p).name for p in args.train],
@@ -152,7 +162,13 @@ def main(argv=None) -> int:
             SimpleNamespace(predictor=pred),
             seg,
             z,
-            RecipeConfig(predictor_minutes=minutes, predictor_segments=args.batch, predictor_lr=args.lr),
+            RecipeConfig(
+                predictor_minutes=minutes,
+                predictor_segments=args.batch,
+                predictor_lr=args.lr,
+                predictor_rollout=args.rollout,
+                push_weight=args.push_weight,
+            ),
             progress=False,
         )
         pred.eval()
@@ -160,6 +176,8 @@ def main(argv=None) -> int:
             "minutes": minutes,
             "batch": args.batch,
             "lr": args.lr,
+            "rollout": args.rollout,
+            "push_weight": args.push_weight,
             "steps": info["steps"],
             "cpu_seconds": time.process_time() - t0,
             "test": {},
