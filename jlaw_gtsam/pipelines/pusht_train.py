@@ -29,7 +29,14 @@ from jlaw_gtsam.pipelines.places import loop_pairs
 from jlaw_gtsam.pipelines.pusht import WINDOW_LENGTH, make_windows
 from jlaw_gtsam.training.decoder import train_decoder
 from jlaw_gtsam.training.jepa import TrainConfig, evaluate_jepa, train_jepa
-from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit_predictor, train_world_model
+from jlaw_gtsam.training.recipe import (
+    RecipeConfig,
+    Segments,
+    action_stats,
+    fit_predictor,
+    phase_1b_segments,
+    train_world_model,
+)
 
 #: the keypoint encoder of the recipe (96 px; 16 sharp + 16 soft heatmaps, moments, split heads; 16 colour mass
 #: maps whose 2 largest moving objects, each with every colour class that moves with it, enter the latent as
@@ -335,7 +342,7 @@ def train_pusht_world_model(
             data["pixels"], data["action"], data["ep_len"], cfg.seg_len, k, data["state"], cfg.push_weight, feats
         )
         # phase 1b's segments now, so that a horizon longer than the episodes fails before phase 1, not after
-        seg_1b = seg.with_length(max(cfg.seg_len, cfg.predictor_rollout + 1)) if cfg.predictor_minutes > 0 else None
+        seg_1b = phase_1b_segments(seg, cfg) if cfg.predictor_minutes > 0 else None
         n_eps, n_frames = len(data["ep_len"]), int(data["ep_len"].sum())
         budget = f"{cfg.minutes:g} CPU minutes" if cfg.minutes is not None else f"{cfg.steps} steps"
         say(

@@ -402,6 +402,12 @@ def train_world_model(
     return res
 
 
+def phase_1b_segments(segments: Segments, config: RecipeConfig) -> Segments:
+    """The segments phase 1b draws: ``segments`` themselves, or longer ones when ``predictor_rollout`` + 1
+    exceeds their length (``config`` resolved by ``validate``)."""
+    return segments.with_length(max(segments.L, config.predictor_rollout + 1))
+
+
 def fit_predictor(
     model: WorldModel,
     segments: Segments,
@@ -424,9 +430,7 @@ def fit_predictor(
     if len(latents) != len(segments.pixels):
         raise JlawError(f"latents has {len(latents)} rows for {len(segments.pixels)} frames")
     say = say or (lambda m: None)
-    horizon = cfg.predictor_rollout
-    if segments.L < horizon + 1:
-        segments = segments.with_length(horizon + 1)
+    horizon, segments = cfg.predictor_rollout, phase_1b_segments(segments, cfg)
     pred = model.predictor
     Z = torch.as_tensor(np.asarray(latents, dtype=np.float32))
     opt = torch.optim.AdamW(pred.parameters(), lr=cfg.predictor_lr, weight_decay=cfg.wd_pred)
@@ -479,6 +483,7 @@ def fit_predictor(
 
 __all__ = [
     "fit_predictor",
+    "phase_1b_segments",
     "RecipeConfig",
     "RecipeResult",
     "Segments",
