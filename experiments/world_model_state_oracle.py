@@ -42,6 +42,37 @@ MEMORY = ("none", "velocity", "prev1", "prev5")
 STATE_DIMS = 6
 
 
+def block_frame(points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    """(..., K, 2) points in the frame of the block whose (x, y, cos, sin) are ``state[..., 2:6]``."""
+    c, s = state[..., 4:5], state[..., 5:6]
+    norm = torch.sqrt(c * c + s * s).clamp_min(1e-6)
+    c, s = (c / norm).unsqueeze(-1), (s / norm).unsqueeze(-1)
+    d = points - state[..., None, 2:4]
+    return torch.cat([c * d[..., :1] + s * d[..., 1:], -s * d[..., :1] + c * d[..., 1:]], -1)
+
+
+class ContactPredictor(torch.nn.Module):
+    """The recipe's predictor given, beside the state, where the agent and the action's targets lie in the block's
+    frame (``--contact``): the geometry contact depends on, which an MLP on absolute coordinates must otherwise
+    learn to compute (a rotation is a product of its inputs). Only the first ``STATE_DIMS`` dims are state."""
+
+    def __init__(self, inner, mean: np.ndarray, std: np.ndarray, extra_mean: np.ndarray, extra_std: np.ndarray):
+        super().__init__()
+        self.inner = inner
+        for name, v in (("mean", mean), ("std", std), ("extra_mean", extra_mean), ("extra_std", extra_std)):
+            self.register_buffer(name, torch.as_tensor(np.asarray(v, np.float32)))
+
+    def extra(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        s = z[..., :STATE_DIMS] * self.std[:STATE_DIMS] + self.mean[:STATE_DIMS]
+        pts = torch.cat([s[..., None, 0:2], a.reshape(*a.shape[:-1], -1, 2)], -2)
+        return block_frame(pts, s).flatten(-2)
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        a = a.to(z.dtype)
+        e = (self.extra(z, a) - self.extra_mean) / self.extra_std
+        return self.inner(z, torch.cat([a, e], -1))
+
+
 def load(path):
     with h5py.File(path, "r") as f:
         state, proprio = f["state"][:].astype(np.float64), f["proprio"][:].astype(np.float64)
@@ -122,6 +153,9 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--push-weight", type=float, default=1.0, help="draw segments where the block moves this many times as often"
     )
+    ap.add_argument(
+        "--contact", action="store_true", help="give the predictor the agent and the targets in the block's frame"
+    )
     ap.add_argument("--hidden", type=int, default=RESMLP_PREDICTOR["hidden"], help="predictor width (default 512)")
     ap.add_argument("--depth", type=int, default=RESMLP_PREDICTOR["depth"], help="residual blocks (default 3)")
     ap.add_argument("-o", "--output", required=True, metavar="OUT.json")
@@ -143,7 +177,7 @@ def main(argv=None) -> int:
         "train": [Path(p).name for p in args.train],
         "latent": "z-scored agent x, y, block x, y, cos, sin (recorded state)",
         "memory": args.memory,
-        "predictor": {"hidden": args.hidden, "depth": args.depth},
+        "predictor": {"hidden": args.hidden, "depth": args.depth, "contact": args.contact},
         "runs": [],
     }
     for minutes in args.minutes:
@@ -155,8 +189,20 @@ def main(argv=None) -> int:
             "latent_dim": z.shape[1],
             "action_dim": actions.shape[1] * FRAMESKIP,
         }
-        pred = build_predictor(cfg)
-        pred.set_action_stats(*action_stats(actions, FRAMESKIP))
+        a_mean, a_std = action_stats(actions, FRAMESKIP)
+        if args.contact:
+            n_raw = actions.shape[1] * FRAMESKIP
+            cfg["action_dim"] = n_raw + 2 * (1 + n_raw // 2)
+            probe = ContactPredictor(torch.nn.Identity(), mean, std, np.zeros(1), np.ones(1))
+            rows = starts_within(ep_len, FRAMESKIP)
+            with torch.no_grad():
+                e = probe.extra(torch.as_tensor(z[rows]), torch.as_tensor(step_actions(actions, rows, 0))).numpy()
+            inner = build_predictor(cfg)
+            inner.set_action_stats(np.r_[a_mean, np.zeros(e.shape[1])], np.r_[a_std, np.ones(e.shape[1])])
+            pred = ContactPredictor(inner, mean, std, e.mean(0), e.std(0) + 1e-6)
+        else:
+            pred = build_predictor(cfg)
+            pred.set_action_stats(a_mean, a_std)
         t0 = time.process_time()
         info = fit_predictor(
             SimpleNamespace(predictor=pred),

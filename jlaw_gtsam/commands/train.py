@@ -33,6 +33,7 @@ KEYPOINT_DEFAULTS = {
     "predictor_batch": 256,
     "predictor_lr": 3e-4,
     "predictor_rollout": None,  # --rollout
+    "predictor_long_weight": 1.0,
 }
 K = KEYPOINT_DEFAULTS
 
@@ -187,6 +188,13 @@ def register(sub) -> None:
         default=K["predictor_rollout"],
         help="keypoint: phase 1b's loss rolls the predictor out 1..this many steps open-loop, on segments of this "
         "+ 1 frames (default: --rollout; docs/world_model.md, 'Phase 1b')",
+    )
+    q.add_argument(
+        "--predictor-long-weight",
+        type=float,
+        default=K["predictor_long_weight"],
+        help="keypoint: the weight in phase 1b's loss of each horizon beyond --rollout, against 1 for the first "
+        "--rollout (default 1: every horizon the same)",
     )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
@@ -410,6 +418,8 @@ def _recipe_config(args):
         )
     if args.predictor_rollout is not None and args.predictor_rollout < 1:
         raise JlawError(f"--predictor-rollout must be at least 1, got {args.predictor_rollout}")
+    if not (args.predictor_long_weight >= 0 and args.predictor_long_weight < float("inf")):
+        raise JlawError(f"--predictor-long-weight must be a non-negative number, got {args.predictor_long_weight}")
     for name in ("sigreg", "lr", "push_weight"):
         v = getattr(args, name)
         if not (v >= 0 and v < float("inf")) or (name != "sigreg" and v == 0):
@@ -435,6 +445,7 @@ def _recipe_config(args):
         predictor_segments=args.predictor_batch,
         predictor_lr=args.predictor_lr,
         predictor_rollout=args.predictor_rollout,
+        predictor_long_weight=args.predictor_long_weight,
     ).validate()
 
 

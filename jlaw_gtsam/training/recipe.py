@@ -24,8 +24,9 @@ Weight-free encoder features (the colour mass maps, `KeypointEncoder.constant_fe
 frame and handed to `Segments` (``features``); a step then reads them instead of recomputing them, with the same
 result. Phase 1b (`fit_predictor`, ``predictor_minutes`` > 0) trains the predictor alone on the frozen encoder's
 latents of every training frame, in batches of ``predictor_segments`` segments, with a 1..``predictor_rollout``-
-step loss (default: ``rollout``): a joint step pays the encoder for each of its 80 frames, so phase 1 shows the
-predictor few transitions, and on cached latents a longer horizon costs predictor steps only.
+step loss (default: ``rollout``; the horizons beyond ``rollout`` weighed ``predictor_long_weight`` each against 1,
+default 1): a joint step pays the encoder for each of its 80 frames, so phase 1 shows the predictor few
+transitions, and on cached latents a longer horizon costs predictor steps only.
 
 Defaults are the recipe of docs/pusht.md ("World model"), which reproduces the research runs step for step
 (same random streams: ``numpy.random.default_rng(seed)`` for the batches, torch's global generator for the
@@ -84,6 +85,9 @@ class RecipeConfig:
     predictor_lr: float = 3e-4
     # phase 1b's open-loop horizon (None: ``rollout``); its segments are ``predictor_rollout`` + 1 frames long
     predictor_rollout: int | None = None
+    # the weight of each horizon beyond ``rollout`` in phase 1b's loss, against 1 for h = 1..``rollout``: 1 weighs
+    # every horizon the same; below 1 the long horizons shape the rollout without outweighing the short ones
+    predictor_long_weight: float = 1.0
 
     def validate(self) -> RecipeConfig:
         """Checks every field; returns the config with ``predictor_minutes`` and ``predictor_rollout`` resolved
@@ -119,6 +123,9 @@ class RecipeConfig:
             resolved = replace(resolved, predictor_rollout=self.rollout)
         if not (isinstance(resolved.predictor_rollout, int) and resolved.predictor_rollout >= 1):
             raise JlawError(f"predictor_rollout must be an integer >= 1, got {resolved.predictor_rollout!r}")
+        w = resolved.predictor_long_weight
+        if not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
+            raise JlawError(f"predictor_long_weight must be a finite number >= 0, got {w!r}")
         for name in ("predictor_minutes", "predictor_lr"):
             v = getattr(resolved, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name == "predictor_lr" and v == 0):
@@ -258,6 +265,12 @@ def horizon_losses(predictor, emb: torch.Tensor, act: torch.Tensor, rollout: int
         cur = predictor(cur, act[:, h - 1 :])
         losses.append(F.mse_loss(cur, emb[:, h:]))
     return losses
+
+
+def horizon_weights(horizon: int, short: int, long_weight: float) -> list[float]:
+    """Phase 1b's weight of each horizon h = 1..``horizon``: 1 for h <= ``short`` (phase 1's rollout),
+    ``long_weight`` beyond it; the loss is the weighted sum over the weights' total (all 1: the plain mean)."""
+    return [1.0 if h <= short else float(long_weight) for h in range(1, horizon + 1)]
 
 
 def rollout_loss(
@@ -431,6 +444,7 @@ def fit_predictor(
         raise JlawError(f"latents has {len(latents)} rows for {len(segments.pixels)} frames")
     say = say or (lambda m: None)
     horizon, segments = cfg.predictor_rollout, phase_1b_segments(segments, cfg)
+    weights = horizon_weights(horizon, cfg.rollout, cfg.predictor_long_weight)
     pred = model.predictor
     Z = torch.as_tensor(np.asarray(latents, dtype=np.float32))
     opt = torch.optim.AdamW(pred.parameters(), lr=cfg.predictor_lr, weight_decay=cfg.wd_pred)
@@ -453,7 +467,7 @@ def fit_predictor(
             emb = Z[segments.frame_rows(s)]
             act = torch.from_numpy(segments.segment_actions(s)).float()
             losses = horizon_losses(pred, emb, act, horizon)
-            loss = sum(losses) / len(losses)
+            loss = sum(w * x for w, x in zip(weights, losses)) / sum(weights)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
@@ -478,12 +492,20 @@ def fit_predictor(
             bar.close()
     pred.eval()
     say(f"phase 1b done: {step} predictor steps of {S} segments ({horizon}-step rollouts), {cpu:.0f} CPU-s")
-    return {"steps": step, "cpu_seconds": cpu, "rollout": horizon, "seg_len": segments.L, "curve": curve}
+    return {
+        "steps": step,
+        "cpu_seconds": cpu,
+        "rollout": horizon,
+        "long_weight": cfg.predictor_long_weight,
+        "seg_len": segments.L,
+        "curve": curve,
+    }
 
 
 __all__ = [
     "fit_predictor",
     "phase_1b_segments",
+    "horizon_weights",
     "RecipeConfig",
     "RecipeResult",
     "Segments",

@@ -7,6 +7,7 @@ but blind encoder does not count)."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -255,7 +256,18 @@ def test_phase_1b_horizon_is_its_own_and_its_loss_matches_a_hand_rollout():
     assert first["step"] == 1
     assert math.isclose(first["pred"], sum(per_h) / R, rel_tol=1e-5), (first["pred"], per_h)
     assert math.isclose(first["hK"], per_h[-1], rel_tol=1e-5) and math.isclose(first["h1"], per_h[0], rel_tol=1e-5)
+    # horizons beyond phase 1's rollout (2) weighed 0.25 each against 1: the same batch, the weighted mean
+    pred.load_state_dict(lin0)
+    weighted = fit_predictor(model, seg, z, replace(cfg, predictor_long_weight=0.25), progress=False)
+    w = [1.0, 1.0] + [0.25] * (R - 2)
+    expected = sum(wi * x for wi, x in zip(w, per_h)) / sum(w)
+    assert weighted["long_weight"] == 0.25 and info["long_weight"] == 1.0
+    assert math.isclose(weighted["curve"][0]["pred"], expected, rel_tol=1e-5), (weighted["curve"][0], expected)
+    assert not math.isclose(expected, sum(per_h) / R, rel_tol=1e-3)  # the weights change this loss
     assert RecipeConfig().validate().predictor_rollout == 4  # None: phase 1's rollout
+    for bad in (-0.5, float("nan"), float("inf")):
+        with pytest.raises(JlawError, match="predictor_long_weight"):
+            RecipeConfig(predictor_long_weight=bad).validate()
     with pytest.raises(JlawError, match="predictor_rollout"):
         RecipeConfig(predictor_rollout=0).validate()
 
