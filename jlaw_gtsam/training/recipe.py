@@ -445,6 +445,7 @@ def fit_predictor(
     say = say or (lambda m: None)
     horizon, segments = cfg.predictor_rollout, phase_1b_segments(segments, cfg)
     weights = horizon_weights(horizon, cfg.rollout, cfg.predictor_long_weight)
+    total_weight = sum(weights)
     pred = model.predictor
     Z = torch.as_tensor(np.asarray(latents, dtype=np.float32))
     opt = torch.optim.AdamW(pred.parameters(), lr=cfg.predictor_lr, weight_decay=cfg.wd_pred)
@@ -467,7 +468,7 @@ def fit_predictor(
             emb = Z[segments.frame_rows(s)]
             act = torch.from_numpy(segments.segment_actions(s)).float()
             losses = horizon_losses(pred, emb, act, horizon)
-            loss = sum(w * x for w, x in zip(weights, losses)) / sum(weights)
+            loss = sum(w * x for w, x in zip(weights, losses)) / total_weight
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
