@@ -10,9 +10,13 @@ on (and with phase 1's step count on a loaded machine). Here the encoder, the ma
 checkpoint's, byte for byte; only the predictor is trained again, by the recipe's own phase 1b
 (`jlaw_gtsam.training.recipe.fit_predictor`) on the encoder's latents of every training frame, either from the
 checkpoint's predictor (a fine-tune, the default) or from a fresh one of the same architecture (``--fresh``,
-seeded by ``--seed``). ``--latents`` caches the latents (N, D) as .npy: the first run writes it, later runs on the
-same checkpoint and recordings (the row count and the checkpoint's encoder digest are checked) read it, which
-saves the ~2 CPU minutes of encoding. The output is a checkpoint directory that `jlaw eval-model` scores as it
+seeded by ``--seed``; ``--hidden`` / ``--depth`` size it, the checkpoint's by default). ``--latents`` caches
+the latents (N, D) as .npy: the first run writes it, later runs on the same checkpoint and recordings (the row
+count and the checkpoint's encoder digest are checked) read it, which saves the ~2 CPU minutes of encoding.
+``--pushforward M`` adds, on segments of M + ``--rollout`` + 1 frames, the 1..``--rollout``-step loss from the
+predictor's own m-step rollout (m drawn from 1..M each step, no gradient through those m steps);
+``--input-noise S`` adds Gaussian noise to that loss's starting latents (alone, with M = 0, a denoising loss
+beside the plain one). The output is a checkpoint directory that `jlaw eval-model` scores as it
 scores the shipped one; its meta keeps the source's and adds ``refit`` (the flags, steps and CPU seconds).
 """
 
@@ -76,6 +80,134 @@ class LatentContactPredictor(torch.nn.Module):
         a = a.to(z.dtype)
         e = (self.extra(z, a) - self.e_mean.to(z.dtype)) / self.e_std.to(z.dtype)
         return self.inner(z, torch.cat([a, e], -1))
+
+
+BLOCK_FRAME_SCALE = 50.0  # world units (the arena is 512 wide): the block-frame MLP's inputs and outputs ~ 1
+
+
+class _MLP(torch.nn.Module):
+    """``layers`` GELU layers of ``hidden``, then a linear map; inputs and outputs affinely scaled."""
+
+    def __init__(self, n_in: int, n_out: int, hidden: int, layers: int):
+        super().__init__()
+        mods, width = [], n_in
+        for _ in range(layers):
+            mods += [torch.nn.Linear(width, hidden), torch.nn.GELU()]
+            width = hidden
+        self.net = torch.nn.Sequential(*mods, torch.nn.Linear(width, n_out))
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class LatentBlockFramePredictor(torch.nn.Module):
+    """``--block-frame``: P(z, a) = P0(z, a) + g(s') - g(s). ``read`` (an MLP z -> s, the state's agent x, y,
+    block x, y, cos, sin, fitted on the training frames' recorded state, then frozen) reads the state; an MLP of
+    the agent and the action's targets in the block's frame predicts their displacement and the block's turn in
+    that frame (equivariant: one contact function for every pose of the block); ``g`` (an MLP s -> z, fitted on
+    the same frames) renders the moved state's change into the latent. Its last layer starts at zero, so at
+    step 0 it is the source predictor P0."""
+
+    history = 1
+
+    def __init__(self, base, read, render, n_raw: int, hidden: int = 256, layers: int = 3):
+        super().__init__()
+        self.base, self.read, self.render = base, read, render
+        self.latent_dim, self.action_dim = base.latent_dim, base.action_dim
+        self.mlp = _MLP(2 * (1 + n_raw // 2), 5, hidden, layers)
+        torch.nn.init.zeros_(self.mlp.net[-1].weight)
+        torch.nn.init.zeros_(self.mlp.net[-1].bias)
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        a = a.to(z.dtype)
+        s = self.read(z)
+        norm = torch.sqrt(s[..., 4:5] ** 2 + s[..., 5:6] ** 2).clamp_min(1e-6)
+        c, si = s[..., 4:5] / norm, s[..., 5:6] / norm
+        s = torch.cat([s[..., :4], c, si], -1)
+        pts = torch.cat([s[..., None, 0:2], a.reshape(*a.shape[:-1], -1, 2)], -2)
+        out = self.mlp(block_frame(pts, s).flatten(-2) / BLOCK_FRAME_SCALE) * BLOCK_FRAME_SCALE
+
+        def to_world(d):
+            return torch.cat([c * d[..., :1] - si * d[..., 1:], si * d[..., :1] + c * d[..., 1:]], -1)
+
+        turn = out[..., 4:5] / BLOCK_FRAME_SCALE
+        c2, s2 = c * torch.cos(turn) - si * torch.sin(turn), si * torch.cos(turn) + c * torch.sin(turn)
+        moved = torch.cat([s[..., 0:2] + to_world(out[..., 0:2]), s[..., 2:4] + to_world(out[..., 2:4]), c2, s2], -1)
+        return self.base(z, a) + self.render(moved) - self.render(s)
+
+
+class _Scaled(torch.nn.Module):
+    """y = mlp((x - in_mean) / in_std) * out_std + out_mean."""
+
+    def __init__(self, mlp, in_mean, in_std, out_mean, out_std):
+        super().__init__()
+        self.mlp = mlp
+        for name, v in (("im", in_mean), ("is_", in_std), ("om", out_mean), ("os", out_std)):
+            self.register_buffer(name, torch.as_tensor(np.asarray(v, np.float32)))
+
+    def forward(self, x):
+        return self.mlp((x - self.im) / self.is_) * self.os + self.om
+
+
+def _regress(module, X: torch.Tensor, Y: torch.Tensor, scale: torch.Tensor, minutes: float, seed: int) -> int:
+    """Adam (lr 1e-3, batch 512) on mean ((module(X) - Y) / scale)^2 for ``minutes`` CPU minutes; the steps."""
+    opt, rng, cpu, steps = torch.optim.Adam(module.parameters(), lr=1e-3), np.random.default_rng(seed), 0.0, 0
+    while cpu < minutes * 60:
+        t0 = time.process_time()
+        i = torch.as_tensor(rng.integers(0, len(X), 512))
+        loss = (((module(X[i]) - Y[i]) / scale) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        steps += 1
+        cpu += time.process_time() - t0
+    return steps
+
+
+def block_frame_predictor(base, z: np.ndarray, state: np.ndarray, minutes: float = 2.0):
+    """A `LatentBlockFramePredictor` around ``base``: the read-out z -> s and the render s -> z fitted first,
+    ``minutes`` CPU minutes each, on every training frame (the render on the read-out's and on the true state,
+    alternate batches, since it sees the read-out's at run time)."""
+    f = state_features(state).astype(np.float32)
+    Z, S = torch.as_tensor(np.asarray(z, np.float32)), torch.as_tensor(f)
+    fm, fs = f.mean(0), f.std(0)
+    torch.manual_seed(2)
+    read = _Scaled(_MLP(z.shape[1], STATE_DIMS, 256, 2), np.zeros(z.shape[1]), np.ones(z.shape[1]), fm, fs)
+    steps = _regress(read, Z, S, torch.as_tensor(fs), minutes, 0)
+    for p in read.parameters():
+        p.requires_grad_(False)
+    with torch.no_grad():
+        S_read = read(Z)
+    rms = ((S_read - S) ** 2).mean(0).sqrt().numpy()
+    print(f"block-frame read-out: {steps} steps, RMS on the training frames", np.round(rms, 3), flush=True)
+    torch.manual_seed(1)
+    render = _Scaled(_MLP(STATE_DIMS, z.shape[1], 256, 3), fm, fs, np.zeros(z.shape[1]), np.ones(z.shape[1]))
+    both_X, both_Y = torch.stack([S_read, S], 1).reshape(-1, STATE_DIMS), Z.repeat_interleave(2, 0)
+    steps = _regress(render, both_X, both_Y, torch.ones(()), minutes, 0)
+    with torch.no_grad():
+        r2 = [float(1 - ((render(x) - Z) ** 2).sum() / ((Z - Z.mean(0)) ** 2).sum()) for x in (S, S_read)]
+    print(f"block-frame render: {steps} steps, R2 from the true state {r2[0]:.4f}, from the read-out {r2[1]:.4f}")
+    return LatentBlockFramePredictor(base, read, render, base.action_dim)
+
+
+def pushforward_losses(pred, emb: torch.Tensor, act: torch.Tensor, m: int, rollout: int, noise: float = 0.0):
+    """``--pushforward`` / ``--input-noise``: the 1..``rollout``-step MSE from the predictor's own ``m``-step
+    open-loop rollout of every frame of the (S, L, D) segments, those ``m`` steps without gradient (the
+    "pushforward" trick: the predictor learns to step from where its own rollouts drift to, without
+    backpropagating through them), the starting latents plus Gaussian noise of std ``noise``."""
+    cur, out = emb[:, :-1], []
+    if noise:
+        cur = cur + noise * torch.randn_like(cur)
+    for h in range(1, m + rollout + 1):
+        if h > 1:
+            cur = cur[:, :-1]
+        if h <= m:
+            with torch.no_grad():
+                cur = pred(cur, act[:, h - 1 :])
+        else:
+            cur = pred(cur, act[:, h - 1 :])
+            out.append(torch.nn.functional.mse_loss(cur, emb[:, h:]))
+    return out
 
 
 def contact_predictor(base, z: np.ndarray, state: np.ndarray, actions: np.ndarray, ep_len, k: int, fresh: bool):
@@ -155,12 +287,23 @@ def main(argv=None) -> int:
     ap.add_argument("--rollout", type=int, default=4, help="phase 1b's horizon (default 4)")
     ap.add_argument("--long-weight", type=float, default=1.0, help="weight of horizons beyond 4 (default 1)")
     ap.add_argument("--fresh", action="store_true", help="a fresh predictor instead of the checkpoint's")
+    ap.add_argument("--hidden", type=int, help="with --fresh: the predictor's width (default: the checkpoint's)")
+    ap.add_argument("--depth", type=int, help="with --fresh: its residual blocks (default: the checkpoint's)")
     ap.add_argument("--seed", type=int, default=1, help="batches (and a fresh predictor's initialisation)")
+    ap.add_argument(
+        "--pushforward", type=int, default=0, metavar="M", help="add the loss from 1..M-step own rollouts (default 0)"
+    )
+    ap.add_argument("--input-noise", type=float, default=0.0, help="std of noise on that loss's start (default 0)")
+    ap.add_argument("--block-frame", action="store_true", help="add a block-frame branch (LatentBlockFramePredictor)")
     ap.add_argument("--contact", action="store_true", help="block-frame contact inputs (LatentContactPredictor)")
     ap.add_argument("--eval", nargs="*", default=[], metavar="REC.h5", help="score on these (evaluate_world_model)")
     ap.add_argument("--json", type=Path, help="write the refit's record and the scores here")
-    ap.add_argument("-o", "--output", help="checkpoint directory to write (not with --contact)")
+    ap.add_argument("-o", "--output", help="checkpoint directory to write (not with --contact / --block-frame)")
     args = ap.parse_args(argv)
+    if args.pushforward < 0 or not args.input_noise >= 0:
+        ap.error("--pushforward and --input-noise must be >= 0")
+    if (args.hidden is not None or args.depth is not None) and not args.fresh:
+        ap.error("--hidden and --depth size a fresh predictor: give --fresh")
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as the recipe does
     ck = load_checkpoint(args.checkpoint)
@@ -171,13 +314,19 @@ def main(argv=None) -> int:
     print(f"{len(z)} latents ({enc_cpu:.0f} CPU-s to encode)", flush=True)
     del pixels  # phase 1b reads the latents only; Segments needs a row count
     rows = np.zeros((len(z), 1, 1, 3), np.uint8)
-    seg = Segments(rows, actions, ep_len, 5, k, state)
-    if args.contact:
+    seg_len = max(5, args.pushforward + args.rollout + 1) if args.pushforward else 5
+    seg = Segments(rows, actions, ep_len, seg_len, k, state)
+    if args.block_frame and (args.contact or args.fresh):
+        ap.error("--block-frame widens the checkpoint's own predictor: not with --contact or --fresh")
+    if args.block_frame:
+        pred = block_frame_predictor(ck["predictor"], z, state)
+    elif args.contact:
         torch.manual_seed(args.seed)
         pred = contact_predictor(ck["predictor"], z, state, actions, ep_len, k, args.fresh)
     elif args.fresh:
         torch.manual_seed(args.seed)
         cfg = {k_: v for k_, v in ck["predictor"].config().items() if k_ not in ("action_mean", "action_std")}
+        cfg.update({k_: v for k_, v in (("hidden", args.hidden), ("depth", args.depth)) if v is not None})
         pred = build_predictor(cfg)
         pred.set_action_stats(*action_stats(actions, k))
     else:
@@ -190,20 +339,44 @@ def main(argv=None) -> int:
         predictor_rollout=args.rollout,
         predictor_long_weight=args.long_weight,
     )
-    info = fit_predictor(SimpleNamespace(predictor=pred), seg, z, cfg, progress=False, say=print)
+    extra = None
+    if args.pushforward or args.input_noise:
+
+        def extra(p, emb, act, rng):  # the m draw follows the batch's, from the same generator
+            m = int(rng.integers(1, args.pushforward + 1)) if args.pushforward else 0
+            losses = pushforward_losses(p, emb, act, m, args.rollout, args.input_noise)
+            return sum(losses) / len(losses)
+
+    info = fit_predictor(SimpleNamespace(predictor=pred), seg, z, cfg, progress=False, say=print, extra_loss=extra)
     comps = {**ck.components, "predictor": pred.eval()}
     refit = {
         "source": str(args.checkpoint),
         "encoder_digest": digest,
         "fresh": args.fresh,
         "train_recordings": [Path(p).name for p in args.train],
-        **{k_: v for k_, v in vars(args).items() if k_ in ("minutes", "batch", "lr", "rollout", "long_weight", "seed")},
+        **{
+            k_: v
+            for k_, v in vars(args).items()
+            if k_
+            in (
+                "minutes",
+                "batch",
+                "lr",
+                "rollout",
+                "long_weight",
+                "seed",
+                "hidden",
+                "depth",
+                "pushforward",
+                "input_noise",
+            )
+        },
         **{k_: v for k_, v in info.items() if k_ != "curve"},
         "encode_cpu_seconds": enc_cpu,
         "curve": info["curve"],
     }
-    refit["contact"] = args.contact
-    if args.output and not args.contact:  # the contact wrapper is research code: no checkpoint kind of its own
+    refit["contact"], refit["block_frame"] = args.contact, args.block_frame
+    if args.output and not (args.contact or args.block_frame):  # research wrappers: no checkpoint kind of their own
         save_checkpoint(args.output, comps, meta={**ck.meta, "refit": refit}, frameskip=k)
     print(json.dumps({k_: v for k_, v in refit.items() if k_ != "curve"}), flush=True)
     scores = {}

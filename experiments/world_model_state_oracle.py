@@ -40,6 +40,7 @@ from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit
 FRAMESKIP, HORIZON, MOVED = 5, 16, 10.0
 MEMORY = ("none", "velocity", "prev1", "prev5")
 STATE_DIMS = 6
+BLOCK_FRAME_SCALE = 50.0  # world units (the arena is 512 wide): block-frame inputs and outputs of order one
 
 
 def block_frame(points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
@@ -71,6 +72,46 @@ class ContactPredictor(torch.nn.Module):
         a = a.to(z.dtype)
         e = (self.extra(z, a) - self.extra_mean) / self.extra_std
         return self.inner(z, torch.cat([a, e], -1))
+
+
+class BlockFramePredictor(torch.nn.Module):
+    """A predictor equivariant in the block's frame (``--equivariant``): an MLP sees only where the agent and the
+    five action targets lie in the block's frame (scaled by ``BLOCK_FRAME_SCALE``) and predicts the agent's and the
+    block's displacement and the block's turn in that frame; they are rotated back into the world. Contact is then
+    one function for every pose of the block instead of one to learn at each pose (walls, which break the
+    symmetry, are not seen unless ``absolute``: then the MLP also sees the z-scored state itself, which breaks the
+    symmetry where the data need it). The last layer starts at zero, so the predictor starts as the identity."""
+
+    def __init__(self, mean: np.ndarray, std: np.ndarray, n_raw: int, hidden: int, depth: int, absolute: bool = False):
+        super().__init__()
+        self.absolute = bool(absolute)
+        for name, v in (("mean", mean), ("std", std)):
+            self.register_buffer(name, torch.as_tensor(np.asarray(v[:STATE_DIMS], np.float32)))
+        layers, width = [], 2 * (1 + n_raw // 2) + (STATE_DIMS if absolute else 0)
+        for _ in range(depth):
+            layers += [torch.nn.Linear(width, hidden), torch.nn.GELU()]
+            width = hidden
+        self.mlp = torch.nn.Sequential(*layers, torch.nn.Linear(width, 5))
+        torch.nn.init.zeros_(self.mlp[-1].weight)
+        torch.nn.init.zeros_(self.mlp[-1].bias)
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        s = z[..., :STATE_DIMS] * self.std + self.mean
+        pts = torch.cat([s[..., None, 0:2], a.to(z.dtype).reshape(*a.shape[:-1], -1, 2)], -2)
+        x = block_frame(pts, s).flatten(-2) / BLOCK_FRAME_SCALE
+        if self.absolute:
+            x = torch.cat([x, z[..., :STATE_DIMS]], -1)
+        out = self.mlp(x) * BLOCK_FRAME_SCALE
+        norm = torch.sqrt(s[..., 4:5] ** 2 + s[..., 5:6] ** 2).clamp_min(1e-6)
+        c, si = s[..., 4:5] / norm, s[..., 5:6] / norm
+
+        def to_world(d):
+            return torch.cat([c * d[..., :1] - si * d[..., 1:], si * d[..., :1] + c * d[..., 1:]], -1)
+
+        turn = out[..., 4:5] / BLOCK_FRAME_SCALE
+        c2, s2 = c * torch.cos(turn) - si * torch.sin(turn), si * torch.cos(turn) + c * torch.sin(turn)
+        new = torch.cat([s[..., 0:2] + to_world(out[..., 0:2]), s[..., 2:4] + to_world(out[..., 2:4]), c2, s2], -1)
+        return torch.cat([(new - self.mean) / self.std, z[..., STATE_DIMS:]], -1)
 
 
 def load(path):
@@ -156,6 +197,10 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--contact", action="store_true", help="give the predictor the agent and the targets in the block's frame"
     )
+    ap.add_argument(
+        "--equivariant", action="store_true", help="a predictor in the block's frame (BlockFramePredictor; no memory)"
+    )
+    ap.add_argument("--absolute", action="store_true", help="with --equivariant: the MLP also sees the state (walls)")
     ap.add_argument("--hidden", type=int, default=RESMLP_PREDICTOR["hidden"], help="predictor width (default 512)")
     ap.add_argument("--depth", type=int, default=RESMLP_PREDICTOR["depth"], help="residual blocks (default 3)")
     ap.add_argument("-o", "--output", required=True, metavar="OUT.json")
@@ -177,7 +222,12 @@ def main(argv=None) -> int:
         "train": [Path(p).name for p in args.train],
         "latent": "z-scored agent x, y, block x, y, cos, sin (recorded state)",
         "memory": args.memory,
-        "predictor": {"hidden": args.hidden, "depth": args.depth, "contact": args.contact},
+        "predictor": {
+            "hidden": args.hidden,
+            "depth": args.depth,
+            "contact": args.contact,
+            "equivariant": args.equivariant,
+        },
         "runs": [],
     }
     for minutes in args.minutes:
@@ -190,7 +240,11 @@ def main(argv=None) -> int:
             "action_dim": actions.shape[1] * FRAMESKIP,
         }
         a_mean, a_std = action_stats(actions, FRAMESKIP)
-        if args.contact:
+        if args.equivariant:
+            if args.memory != "none" or args.contact:
+                raise SystemExit("--equivariant takes neither --memory nor --contact")
+            pred = BlockFramePredictor(mean, std, actions.shape[1] * FRAMESKIP, args.hidden, args.depth, args.absolute)
+        elif args.contact:
             n_raw = actions.shape[1] * FRAMESKIP
             cfg["action_dim"] = n_raw + 2 * (1 + n_raw // 2)
             probe = ContactPredictor(torch.nn.Identity(), mean, std, np.zeros(1), np.ones(1))

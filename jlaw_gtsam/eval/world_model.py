@@ -14,7 +14,11 @@ is the k raw 2-d actions concatenated; every raw start offset t is used, so the 
 - ``rollout_ratio_n`` (n in ``steps``, default 1, 4, 16): the open-loop rollout z^_t+nk = P(...P(z_t, a_t)...)
   with the recorded actions; sum ||z^_t+nk - z_t+nk||^2 / sum ||z_t - z_t+nk||^2 (holding the first latent)
   at the END of the rollout, over the starts whose n steps fit in the episode; ``rollout_mean_ratio_n`` sums
-  over j = 1..n in numerator and denominator.
+  over j = 1..n in numerator and denominator. ``rollout_part_share_n``: where that error lives, for an encoder
+  whose latent is made of parts (``model.encoder.parts``, e.g. a keypoint encoder's (start, stop) column
+  ranges, listed in ``latent_parts``; or ``parts=`` given): each part's share of the numerator over the whole
+  denominator (the shares sum to ``rollout_ratio_n``); ``rollout_part_hold_share_n``: each part's share of the
+  denominator.
 - probes: ridge regressions from z (features z-scored on the fit half; the penalty chosen from 1e-4..1e2 by
   2-fold episode cross-validation inside the fit half) to agent xy (state columns 0-1), block xy (the T's
   body origin, columns 2-3), block angle as (cos, sin) (column 4) and the block's centre of gravity; fitted on
@@ -217,6 +221,7 @@ def evaluate_world_model(
     frameskip: int | None = None,
     batch_size: int = 512,
     require_state: bool = False,
+    parts: Sequence[tuple[int, int]] | None = None,
 ) -> dict:
     """The metrics of the module docstring of ``model`` on ``recording``, as a flat dict."""
     cols, name = _columns(recording, require_state)
@@ -282,8 +287,8 @@ def evaluate_world_model(
     pred = rollout_latents(transition, Z[starts], acts)  # (m, nmax, D)
     fut = np.minimum(starts[:, None] + k * np.arange(1, nmax + 1)[None], len(Z) - 1)
     Zf = Z[fut]
-    err = ((pred - Zf) ** 2).sum(-1)
-    hold = ((Z[starts][:, None] - Zf) ** 2).sum(-1)
+    sq_err, sq_hold = (pred - Zf) ** 2, (Z[starts][:, None] - Zf) ** 2
+    err, hold = sq_err.sum(-1), sq_hold.sum(-1)
     valid = np.arange(1, nmax + 1)[None] <= fit_n[:, None]
     res["one_step_ratio"] = float(err[valid[:, 0], 0].sum() / hold[valid[:, 0], 0].sum())
     res["one_step_mse"] = float(err[valid[:, 0], 0].mean() / Z.shape[1])
@@ -298,6 +303,18 @@ def evaluate_world_model(
         res[f"rollout_ratio_{n}"] = float(err[ok, n - 1].sum() / hold[ok, n - 1].sum()) if ok.any() else math.nan
         res[f"rollout_mean_ratio_{n}"] = float(err[ok, :n].sum() / hold[ok, :n].sum()) if ok.any() else math.nan
         res[f"rollout_windows_{n}"] = int(ok.sum())
+    if parts is None:
+        parts = getattr(getattr(model, "encoder", None), "parts", None)
+    if parts is not None:
+        parts = [(int(a), int(b)) for a, b in parts]
+        if any(not 0 <= a < b <= Z.shape[1] for a, b in parts):
+            raise JlawError(f"latent parts {parts} are not column ranges of a {Z.shape[1]}-d latent")
+        res["latent_parts"] = parts
+        for n in steps:
+            ok = valid[:, n - 1]
+            total = hold[ok, n - 1].sum() if ok.any() else math.nan
+            res[f"rollout_part_share_{n}"] = [float(sq_err[ok, n - 1, a:b].sum() / total) for a, b in parts]
+            res[f"rollout_part_hold_share_{n}"] = [float(sq_hold[ok, n - 1, a:b].sum() / total) for a, b in parts]
     if state is not None:
         ok = valid[:, 0]
         bm = np.linalg.norm(state[fut[:, 0], 2:4] - state[starts, 2:4], axis=1) > 2.0

@@ -429,6 +429,8 @@ def fit_predictor(
     *,
     progress: bool = True,
     say: Callable[[str], None] | None = None,
+    extra_loss: Callable[[torch.nn.Module, torch.Tensor, torch.Tensor, np.random.Generator], torch.Tensor]
+    | None = None,
 ) -> dict[str, Any]:
     """Phase 1b: the predictor alone, on ``latents`` (N, D) of every frame of ``segments`` by the frozen encoder.
 
@@ -437,8 +439,10 @@ def fit_predictor(
     latents it must predict no longer move. The rollout loss over h = 1..``predictor_rollout`` steps (no SIGReg:
     the encoder is fixed; a horizon beyond ``seg_len`` - 1 draws segments of ``predictor_rollout`` + 1 frames from
     the same episodes), AdamW at ``predictor_lr`` (warm-up, cosine to 5 %) for ``predictor_minutes`` CPU minutes;
-    batches from the same segment distribution (``push_weight``). Returns the steps, CPU seconds, the horizon,
-    the segment length and the training curve."""
+    batches from the same segment distribution (``push_weight``). ``extra_loss(predictor, emb, act, rng)``, for
+    research on other losses (experiments/world_model_refit_predictor.py), is added to every step's loss; it gets
+    the batch's (S, L, D) latents and (S, L - 1, A) actions and the batch generator. Returns the steps, CPU
+    seconds, the horizon, the segment length and the training curve."""
     cfg = config.validate()
     if len(latents) != len(segments.pixels):
         raise JlawError(f"latents has {len(latents)} rows for {len(segments.pixels)} frames")
@@ -469,6 +473,8 @@ def fit_predictor(
             act = torch.from_numpy(segments.segment_actions(s)).float()
             losses = horizon_losses(pred, emb, act, horizon)
             loss = sum(w * x for w, x in zip(weights, losses)) / total_weight
+            if extra_loss is not None:
+                loss = loss + extra_loss(pred, emb, act, rng)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:

@@ -181,6 +181,36 @@ def test_metrics_match_the_hand_computation():
         else:
             assert got[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
     assert want["block_moved_windows_3"] >= 5  # the block rows are really exercised
+    assert "latent_parts" not in got  # the toy encoder has no parts
+
+
+def test_rollout_error_split_by_latent_part_matches_the_hand_computation():
+    model, decoder, rec = toy(2)
+    parts = [(0, 2), (2, 5)]
+    got = evaluate_world_model(model, rec, steps=STEPS, parts=parts)
+    Z = rec["pixels"] @ model.W
+    A, B = model.step.A.detach().double().numpy(), model.step.B.detach().double().numpy()
+    act = rec["action"].astype(np.float64)
+    n = STEPS[-1]
+    num, den = np.zeros(D), np.zeros(D)
+    for e in range(E):
+        for t in range(L - K):
+            if n * K > L - 1 - t:
+                continue
+            i = e * L + t
+            z = Z[i]
+            for j in range(n):
+                z = A @ z + B @ act[i + j * K : i + j * K + K].reshape(-1)
+            num += (z - Z[i + n * K]) ** 2
+            den += (Z[i] - Z[i + n * K]) ** 2
+    share = [num[a:b].sum() / den.sum() for a, b in parts]
+    hold = [den[a:b].sum() / den.sum() for a, b in parts]
+    assert got["latent_parts"] == parts
+    assert got[f"rollout_part_share_{n}"] == pytest.approx(share, rel=1e-6)
+    assert got[f"rollout_part_hold_share_{n}"] == pytest.approx(hold, rel=1e-6)
+    assert sum(got[f"rollout_part_share_{n}"]) == pytest.approx(got[f"rollout_ratio_{n}"], rel=1e-9)
+    with pytest.raises(JlawError, match="latent parts"):
+        evaluate_world_model(model, rec, steps=STEPS, parts=[(0, 9)])
     # a perfect predictor scores 0, the identity scores 1
     text = format_table([got])
     assert "one-step / identity" in text and "<= 0.1" in text and "toy" in text

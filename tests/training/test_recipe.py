@@ -264,6 +264,17 @@ def test_phase_1b_horizon_is_its_own_and_its_loss_matches_a_hand_rollout():
     assert weighted["long_weight"] == 0.25 and info["long_weight"] == 1.0
     assert math.isclose(weighted["curve"][0]["pred"], expected, rel_tol=1e-5), (weighted["curve"][0], expected)
     assert not math.isclose(expected, sum(per_h) / R, rel_tol=1e-3)  # the weights change this loss
+    # an extra loss (the research hook) is added to the step's loss and sees the batch's latents and actions
+    pred.load_state_dict(lin0)
+    seen = []
+
+    def extra(p, emb, act, rng):
+        seen.append((p, tuple(emb.shape), tuple(act.shape), isinstance(rng, np.random.Generator)))
+        return torch.tensor(1.0)
+
+    plus = fit_predictor(model, seg, z, cfg, progress=False, extra_loss=extra)
+    assert seen[0] == (pred, (S, R + 1, 3), (S, R, 4), True)
+    assert math.isclose(plus["curve"][0]["pred"], sum(per_h) / R + 1.0, rel_tol=1e-5)
     assert RecipeConfig().validate().predictor_rollout == 4  # None: phase 1's rollout
     for bad in (-0.5, float("nan"), float("inf")):
         with pytest.raises(JlawError, match="predictor_long_weight"):

@@ -59,3 +59,75 @@ def test_contact_refit_starts_as_the_predictor_it_widens():
     X = np.c_[z, np.ones(n)]
     beta = np.linalg.lstsq(X, f, rcond=None)[0]
     assert np.allclose(widened.W.numpy(), beta[:-1], atol=1e-3) and np.allclose(widened.b.numpy(), beta[-1], atol=1e-3)
+
+
+def test_pushforward_loss_steps_from_the_own_rollout_without_its_gradient():
+    """``--pushforward``: from an m-step rollout the loss values are the full rollout's at horizons m + 1..m + R,
+    but the gradient stops at the m-step start (the same gradient as starting from that rollout, detached)."""
+    from jlaw_gtsam.training.recipe import horizon_losses
+
+    mod = _script()
+    torch.manual_seed(0)
+    pred = build_predictor({"kind": "resmlp", "latent_dim": 4, "action_dim": 3, "hidden": 16, "depth": 1})
+    S, L, m, R = 3, 8, 3, 2
+    emb, act = torch.randn(S, L, 4), torch.randn(S, L - 1, 3)
+    assert all(
+        torch.allclose(a, b)
+        for a, b in zip(mod.pushforward_losses(pred, emb, act, 0, R), horizon_losses(pred, emb, act, R))
+    )
+    pf = mod.pushforward_losses(pred, emb, act, m, R)
+    full = horizon_losses(pred, emb, act, m + R)
+    assert len(pf) == R and all(torch.allclose(a, b) for a, b in zip(pf, full[m:]))
+
+    def grads(loss):
+        pred.zero_grad()
+        loss.backward()
+        return torch.cat([p.grad.flatten() for p in pred.parameters()])
+
+    g_pf = grads(sum(pf))
+    with torch.no_grad():  # the m-step rollout by hand, then R steps with gradient from it
+        cur = emb[:, :-1]
+        for h in range(1, m + 1):
+            cur = pred(cur[:, : L - h], act[:, h - 1 :])
+    hand, x = [], cur
+    for h in range(m + 1, m + R + 1):
+        x = pred(x[:, :-1], act[:, h - 1 :])
+        hand.append(torch.nn.functional.mse_loss(x, emb[:, h:]))
+    assert torch.allclose(g_pf, grads(sum(hand)), atol=1e-6)
+    assert not torch.allclose(g_pf, grads(sum(full[m:])), atol=1e-4)  # full backprop differs
+    # input noise moves the start, and so the loss
+    torch.manual_seed(1)
+    assert not torch.isclose(sum(mod.pushforward_losses(pred, emb, act, 0, R, noise=0.5)), sum(full[:R]))
+
+
+def test_block_frame_branch_starts_as_its_base_and_moves_the_block_in_its_own_frame():
+    """``--block-frame``: zero last layer -> the source predictor; a branch that pushes the block by d in the
+    block's frame moves it by R(angle) d in the world (read-out and render the identity on a state latent)."""
+    mod = _script()
+
+    class Same(torch.nn.Module):  # P0(z, a) = z
+        latent_dim, action_dim = 6, 10
+
+        def forward(self, z, a):
+            return z
+
+    pred = mod.LatentBlockFramePredictor(Same(), torch.nn.Identity(), torch.nn.Identity(), n_raw=10, hidden=8)
+    th = 0.6
+    z = torch.tensor([[100.0, 50.0, 200.0, 210.0, math.cos(th), math.sin(th)]], dtype=torch.float64)
+    a = torch.rand(1, 10, dtype=torch.float64) * 300
+    pred = pred.double()
+    assert torch.allclose(pred(z, a), z)
+    with torch.no_grad():
+        pred.mlp.net[-1].bias.copy_(torch.tensor([0.0, 0.0, 3.0, -1.0, 0.0]) / mod.BLOCK_FRAME_SCALE)
+    d = torch.tensor([3.0, -1.0], dtype=torch.float64)
+    rot = torch.tensor([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]], dtype=torch.float64)
+    want = z.clone()
+    want[0, 2:4] += rot @ d
+    assert torch.allclose(pred(z, a), want, atol=1e-9)
+    with torch.no_grad():  # a turn of 0.1 rad of the block
+        pred.mlp.net[-1].bias.copy_(
+            torch.tensor([0.0, 0.0, 0.0, 0.0, 0.1], dtype=torch.float64)
+        )  # the turn is the raw output
+        out = pred(z, a)
+    assert math.isclose(math.atan2(out[0, 5], out[0, 4]), th + 0.1, abs_tol=1e-9)
+    assert torch.allclose(out[0, :4], z[0, :4])
