@@ -287,8 +287,8 @@ def evaluate_world_model(
     pred = rollout_latents(transition, Z[starts], acts)  # (m, nmax, D)
     fut = np.minimum(starts[:, None] + k * np.arange(1, nmax + 1)[None], len(Z) - 1)
     Zf = Z[fut]
-    sq_err, sq_hold = (pred - Zf) ** 2, (Z[starts][:, None] - Zf) ** 2
-    err, hold = sq_err.sum(-1), sq_hold.sum(-1)
+    err = ((pred - Zf) ** 2).sum(-1)
+    hold = ((Z[starts][:, None] - Zf) ** 2).sum(-1)
     valid = np.arange(1, nmax + 1)[None] <= fit_n[:, None]
     res["one_step_ratio"] = float(err[valid[:, 0], 0].sum() / hold[valid[:, 0], 0].sum())
     res["one_step_mse"] = float(err[valid[:, 0], 0].mean() / Z.shape[1])
@@ -310,11 +310,13 @@ def evaluate_world_model(
         if any(not 0 <= a < b <= Z.shape[1] for a, b in parts):
             raise JlawError(f"latent parts {parts} are not column ranges of a {Z.shape[1]}-d latent")
         res["latent_parts"] = parts
-        for n in steps:
+        for n in steps:  # per step count, so that no (windows, steps, D) array of squares is kept
             ok = valid[:, n - 1]
             total = hold[ok, n - 1].sum() if ok.any() else math.nan
-            res[f"rollout_part_share_{n}"] = [float(sq_err[ok, n - 1, a:b].sum() / total) for a, b in parts]
-            res[f"rollout_part_hold_share_{n}"] = [float(sq_hold[ok, n - 1, a:b].sum() / total) for a, b in parts]
+            sq_err = ((pred[ok, n - 1] - Zf[ok, n - 1]) ** 2).sum(0)
+            sq_hold = ((Z[starts[ok]] - Zf[ok, n - 1]) ** 2).sum(0)
+            res[f"rollout_part_share_{n}"] = [float(sq_err[a:b].sum() / total) for a, b in parts]
+            res[f"rollout_part_hold_share_{n}"] = [float(sq_hold[a:b].sum() / total) for a, b in parts]
     if state is not None:
         ok = valid[:, 0]
         bm = np.linalg.norm(state[fut[:, 0], 2:4] - state[starts, 2:4], axis=1) > 2.0
