@@ -14,6 +14,7 @@ _PUBLIC = {
     "build_world_model": "jlaw_gtsam.models.world_model",
     "KeypointEncoder": "jlaw_gtsam.models.encoder",
     "ResMLPPredictor": "jlaw_gtsam.models.predictor",
+    "EnsemblePredictor": "jlaw_gtsam.models.predictor",
 }
 
 __all__ = sorted(_PUBLIC)

@@ -34,6 +34,10 @@ so in the checkpoint's ``config.json``).
   ``s`` (B, S) -> (B, D), with ``s`` z-scored inside (``input_mean`` /
   ``input_std``).
 
+- ``EnsemblePredictor`` (``kind="ensemble"``): the weighted mean of several
+  history-1 predictors on one latent space (members' configs nested in its
+  own, their weights under ``members.<i>.``).
+
 ``transition_network(predictor)`` returns the ``P(z, a)`` module for either
 predictor. ``build_predictor`` / ``build_decoder`` rebuild from ``config()``.
 """
@@ -399,6 +403,57 @@ class SingleStepPredictor(nn.Module):
         return self.model(z.unsqueeze(-2), a.unsqueeze(-2)).squeeze(-2)
 
 
+class EnsemblePredictor(nn.Module):
+    """P(z, a) = sum_i w_i P_i(z, a): the weighted mean of history-1 predictors on one latent space.
+
+    Why: members trained apart agree where the data pin the dynamics down and disagree where they do not
+    (the block under fast contacts), so their mean hedges long rollouts while a short step stays sharp
+    (docs/world_model.md "Ensembles of predictors"). ``members``: predictors or their ``config()`` dicts;
+    ``weights``: one positive number each (default equal), normalised to sum to 1.
+    """
+
+    kind = "ensemble"
+    history = 1
+
+    def __init__(self, members, weights=None):
+        super().__init__()
+        members = list(members)
+        if not members:
+            raise JlawError("an ensemble predictor needs at least one member")
+        built = []
+        for i, m in enumerate(members):
+            if isinstance(m, dict):
+                m = build_predictor(m)
+            if not isinstance(m, nn.Module) or not callable(getattr(m, "config", None)):
+                raise JlawError(f"ensemble member {i} is a {type(m).__name__}, not a predictor of jlaw_gtsam.models")
+            if isinstance(m, EnsemblePredictor) or int(getattr(m, "history", 1)) != 1:
+                raise JlawError(f"ensemble member {i} ({m.kind}) must be a history-1 predictor, not an ensemble")
+            built.append(m)
+        dims = {(int(m.latent_dim), int(m.action_dim)) for m in built}
+        if len(dims) != 1:
+            raise JlawError(f"ensemble members disagree on (latent_dim, action_dim): {sorted(dims)}")
+        ((self.latent_dim, self.action_dim),) = dims
+        w = [1.0] * len(built) if weights is None else [float(x) for x in weights]
+        if len(w) != len(built) or not all(x > 0 and x < float("inf") for x in w):
+            raise JlawError(f"ensemble weights must be {len(built)} positive finite numbers, got {weights}")
+        total = sum(w)
+        self.weights = [x / total for x in w]
+        self.members = nn.ModuleList(built)
+
+    def config(self) -> dict[str, Any]:
+        return {"kind": self.kind, "members": [m.config() for m in self.members], "weights": list(self.weights)}
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        out = self.weights[0] * self.members[0](z, a)
+        for w, m in zip(self.weights[1:], self.members[1:]):
+            out = out + w * m(z, a)
+        return out
+
+    def forward_sequence(self, z_seq: torch.Tensor, a_seq: torch.Tensor) -> torch.Tensor:
+        """(B, T, D), (B, T, A) -> (B, T, D), as each member's: output t predicts frame t + 1 from frame t."""
+        return self(z_seq, a_seq)
+
+
 def transition_network(predictor: nn.Module) -> nn.Module:
     """The module the graph calls as P(z, a) with (B, D), (B, A) -> (B, D)."""
     if isinstance(predictor, TransformerPredictor):
@@ -448,6 +503,7 @@ PREDICTORS = {
     "resmlp": ResMLPPredictor,
     "transformer": TransformerPredictor,
     ResidualMLPPredictor.kind: ResidualMLPPredictor,
+    "ensemble": EnsemblePredictor,
 }
 DECODERS = {"mlp_decoder": MLPDecoder, PoseDecoder.kind: PoseDecoder, MeasurementDecoder.kind: MeasurementDecoder}
 
@@ -493,6 +549,7 @@ __all__ = [
     "ResMLPPredictor",
     "TransformerPredictor",
     "SingleStepPredictor",
+    "EnsemblePredictor",
     "MLPDecoder",
     "ActionEncoder",
     "AdaLNBlock",
