@@ -15,6 +15,7 @@ _PUBLIC = {
     "KeypointEncoder": "jlaw_gtsam.models.encoder",
     "ResMLPPredictor": "jlaw_gtsam.models.predictor",
     "EnsemblePredictor": "jlaw_gtsam.models.predictor",
+    "SubstepPredictor": "jlaw_gtsam.models.predictor",
 }
 
 __all__ = sorted(_PUBLIC)

@@ -37,6 +37,8 @@ so in the checkpoint's ``config.json``).
 - ``EnsemblePredictor`` (``kind="ensemble"``): the weighted mean of several
   history-1 predictors on one latent space (members' configs nested in its
   own, their weights under ``members.<i>.``).
+- ``SubstepPredictor`` (``kind="substep"``): a raw-step predictor composed
+  over the frameskip raw actions of one model step.
 
 ``transition_network(predictor)`` returns the ``P(z, a)`` module for either
 predictor. ``build_predictor`` / ``build_decoder`` rebuild from ``config()``.
@@ -454,6 +456,47 @@ class EnsemblePredictor(nn.Module):
         return self(z_seq, a_seq)
 
 
+class SubstepPredictor(nn.Module):
+    """P(z, a) = p(...p(p(z, a_1), a_2)..., a_k): a raw-step predictor ``step`` composed over the k raw actions
+    of one model step (``a`` their concatenation, k x ``step.action_dim`` wide).
+
+    Why: with frameskip 5 a fast push starts and ends inside one model step; a raw-step predictor sees the
+    contact at the frame rate of the recording and is trained on every raw frame's latent
+    (docs/world_model.md "Substeps"). ``step``: a history-1 predictor or its ``config()`` dict.
+    """
+
+    kind = "substep"
+    history = 1
+
+    def __init__(self, step, substeps: int):
+        super().__init__()
+        if isinstance(step, dict):
+            step = build_predictor(step)
+        if not isinstance(step, nn.Module) or not callable(getattr(step, "config", None)):
+            raise JlawError(f"a substep predictor's step is a {type(step).__name__}, not a predictor")
+        if int(getattr(step, "history", 1)) != 1:
+            raise JlawError(f"a substep predictor's step must have history 1, not {step.history}")
+        if isinstance(substeps, bool) or int(substeps) != substeps or int(substeps) < 1:
+            raise JlawError(f"substeps must be a positive integer, got {substeps!r}")
+        self.step, self.substeps = step, int(substeps)
+        self.latent_dim, self.raw_action_dim = int(step.latent_dim), int(step.action_dim)
+        self.action_dim = self.substeps * self.raw_action_dim
+
+    def config(self) -> dict[str, Any]:
+        return {"kind": self.kind, "step": self.step.config(), "substeps": self.substeps}
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        _check_last_dim(a, self.action_dim, "action a")
+        A = self.raw_action_dim
+        for i in range(self.substeps):
+            z = self.step(z, a[..., i * A : (i + 1) * A])
+        return z
+
+    def forward_sequence(self, z_seq: torch.Tensor, a_seq: torch.Tensor) -> torch.Tensor:
+        """(B, T, D), (B, T, A) -> (B, T, D): output t predicts frame t + 1 from frame t alone."""
+        return self(z_seq, a_seq)
+
+
 def transition_network(predictor: nn.Module) -> nn.Module:
     """The module the graph calls as P(z, a) with (B, D), (B, A) -> (B, D)."""
     if isinstance(predictor, TransformerPredictor):
@@ -504,6 +547,7 @@ PREDICTORS = {
     "transformer": TransformerPredictor,
     ResidualMLPPredictor.kind: ResidualMLPPredictor,
     "ensemble": EnsemblePredictor,
+    "substep": SubstepPredictor,
 }
 DECODERS = {"mlp_decoder": MLPDecoder, PoseDecoder.kind: PoseDecoder, MeasurementDecoder.kind: MeasurementDecoder}
 
@@ -550,6 +594,7 @@ __all__ = [
     "TransformerPredictor",
     "SingleStepPredictor",
     "EnsemblePredictor",
+    "SubstepPredictor",
     "MLPDecoder",
     "ActionEncoder",
     "AdaLNBlock",
