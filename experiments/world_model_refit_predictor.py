@@ -16,7 +16,10 @@ count and the checkpoint's encoder digest are checked) read it, which saves the 
 ``--pushforward M`` adds, on segments of M + ``--rollout`` + 1 frames, the 1..``--rollout``-step loss from the
 predictor's own m-step rollout (m drawn from 1..M each step, no gradient through those m steps);
 ``--input-noise S`` adds Gaussian noise to that loss's starting latents (alone, with M = 0, a denoising loss
-beside the plain one). The output is a checkpoint directory that `jlaw eval-model` scores as it
+beside the plain one). ``--substeps`` trains, instead of a frameskip-k predictor, a fresh raw-step predictor
+(one raw action in, the next raw frame's latent out) on segments one raw step apart, ``--rollout`` counted in
+raw steps, and ships it composed over the k raw actions of a model step (`SubstepPredictor`: the checkpoint's
+predictor interface unchanged). The output is a checkpoint directory that `jlaw eval-model` scores as it
 scores the shipped one; its meta keeps the source's and adds ``refit`` (the flags, steps and CPU seconds).
 """
 
@@ -35,7 +38,7 @@ import torch
 from jlaw_gtsam.data.recording import Recording
 from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
 from jlaw_gtsam.models.encoder import encode
-from jlaw_gtsam.models.predictor import build_predictor
+from jlaw_gtsam.models.predictor import SubstepPredictor, build_predictor
 from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit_predictor
 
 STATE_DIMS = 6  # agent x, y, block x, y, cos, sin of the block angle
@@ -296,6 +299,9 @@ def main(argv=None) -> int:
     ap.add_argument("--input-noise", type=float, default=0.0, help="std of noise on that loss's start (default 0)")
     ap.add_argument("--block-frame", action="store_true", help="add a block-frame branch (LatentBlockFramePredictor)")
     ap.add_argument("--contact", action="store_true", help="block-frame contact inputs (LatentContactPredictor)")
+    ap.add_argument(
+        "--substeps", action="store_true", help="with --fresh: a raw-step predictor composed over a model step"
+    )
     ap.add_argument("--eval", nargs="*", default=[], metavar="REC.h5", help="score on these (evaluate_world_model)")
     ap.add_argument("--json", type=Path, help="write the refit's record and the scores here")
     ap.add_argument("-o", "--output", help="checkpoint directory to write (not with --contact / --block-frame)")
@@ -304,6 +310,10 @@ def main(argv=None) -> int:
         ap.error("--pushforward and --input-noise must be >= 0")
     if (args.hidden is not None or args.depth is not None) and not args.fresh:
         ap.error("--hidden and --depth size a fresh predictor: give --fresh")
+    if args.substeps and not args.fresh:
+        ap.error("--substeps trains a fresh raw-step predictor: give --fresh")
+    if args.substeps and (args.contact or args.block_frame or args.pushforward or args.input_noise):
+        ap.error("--substeps goes with the plain rollout loss only")
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as the recipe does
     ck = load_checkpoint(args.checkpoint)
@@ -315,7 +325,7 @@ def main(argv=None) -> int:
     del pixels  # phase 1b reads the latents only; Segments needs a row count
     rows = np.zeros((len(z), 1, 1, 3), np.uint8)
     seg_len = max(5, args.pushforward + args.rollout + 1) if args.pushforward else 5
-    seg = Segments(rows, actions, ep_len, seg_len, k, state)
+    seg = Segments(rows, actions, ep_len, seg_len, 1 if args.substeps else k, state)
     if args.block_frame and (args.contact or args.fresh):
         ap.error("--block-frame widens the checkpoint's own predictor: not with --contact or --fresh")
     if args.block_frame:
@@ -327,8 +337,10 @@ def main(argv=None) -> int:
         torch.manual_seed(args.seed)
         cfg = {k_: v for k_, v in ck["predictor"].config().items() if k_ not in ("action_mean", "action_std")}
         cfg.update({k_: v for k_, v in (("hidden", args.hidden), ("depth", args.depth)) if v is not None})
+        if args.substeps:
+            cfg["action_dim"] = actions.shape[1]
         pred = build_predictor(cfg)
-        pred.set_action_stats(*action_stats(actions, k))
+        pred.set_action_stats(*action_stats(actions, 1 if args.substeps else k))
     else:
         pred = ck["predictor"]
     cfg = RecipeConfig(
@@ -348,6 +360,8 @@ def main(argv=None) -> int:
             return sum(losses) / len(losses)
 
     info = fit_predictor(SimpleNamespace(predictor=pred), seg, z, cfg, progress=False, say=print, extra_loss=extra)
+    if args.substeps:
+        pred = SubstepPredictor(pred, k)
     comps = {**ck.components, "predictor": pred.eval()}
     refit = {
         "source": str(args.checkpoint),
@@ -369,6 +383,7 @@ def main(argv=None) -> int:
                 "depth",
                 "pushforward",
                 "input_noise",
+                "substeps",
             )
         },
         **{k_: v for k_, v in info.items() if k_ != "curve"},

@@ -4,10 +4,12 @@ them starts as the predictor it widens (zero weights on the new inputs)."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from jlaw_gtsam.models.predictor import build_predictor
@@ -131,3 +133,90 @@ def test_block_frame_branch_starts_as_its_base_and_moves_the_block_in_its_own_fr
         out = pred(z, a)
     assert math.isclose(math.atan2(out[0, 5], out[0, 4]), th + 0.1, abs_tol=1e-9)
     assert torch.allclose(out[0, :4], z[0, :4])
+
+
+def test_substep_refit_learns_raw_steps_and_ships_them_composed(tmp_path):
+    """``--substeps``: the refit trains a raw-step predictor on frames one raw step apart and saves it composed
+    over the k raw actions of a model step, so the checkpoint's predictor takes k x A actions as before. Its
+    step must predict the next raw frame, not the frame k raw steps on (which a predictor trained on the
+    checkpoint's own frameskip would)."""
+    from jlaw_gtsam.data.recording import write_recording
+    from jlaw_gtsam.data.squares import moving_squares
+    from jlaw_gtsam.models import load_world_model
+    from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
+    from jlaw_gtsam.models.encoder import build_encoder
+    from jlaw_gtsam.models.predictor import SubstepPredictor
+
+    n_ep, T, k = 12, 30, 3
+    d = moving_squares(n_episodes=n_ep, length=T, size=32, square=8, max_step=3.0, seed=0)
+    eps = []
+    for e in range(n_ep):
+        rows = slice(e * T, (e + 1) * T)
+        pos = d["proprio"][rows]
+        state = np.c_[pos, pos, np.zeros((T, 3))].astype(np.float32)  # the square as agent and block
+        proprio = np.c_[pos, np.zeros((T, 2), np.float32)]
+        eps.append({"pixels": d["pixels"][rows], "action": d["action"][rows], "proprio": proprio, "state": state})
+    write_recording(tmp_path / "train.h5", eps)
+    torch.manual_seed(0)
+    encoder = build_encoder(
+        {
+            "kind": "keypoint",
+            "image_size": 32,
+            "latent_dim": 6,
+            "channels": [8, 8],
+            "strides": [2, 1],
+            "kernels": [3, 3],
+            "num_keypoints": 3,
+            "mass_maps": 0,
+        }
+    )
+    source = build_predictor({"kind": "resmlp", "latent_dim": 6, "action_dim": 2 * k, "hidden": 16, "depth": 1})
+    save_checkpoint(tmp_path / "src", {"encoder": encoder, "predictor": source}, meta={"frameskip": k}, frameskip=k)
+    # latents that carry the square (a random encoder's barely move): a fixed linear map of its position,
+    # handed to the script through its latent cache
+    mod = _script()
+    pos = d["proprio"].astype(np.float64)
+    M = np.random.default_rng(1).normal(size=(2, 6)) / 10.0
+    z_all = (pos @ M).astype(np.float32)
+    cache = tmp_path / "z.npy"
+    np.save(cache, z_all)
+    cache.with_suffix(".json").write_text(json.dumps({"encoder": mod.encoder_digest(encoder), "rows": len(z_all)}))
+    out = tmp_path / "refit"
+    argv = [
+        "--checkpoint",
+        str(tmp_path / "src"),
+        "--train",
+        str(tmp_path / "train.h5"),
+        "--fresh",
+        "--substeps",
+        "--hidden",
+        "32",
+        "--depth",
+        "1",
+        "--minutes",
+        "0.08",
+        "--rollout",
+        "2",
+        "--batch",
+        "64",
+        "--latents",
+        str(cache),
+        "-o",
+        str(out),
+    ]
+    assert mod.main(argv) == 0
+    ck = load_checkpoint(out)
+    pred = ck["predictor"]
+    assert isinstance(pred, SubstepPredictor) and pred.substeps == k and pred.action_dim == 2 * k
+    assert pred.step.action_dim == 2 and ck.meta["refit"]["substeps"] is True
+    assert load_world_model(out).frameskip == k
+    z = torch.as_tensor(z_all).reshape(n_ep, T, -1)
+    a = torch.as_tensor(d["action"]).reshape(n_ep, T, -1)
+    with torch.no_grad():
+        one = pred.step(z[:, :-k], a[:, :-k])
+    err_next = float(((one - z[:, 1 : T - k + 1]) ** 2).mean())
+    err_k_on = float(((one - z[:, k:]) ** 2).mean())
+    err_identity = float(((z[:, :-k] - z[:, 1 : T - k + 1]) ** 2).mean())
+    assert err_next < 0.5 * err_identity and err_next < 0.5 * err_k_on
+    with pytest.raises(SystemExit):  # a raw-step predictor is a fresh one
+        mod.main(argv[:4] + ["--substeps", "-o", str(tmp_path / "x")])
