@@ -10,7 +10,8 @@ on (and with phase 1's step count on a loaded machine). Here the encoder, the ma
 checkpoint's, byte for byte; only the predictor is trained again, by the recipe's own phase 1b
 (`jlaw_gtsam.training.recipe.fit_predictor`) on the encoder's latents of every training frame, either from the
 checkpoint's predictor (a fine-tune, the default) or from a fresh one of the same architecture (``--fresh``,
-seeded by ``--seed``; ``--hidden`` / ``--depth`` size it, the checkpoint's by default). ``--latents`` caches
+seeded by ``--seed``; ``--hidden`` / ``--depth`` size it, the checkpoint's by default; ``--zero-init`` starts
+its residual head at zero). ``--latents`` caches
 the latents (N, D) as .npy: the first run writes it, later runs on the same checkpoint and recordings (the row
 count and the checkpoint's encoder digest are checked) read it, which saves the ~2 CPU minutes of encoding.
 ``--pushforward M`` adds, on segments of M + ``--rollout`` + 1 frames, the 1..``--rollout``-step loss from the
@@ -292,6 +293,9 @@ def main(argv=None) -> int:
     ap.add_argument("--fresh", action="store_true", help="a fresh predictor instead of the checkpoint's")
     ap.add_argument("--hidden", type=int, help="with --fresh: the predictor's width (default: the checkpoint's)")
     ap.add_argument("--depth", type=int, help="with --fresh: its residual blocks (default: the checkpoint's)")
+    ap.add_argument(
+        "--zero-init", action="store_true", help="with --fresh: its residual head starts at zero (P = identity)"
+    )
     ap.add_argument("--seed", type=int, default=1, help="batches (and a fresh predictor's initialisation)")
     ap.add_argument(
         "--pushforward", type=int, default=0, metavar="M", help="add the loss from 1..M-step own rollouts (default 0)"
@@ -308,8 +312,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.pushforward < 0 or not args.input_noise >= 0:
         ap.error("--pushforward and --input-noise must be >= 0")
-    if (args.hidden is not None or args.depth is not None) and not args.fresh:
-        ap.error("--hidden and --depth size a fresh predictor: give --fresh")
+    if (args.hidden is not None or args.depth is not None or args.zero_init) and not args.fresh:
+        ap.error("--hidden, --depth and --zero-init shape a fresh predictor: give --fresh")
     if args.substeps and not args.fresh:
         ap.error("--substeps trains a fresh raw-step predictor: give --fresh")
     if args.substeps and (args.contact or args.block_frame or args.pushforward or args.input_noise):
@@ -337,6 +341,8 @@ def main(argv=None) -> int:
         torch.manual_seed(args.seed)
         cfg = {k_: v for k_, v in ck["predictor"].config().items() if k_ not in ("action_mean", "action_std")}
         cfg.update({k_: v for k_, v in (("hidden", args.hidden), ("depth", args.depth)) if v is not None})
+        if args.zero_init:
+            cfg["zero_init"] = True
         if args.substeps:
             cfg["action_dim"] = actions.shape[1]
         pred = build_predictor(cfg)
@@ -384,6 +390,7 @@ def main(argv=None) -> int:
                 "pushforward",
                 "input_noise",
                 "substeps",
+                "zero_init",
             )
         },
         **{k_: v for k_, v in info.items() if k_ != "curve"},
