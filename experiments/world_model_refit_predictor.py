@@ -20,7 +20,9 @@ predictor's own m-step rollout (m drawn from 1..M each step, no gradient through
 beside the plain one). ``--substeps`` trains, instead of a frameskip-k predictor, a fresh raw-step predictor
 (one raw action in, the next raw frame's latent out) on segments one raw step apart, ``--rollout`` counted in
 raw steps, and ships it composed over the k raw actions of a model step (`SubstepPredictor`: the checkpoint's
-predictor interface unchanged). The output is a checkpoint directory that `jlaw eval-model` scores as it
+predictor interface unchanged). ``--first-start`` rolls the loss out from each segment's first frame only
+(``predictor_starts="first"``): ``--rollout`` predictor calls a segment instead of about ``--rollout``² / 2, so
+a step of the same cost sees more segments. The output is a checkpoint directory that `jlaw eval-model` scores as it
 scores the shipped one; its meta keeps the source's and adds ``refit`` (the flags, steps and CPU seconds).
 """
 
@@ -306,6 +308,9 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--substeps", action="store_true", help="with --fresh: a raw-step predictor composed over a model step"
     )
+    ap.add_argument(
+        "--first-start", action="store_true", help="roll out from each segment's first frame only (not every frame)"
+    )
     ap.add_argument("--eval", nargs="*", default=[], metavar="REC.h5", help="score on these (evaluate_world_model)")
     ap.add_argument("--json", type=Path, help="write the refit's record and the scores here")
     ap.add_argument("-o", "--output", help="checkpoint directory to write (not with --contact / --block-frame)")
@@ -356,6 +361,7 @@ def main(argv=None) -> int:
         predictor_lr=args.lr,
         predictor_rollout=args.rollout,
         predictor_long_weight=args.long_weight,
+        predictor_starts="first" if args.first_start else "all",
     )
     extra = None
     if args.pushforward or args.input_noise:
@@ -391,6 +397,7 @@ def main(argv=None) -> int:
                 "input_noise",
                 "substeps",
                 "zero_init",
+                "first_start",
             )
         },
         **{k_: v for k_, v in info.items() if k_ != "curve"},

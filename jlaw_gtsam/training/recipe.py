@@ -50,6 +50,8 @@ from jlaw_gtsam.models.sigreg import sigreg
 from jlaw_gtsam.models.world_model import WorldModel
 
 SIGREG_MODES = ("both", "pooled", "per_step")
+#: where phase 1b's open-loop rollouts start: at every frame of a segment, or at its first frame only
+PREDICTOR_STARTS = ("all", "first")
 #: phase 1b's default CPU budget as a share of phase 1's: 15 of the default 25 minutes (the shipped checkpoint)
 PHASE_1B_SHARE = 0.6
 PUSH_MOVED = 5.0  # a segment counts as "pushed" when the block's path inside it is longer than this (units)
@@ -88,6 +90,9 @@ class RecipeConfig:
     # the weight of each horizon beyond ``rollout`` in phase 1b's loss, against 1 for h = 1..``rollout``: 1 weighs
     # every horizon the same; below 1 the long horizons shape the rollout without outweighing the short ones
     predictor_long_weight: float = 1.0
+    # "all": phase 1b rolls out from every frame of a segment (about L^2 / 2 predictor calls a segment); "first":
+    # from its first frame only (``predictor_rollout`` calls), so a step of the same cost sees more segments
+    predictor_starts: str = "all"
 
     def validate(self) -> RecipeConfig:
         """Checks every field; returns the config with ``predictor_minutes`` and ``predictor_rollout`` resolved
@@ -115,6 +120,10 @@ class RecipeConfig:
                 raise JlawError(f"{name} must be a finite number >= 0, got {v}")
         if self.lr <= 0 or self.push_weight <= 0 or self.eval_every <= 0:
             raise JlawError("lr, push_weight and eval_every must be positive")
+        if self.predictor_starts not in PREDICTOR_STARTS:
+            raise JlawError(
+                f"predictor_starts must be one of {', '.join(PREDICTOR_STARTS)}, got {self.predictor_starts!r}"
+            )
         resolved = self
         if self.predictor_minutes is None:
             share = PHASE_1B_SHARE * self.minutes if self.minutes is not None else 0.0
@@ -264,6 +273,16 @@ def horizon_losses(predictor, emb: torch.Tensor, act: torch.Tensor, rollout: int
             cur = cur[:, :-1]
         cur = predictor(cur, act[:, h - 1 :])
         losses.append(F.mse_loss(cur, emb[:, h:]))
+    return losses
+
+
+def first_start_losses(predictor, emb: torch.Tensor, act: torch.Tensor, rollout: int) -> list[torch.Tensor]:
+    """MSE of the h-step open-loop rollout from each (S, L, D) segment's first frame, for h = 1..``rollout``: one
+    rollout a segment, so its long horizons weigh as much as its short ones and a step costs ``rollout`` calls."""
+    cur, losses = emb[:, 0], []
+    for h in range(1, rollout + 1):
+        cur = predictor(cur, act[:, h - 1])
+        losses.append(F.mse_loss(cur, emb[:, h]))
     return losses
 
 
@@ -436,7 +455,8 @@ def fit_predictor(
 
     Why: a joint step pays the encoder for every frame, so phase 1 shows the predictor few transitions (16
     segments a step); on cached latents a step of ``predictor_segments`` segments costs about as much, and the
-    latents it must predict no longer move. The rollout loss over h = 1..``predictor_rollout`` steps (no SIGReg:
+    latents it must predict no longer move. The rollout loss over h = 1..``predictor_rollout`` steps from every
+    frame of a segment, or from its first frame only (``predictor_starts``; no SIGReg:
     the encoder is fixed; a horizon beyond ``seg_len`` - 1 draws segments of ``predictor_rollout`` + 1 frames from
     the same episodes), AdamW at ``predictor_lr`` (warm-up, cosine to 5 %) for ``predictor_minutes`` CPU minutes;
     batches from the same segment distribution (``push_weight``). ``extra_loss(predictor, emb, act, rng)``, for
@@ -450,6 +470,7 @@ def fit_predictor(
     horizon, segments = cfg.predictor_rollout, phase_1b_segments(segments, cfg)
     weights = horizon_weights(horizon, cfg.rollout, cfg.predictor_long_weight)
     total_weight = sum(weights)
+    rollouts = first_start_losses if cfg.predictor_starts == "first" else horizon_losses
     pred = model.predictor
     Z = torch.as_tensor(np.asarray(latents, dtype=np.float32))
     opt = torch.optim.AdamW(pred.parameters(), lr=cfg.predictor_lr, weight_decay=cfg.wd_pred)
@@ -471,7 +492,7 @@ def fit_predictor(
             s = segments.draw(S, rng)
             emb = Z[segments.frame_rows(s)]
             act = torch.from_numpy(segments.segment_actions(s)).float()
-            losses = horizon_losses(pred, emb, act, horizon)
+            losses = rollouts(pred, emb, act, horizon)
             loss = sum(w * x for w, x in zip(weights, losses)) / total_weight
             if extra_loss is not None:
                 loss = loss + extra_loss(pred, emb, act, rng)
@@ -504,6 +525,7 @@ def fit_predictor(
         "cpu_seconds": cpu,
         "rollout": horizon,
         "long_weight": cfg.predictor_long_weight,
+        "starts": cfg.predictor_starts,
         "seg_len": segments.L,
         "curve": curve,
     }
@@ -513,6 +535,9 @@ __all__ = [
     "fit_predictor",
     "phase_1b_segments",
     "horizon_weights",
+    "first_start_losses",
+    "horizon_losses",
+    "PREDICTOR_STARTS",
     "RecipeConfig",
     "RecipeResult",
     "Segments",

@@ -275,6 +275,26 @@ def test_phase_1b_horizon_is_its_own_and_its_loss_matches_a_hand_rollout():
     plus = fit_predictor(model, seg, z, cfg, progress=False, extra_loss=extra)
     assert seen[0] == (pred, (S, R + 1, 3), (S, R, 4), True)
     assert math.isclose(plus["curve"][0]["pred"], sum(per_h) / R + 1.0, rel_tol=1e-5)
+    # rollouts from each segment's first frame only: the same batch, the hand loop with i = 0
+    pred.load_state_dict(lin0)
+    per_h0 = []
+    with torch.no_grad():
+        for h in range(1, R + 1):
+            errs = []
+            for r in starts:
+                cur = torch.from_numpy(z[r])
+                for j in range(h):
+                    cur = pred(cur, torch.from_numpy(d["action"][r + 2 * j : r + 2 * j + 2].reshape(-1)))
+                errs.append(((cur - torch.from_numpy(z[r + 2 * h])) ** 2).mean())
+            per_h0.append(float(torch.stack(errs).mean()))
+    first_only = fit_predictor(model, seg, z, replace(cfg, predictor_starts="first"), progress=False)
+    got = first_only["curve"][0]
+    assert first_only["starts"] == "first" and info["starts"] == "all"
+    assert math.isclose(got["pred"], sum(per_h0) / R, rel_tol=1e-5), (got, per_h0)
+    assert math.isclose(got["h1"], per_h0[0], rel_tol=1e-5) and math.isclose(got["hK"], per_h[-1], rel_tol=1e-5)
+    assert not math.isclose(sum(per_h0) / R, sum(per_h) / R, rel_tol=1e-3)  # the starts change this loss
+    with pytest.raises(JlawError, match="predictor_starts"):
+        RecipeConfig(predictor_starts="every").validate()
     assert RecipeConfig().validate().predictor_rollout == 4  # None: phase 1's rollout
     for bad in (-0.5, float("nan"), float("inf")):
         with pytest.raises(JlawError, match="predictor_long_weight"):
