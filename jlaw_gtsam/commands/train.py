@@ -34,6 +34,7 @@ KEYPOINT_DEFAULTS = {
     "predictor_lr": 3e-4,
     "predictor_rollout": None,  # --rollout
     "predictor_long_weight": 1.0,
+    "predictor_starts": "all",
 }
 K = KEYPOINT_DEFAULTS
 
@@ -195,6 +196,14 @@ def register(sub) -> None:
         default=K["predictor_long_weight"],
         help="keypoint: the weight in phase 1b's loss of each horizon beyond --rollout, against 1 for the first "
         "--rollout (default 1: every horizon the same)",
+    )
+    q.add_argument(
+        "--predictor-starts",
+        choices=("all", "first"),
+        default=K["predictor_starts"],
+        help="keypoint: phase 1b rolls out from every frame of a segment (all, the default) or from its first "
+        "frame only (first: fewer predictor calls a segment, more segments a step; docs/world_model.md, "
+        "'Substeps')",
     )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
@@ -446,6 +455,7 @@ def _recipe_config(args):
         predictor_lr=args.predictor_lr,
         predictor_rollout=args.predictor_rollout,
         predictor_long_weight=args.predictor_long_weight,
+        predictor_starts=args.predictor_starts,
     ).validate()
 
 

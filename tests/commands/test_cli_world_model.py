@@ -85,12 +85,14 @@ def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_pa
     # with phase 1b: the predictor alone on the frozen encoder's latents (5-step rollouts on 6-frame segments,
     # 25 raw steps, while phase 1 rolls out 4), recorded in the meta
     phase_1b = ["--predictor-minutes", "0.02", "--predictor-rollout", "5", "--predictor-long-weight", "0.5"]
+    phase_1b += ["--predictor-starts", "first"]
     rc, _, err = cli([*merged_by_default, "--latent-dim", "24", *phase_1b, "-o", tmp_path / "merged"])
     assert rc == 0, err
     meta = load_checkpoint(tmp_path / "merged").meta
     assert meta["phase1b"]["steps"] > 0 and meta["phase1b"]["encode_cpu_seconds"] > 0
     assert (meta["phase1b"]["rollout"], meta["phase1b"]["seg_len"], meta["args"]["predictor_rollout"]) == (5, 6, 5)
     assert meta["phase1b"]["long_weight"] == meta["args"]["predictor_long_weight"] == 0.5
+    assert meta["phase1b"]["starts"] == meta["args"]["predictor_starts"] == "first"
     assert meta["args"]["predictor_minutes"] == 0.02 and meta["feature_cache_seconds"] > 0
     merged = load_world_model(tmp_path / "merged")
     assert merged.encoder.config()["mass_merge"] is True and merged.encoder.mass.merge
@@ -176,8 +178,9 @@ def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
     for name, value in asdict(lib_cfg).items():
         if name not in ("log_every", "stop_if_no_gain", "seed"):
             # predictor_rollout is newer than the shipped run, whose phase 1b rolled out `rollout` steps
-            # (and predictor_long_weight too: its phase 1b weighed every horizon the same)
-            newer = {"predictor_rollout": shipped["rollout"], "predictor_long_weight": 1.0}
+            # (and predictor_long_weight too: its phase 1b weighed every horizon the same; and predictor_starts:
+            # its rollouts started at every frame of a segment)
+            newer = {"predictor_rollout": shipped["rollout"], "predictor_long_weight": 1.0, "predictor_starts": "all"}
             recorded = shipped.get(name, newer[name]) if name in newer else shipped[name]
             assert recorded == value, (name, recorded, value)
     assert {k: shipped["encoder"][k] for k in KEYPOINT_ENCODER} == KEYPOINT_ENCODER
