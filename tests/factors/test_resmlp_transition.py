@@ -11,11 +11,11 @@ import nets
 import numpy as np
 import pytest
 import torch
+import transition_checks
 
 import jlaw_gtsam as jl
 from jlaw_gtsam import Z
 from jlaw_gtsam.factors import jacobians
-from jlaw_gtsam.linear.linearizer import BatchLinearizer
 from jlaw_gtsam.models.predictor import ResMLPPredictor
 
 
@@ -51,22 +51,7 @@ def test_resmlp_is_traced_and_batched_linearization_matches_one_by_one():
     rng = np.random.default_rng(5)
     D, A, T = 4, 2, 6
     pred = _predictor(1, D, A)
-    before = dict(jacobians.STATS)
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    for t in range(T):
-        values.insert(Z(t), rng.normal(size=D))
-    for t in range(T - 1):
-        graph.add(jl.TransitionFactor(pred, Z(t), Z(t + 1), rng.normal(size=A), jl.gaussian(D, 0.5)))
-    batched = BatchLinearizer(graph).linearize(values)
-    single = graph.linearize(values)
-    ordering = gtsam.Ordering()
-    for t in range(T):
-        ordering.push_back(Z(t))
-    Hb, gb, _ = nets.normal_equations(batched, ordering)
-    Hs, gs, _ = nets.normal_equations(single, ordering)
-    np.testing.assert_allclose(Hb, Hs, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(gb, gs, rtol=1e-9, atol=1e-9)
-    assert jacobians.STATS["unsupported"] == before["unsupported"]  # the traced pass, not the exact path
+    before = transition_checks.assert_batched_linearization_matches_one_by_one(pred, D, A, T, rng)
     assert jacobians.STATS["traced"] > before["traced"]
 
 

@@ -3,17 +3,12 @@ predictor, linearized by the graph's traced tangent pass."""
 
 from __future__ import annotations
 
-import gtsam
-import nets
 import numpy as np
 import pytest
 import torch
+import transition_checks
 
-import jlaw_gtsam as jl
-from jlaw_gtsam import Z
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.factors import jacobians
-from jlaw_gtsam.linear.linearizer import BatchLinearizer
 from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
 from jlaw_gtsam.models.predictor import EnsemblePredictor, ResMLPPredictor, SubstepPredictor, build_predictor
 
@@ -51,29 +46,8 @@ def test_substep_transition_jacobians_match_finite_differences_and_are_traced():
     rng = np.random.default_rng(4)
     D, k, T = 4, 3, 5
     sub = SubstepPredictor(_step(D), k).double().eval()
-    f = jl.TransitionFactor(sub, Z(0), Z(1), rng.normal(size=2 * k), jl.gaussian(D, 0.3))
-    v = gtsam.Values()
-    v.insert(Z(0), rng.normal(size=D))
-    v.insert(Z(1), rng.normal(size=D))
-    (J0, J1), _ = nets.unwhitened_jacobians(f, v)
-    N0 = nets.numeric_jacobian(f, v, Z(0))
-    assert np.abs(J0 - N0).max() <= 1e-6 * max(1.0, np.abs(N0).max())
-    np.testing.assert_allclose(J1, np.eye(D), atol=1e-12)
-    assert np.abs(N0 + np.eye(D)).max() > 1e-2
-    before = dict(jacobians.STATS)
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    for t in range(T):
-        values.insert(Z(t), rng.normal(size=D))
-    for t in range(T - 1):
-        graph.add(jl.TransitionFactor(sub, Z(t), Z(t + 1), rng.normal(size=2 * k), jl.gaussian(D, 0.5)))
-    ordering = gtsam.Ordering()
-    for t in range(T):
-        ordering.push_back(Z(t))
-    Hb, gb, _ = nets.normal_equations(BatchLinearizer(graph).linearize(values), ordering)
-    Hs, gs, _ = nets.normal_equations(graph.linearize(values), ordering)
-    np.testing.assert_allclose(Hb, Hs, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(gb, gs, rtol=1e-9, atol=1e-9)
-    assert jacobians.STATS["unsupported"] == before["unsupported"]
+    transition_checks.assert_jacobians_match_finite_differences(sub, D, 2 * k, rng)
+    transition_checks.assert_batched_linearization_matches_one_by_one(sub, D, 2 * k, T, rng)
 
 
 @pytest.mark.parametrize("substeps, match", [(0, "positive integer"), (2.5, "positive integer"), (True, "integer")])
