@@ -14,23 +14,13 @@ paths, weights and refit records) to the meta, and replaces the predictor by the
 from __future__ import annotations
 
 import argparse
-import hashlib
 import sys
 from pathlib import Path
 
-import torch
-
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
+from jlaw_gtsam.models.checkpoint import state_digest as encoder_digest
 from jlaw_gtsam.models.predictor import EnsemblePredictor
-
-
-def encoder_digest(encoder: torch.nn.Module) -> str:
-    h = hashlib.sha256()
-    for name, t in sorted(encoder.state_dict().items()):
-        h.update(name.encode())
-        h.update(t.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()[:16]
 
 
 def ensemble_checkpoint(base: str, members: list[str], weights: list[float] | None, output: str) -> Path:

@@ -29,7 +29,6 @@ scores the shipped one; its meta keeps the source's and adds ``refit`` (the flag
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -40,6 +39,7 @@ import torch
 
 from jlaw_gtsam.data.recording import Recording
 from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
+from jlaw_gtsam.models.checkpoint import state_digest as encoder_digest
 from jlaw_gtsam.models.encoder import encode
 from jlaw_gtsam.models.predictor import SubstepPredictor, build_predictor
 from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit_predictor
@@ -256,14 +256,6 @@ def load(paths):
             state.append(rec.column("state").astype(np.float64))
             ep_len.append(np.asarray(rec.ep_len, dtype=np.int64))
     return np.concatenate(pixels), np.concatenate(actions), np.concatenate(ep_len), np.concatenate(state)
-
-
-def encoder_digest(encoder: torch.nn.Module) -> str:
-    h = hashlib.sha256()
-    for name, t in sorted(encoder.state_dict().items()):
-        h.update(name.encode())
-        h.update(t.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()[:16]
 
 
 def latents_for(encoder, pixels: np.ndarray, cache: Path | None, digest: str) -> tuple[np.ndarray, float]:

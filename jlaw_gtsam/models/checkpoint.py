@@ -31,6 +31,7 @@ after the new one is complete; any other existing directory is left alone).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import pickle
@@ -433,8 +434,21 @@ def load_world_model(path, device="cpu") -> WorldModel:
     return load_checkpoint(path, device).world_model()
 
 
+def state_digest(module: nn.Module) -> str:
+    """The first 16 hex digits of the sha256 of ``module``'s state dict (names and values, in name order).
+
+    Why: two checkpoints' components are the same network exactly when these agree, which is what tells a
+    predictor trained on another encoder's latents (a refit's latent cache, an ensemble's members) apart."""
+    h = hashlib.sha256()
+    for name, t in sorted(module.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 __all__ = [
     "save_checkpoint",
+    "state_digest",
     "load_checkpoint",
     "load_world_model",
     "Checkpoint",
