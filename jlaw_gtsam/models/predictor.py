@@ -405,6 +405,15 @@ class SingleStepPredictor(nn.Module):
         return self.model(z.unsqueeze(-2), a.unsqueeze(-2)).squeeze(-2)
 
 
+def _as_predictor(m, what: str) -> nn.Module:
+    """``m``, or the predictor its ``config()`` dict rebuilds; refused unless it is one of this module's."""
+    if isinstance(m, dict):
+        m = build_predictor(m)
+    if not isinstance(m, nn.Module) or not callable(getattr(m, "config", None)):
+        raise JlawError(f"{what} is a {type(m).__name__}, not a predictor of jlaw_gtsam.models")
+    return m
+
+
 class EnsemblePredictor(nn.Module):
     """P(z, a) = sum_i w_i P_i(z, a): the weighted mean of history-1 predictors on one latent space.
 
@@ -424,10 +433,7 @@ class EnsemblePredictor(nn.Module):
             raise JlawError("an ensemble predictor needs at least one member")
         built = []
         for i, m in enumerate(members):
-            if isinstance(m, dict):
-                m = build_predictor(m)
-            if not isinstance(m, nn.Module) or not callable(getattr(m, "config", None)):
-                raise JlawError(f"ensemble member {i} is a {type(m).__name__}, not a predictor of jlaw_gtsam.models")
+            m = _as_predictor(m, f"ensemble member {i}")
             if isinstance(m, EnsemblePredictor) or int(getattr(m, "history", 1)) != 1:
                 raise JlawError(f"ensemble member {i} ({m.kind}) must be a history-1 predictor, not an ensemble")
             built.append(m)
@@ -470,10 +476,7 @@ class SubstepPredictor(nn.Module):
 
     def __init__(self, step, substeps: int):
         super().__init__()
-        if isinstance(step, dict):
-            step = build_predictor(step)
-        if not isinstance(step, nn.Module) or not callable(getattr(step, "config", None)):
-            raise JlawError(f"a substep predictor's step is a {type(step).__name__}, not a predictor")
+        step = _as_predictor(step, "a substep predictor's step")
         if int(getattr(step, "history", 1)) != 1:
             raise JlawError(f"a substep predictor's step must have history 1, not {step.history}")
         if isinstance(substeps, bool) or int(substeps) != substeps or int(substeps) < 1:
