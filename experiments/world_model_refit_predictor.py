@@ -41,7 +41,7 @@ from jlaw_gtsam.data.recording import Recording
 from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
 from jlaw_gtsam.models.checkpoint import state_digest as encoder_digest
 from jlaw_gtsam.models.encoder import encode
-from jlaw_gtsam.models.predictor import SubstepPredictor, build_predictor
+from jlaw_gtsam.models.predictor import build_predictor
 from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit_predictor
 
 STATE_DIMS = 6  # agent x, y, block x, y, cos, sin of the block angle
@@ -311,8 +311,10 @@ def main(argv=None) -> int:
         ap.error("--pushforward and --input-noise must be >= 0")
     if (args.hidden is not None or args.depth is not None or args.zero_init) and not args.fresh:
         ap.error("--hidden, --depth and --zero-init shape a fresh predictor: give --fresh")
-    if args.substeps and not args.fresh:
-        ap.error("--substeps trains a fresh raw-step predictor: give --fresh")
+    if args.substeps and not (args.fresh and args.zero_init):
+        # the recipe's raw-step predictor (RecipeConfig.predictor_substeps) starts its head at zero: an ordinary
+        # head, composed over 20 raw steps, started the loss at 27.5 and ended 2 of 8 cells (docs/world_model.md)
+        ap.error("--substeps trains a fresh raw-step predictor with its head at zero: give --fresh --zero-init")
     if args.substeps and (args.contact or args.block_frame or args.pushforward or args.input_noise):
         ap.error("--substeps goes with the plain rollout loss only")
     torch.set_num_threads(1)
@@ -326,7 +328,7 @@ def main(argv=None) -> int:
     del pixels  # phase 1b reads the latents only; Segments needs a row count
     rows = np.zeros((len(z), 1, 1, 3), np.uint8)
     seg_len = max(5, args.pushforward + args.rollout + 1) if args.pushforward else 5
-    seg = Segments(rows, actions, ep_len, seg_len, 1 if args.substeps else k, state)
+    seg = Segments(rows, actions, ep_len, seg_len, k, state)  # phase_1b_segments: raw steps under --substeps
     if args.block_frame and (args.contact or args.fresh):
         ap.error("--block-frame widens the checkpoint's own predictor: not with --contact or --fresh")
     if args.block_frame:
@@ -334,16 +336,16 @@ def main(argv=None) -> int:
     elif args.contact:
         torch.manual_seed(args.seed)
         pred = contact_predictor(ck["predictor"], z, state, actions, ep_len, k, args.fresh)
+    elif args.substeps:  # fit_predictor builds the raw-step predictor (recipe.raw_step_predictor) from this one
+        pred = ck["predictor"]
     elif args.fresh:
         torch.manual_seed(args.seed)
         cfg = {k_: v for k_, v in ck["predictor"].config().items() if k_ not in ("action_mean", "action_std")}
         cfg.update({k_: v for k_, v in (("hidden", args.hidden), ("depth", args.depth)) if v is not None})
         if args.zero_init:
             cfg["zero_init"] = True
-        if args.substeps:
-            cfg["action_dim"] = actions.shape[1]
         pred = build_predictor(cfg)
-        pred.set_action_stats(*action_stats(actions, 1 if args.substeps else k))
+        pred.set_action_stats(*action_stats(actions, k))
     else:
         pred = ck["predictor"]
     cfg = RecipeConfig(
@@ -354,6 +356,10 @@ def main(argv=None) -> int:
         predictor_rollout=args.rollout,
         predictor_long_weight=args.long_weight,
         predictor_starts="first" if args.first_start else "all",
+        frameskip=k,
+        predictor_substeps=args.substeps,
+        substep_hidden=args.hidden or ck["predictor"].config().get("hidden", 256),
+        substep_depth=args.depth,
     )
     extra = None
     if args.pushforward or args.input_noise:
@@ -363,9 +369,9 @@ def main(argv=None) -> int:
             losses = pushforward_losses(p, emb, act, m, args.rollout, args.input_noise)
             return sum(losses) / len(losses)
 
-    info = fit_predictor(SimpleNamespace(predictor=pred), seg, z, cfg, progress=False, say=print, extra_loss=extra)
-    if args.substeps:
-        pred = SubstepPredictor(pred, k)
+    holder = SimpleNamespace(predictor=pred)
+    info = fit_predictor(holder, seg, z, cfg, progress=False, say=print, extra_loss=extra)
+    pred = holder.predictor  # under --substeps: the raw-step predictor composed over a model step
     comps = {**ck.components, "predictor": pred.eval()}
     refit = {
         "source": str(args.checkpoint),
@@ -392,7 +398,7 @@ def main(argv=None) -> int:
                 "first_start",
             )
         },
-        **{k_: v for k_, v in info.items() if k_ != "curve"},
+        **{k_: v for k_, v in info.items() if k_ not in ("curve", "substeps")},  # substeps: the flag above
         "encode_cpu_seconds": enc_cpu,
         "curve": info["curve"],
     }

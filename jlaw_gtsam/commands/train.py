@@ -35,6 +35,8 @@ KEYPOINT_DEFAULTS = {
     "predictor_rollout": None,  # --rollout
     "predictor_long_weight": 1.0,
     "predictor_starts": "all",
+    "predictor_substeps": False,
+    "substep_hidden": 256,
 }
 K = KEYPOINT_DEFAULTS
 
@@ -204,6 +206,20 @@ def register(sub) -> None:
         help="keypoint: phase 1b rolls out from every frame of a segment (all, the default) or from its first "
         "frame only (first: fewer predictor calls a segment, more segments a step; docs/world_model.md, "
         "'Substeps')",
+    )
+    q.add_argument(
+        "--predictor-substeps",
+        action="store_true",
+        help="keypoint: phase 1b fits a fresh raw-step predictor (its head at zero) on frames one raw step apart, "
+        "--predictor-rollout counted in raw steps (default --rollout x --frameskip), and the checkpoint keeps it "
+        "composed over a model step's raw actions instead of the phase-1 predictor (docs/world_model.md, "
+        "'Substeps')",
+    )
+    q.add_argument(
+        "--substep-hidden",
+        type=int,
+        default=K["substep_hidden"],
+        help="keypoint, with --predictor-substeps: the raw-step predictor's width (default 256)",
     )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
@@ -456,6 +472,8 @@ def _recipe_config(args):
         predictor_rollout=args.predictor_rollout,
         predictor_long_weight=args.predictor_long_weight,
         predictor_starts=args.predictor_starts,
+        predictor_substeps=args.predictor_substeps,
+        substep_hidden=args.substep_hidden,
     ).validate()
 
 

@@ -93,6 +93,14 @@ class RecipeConfig:
     # "all": phase 1b rolls out from every frame of a segment (about L^2 / 2 predictor calls a segment); "first":
     # from its first frame only (``predictor_rollout`` calls), so a step of the same cost sees more segments
     predictor_starts: str = "all"
+    # phase 1b fits a fresh raw-step predictor (the phase-1 predictor's kind, width ``substep_hidden``,
+    # depth ``substep_depth`` (None: the phase-1 predictor's), its residual head at zero) on segments one raw
+    # step apart, rolled out ``predictor_rollout`` RAW steps (default: ``rollout`` x ``frameskip``, the same
+    # time span), and the checkpoint keeps it composed over the model step's raw actions (`SubstepPredictor`)
+    # in place of the phase-1 predictor (docs/world_model.md "Substeps")
+    predictor_substeps: bool = False
+    substep_hidden: int = 256
+    substep_depth: int | None = None
 
     def validate(self) -> RecipeConfig:
         """Checks every field; returns the config with ``predictor_minutes`` and ``predictor_rollout`` resolved
@@ -124,12 +132,24 @@ class RecipeConfig:
             raise JlawError(
                 f"predictor_starts must be one of {', '.join(PREDICTOR_STARTS)}, got {self.predictor_starts!r}"
             )
+        if not isinstance(self.predictor_substeps, bool):
+            raise JlawError(f"predictor_substeps must be True or False, got {self.predictor_substeps!r}")
+        if isinstance(self.substep_hidden, bool) or not (
+            isinstance(self.substep_hidden, int) and self.substep_hidden >= 1
+        ):
+            raise JlawError(f"substep_hidden must be an integer >= 1, got {self.substep_hidden!r}")
+        d = self.substep_depth
+        if d is not None and (isinstance(d, bool) or not (isinstance(d, int) and d >= 0)):
+            raise JlawError(f"substep_depth must be None or an integer >= 0, got {d!r}")
         resolved = self
         if self.predictor_minutes is None:
             share = PHASE_1B_SHARE * self.minutes if self.minutes is not None else 0.0
             resolved = replace(self, predictor_minutes=share)
+        if resolved.predictor_substeps and not resolved.predictor_minutes:
+            raise JlawError("predictor_substeps is a phase-1b predictor: give predictor_minutes > 0")
         if resolved.predictor_rollout is None:
-            resolved = replace(resolved, predictor_rollout=self.rollout)
+            horizon = self.rollout * (self.frameskip if self.predictor_substeps else 1)
+            resolved = replace(resolved, predictor_rollout=horizon)
         if not (isinstance(resolved.predictor_rollout, int) and resolved.predictor_rollout >= 1):
             raise JlawError(f"predictor_rollout must be an integer >= 1, got {resolved.predictor_rollout!r}")
         w = resolved.predictor_long_weight
@@ -213,12 +233,14 @@ class Segments:
     def __len__(self) -> int:
         return len(self.starts)
 
-    def with_length(self, length: int) -> Segments:
-        """The same frames, actions and ``push_weight`` cut into windows of ``length`` frames (phase 1b's longer
-        horizon); no ``features``: phase 1b reads latents."""
-        if int(length) == self.L:
+    def with_length(self, length: int, frameskip: int | None = None) -> Segments:
+        """The same frames, actions and ``push_weight`` cut into windows of ``length`` frames ``frameskip``
+        (default: these segments') raw steps apart (phase 1b's longer horizon, its raw steps); no ``features``:
+        phase 1b reads latents."""
+        k = self.k if frameskip is None else int(frameskip)
+        if int(length) == self.L and k == self.k:
             return self
-        return Segments(self.pixels, self.actions, length=length, frameskip=self.k, **self._source)
+        return Segments(self.pixels, self.actions, length=length, frameskip=k, **self._source)
 
     def sample(self, count: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(count * L, H, W, 3) uint8 frames, (count, L - 1, k * A) actions and the frames' precomputed
@@ -436,8 +458,29 @@ def train_world_model(
 
 def phase_1b_segments(segments: Segments, config: RecipeConfig) -> Segments:
     """The segments phase 1b draws: ``segments`` themselves, or longer ones when ``predictor_rollout`` + 1
-    exceeds their length (``config`` resolved by ``validate``)."""
-    return segments.with_length(max(segments.L, config.predictor_rollout + 1))
+    exceeds their length, one raw step apart with ``predictor_substeps`` (``config`` resolved by ``validate``)."""
+    frameskip = 1 if config.predictor_substeps else None
+    return segments.with_length(max(segments.L, config.predictor_rollout + 1), frameskip=frameskip)
+
+
+def raw_step_predictor(predictor: torch.nn.Module, actions: np.ndarray, config: RecipeConfig) -> torch.nn.Module:
+    """Phase 1b's fresh raw-step predictor under ``predictor_substeps``: ``predictor``'s kind and latent size,
+    width ``substep_hidden``, depth ``substep_depth`` (default ``predictor``'s), one raw action wide (z-scored by
+    ``actions``' statistics), its residual head at zero (P = identity at the start: an ordinary head's random
+    residual, composed over the rollout's raw steps, starts the loss orders of magnitude too high;
+    docs/world_model.md "Substeps"). Initialised from torch's generator seeded with ``config.seed``."""
+    from jlaw_gtsam.models.predictor import build_predictor
+
+    cfg = {k: v for k, v in predictor.config().items() if k not in ("action_mean", "action_std")}
+    if cfg.get("kind") != "resmlp":
+        raise JlawError(f"predictor_substeps needs the resmlp predictor, not {cfg.get('kind')!r}")
+    cfg.update(hidden=int(config.substep_hidden), zero_init=True, action_dim=int(actions.shape[1]))
+    if config.substep_depth is not None:
+        cfg["depth"] = int(config.substep_depth)
+    torch.manual_seed(config.seed)
+    step = build_predictor(cfg)
+    step.set_action_stats(*action_stats(actions, 1))
+    return step
 
 
 def fit_predictor(
@@ -468,10 +511,11 @@ def fit_predictor(
         raise JlawError(f"latents has {len(latents)} rows for {len(segments.pixels)} frames")
     say = say or (lambda m: None)
     horizon, segments = cfg.predictor_rollout, phase_1b_segments(segments, cfg)
-    weights = horizon_weights(horizon, cfg.rollout, cfg.predictor_long_weight)
+    raw = cfg.predictor_substeps
+    weights = horizon_weights(horizon, cfg.rollout * (cfg.frameskip if raw else 1), cfg.predictor_long_weight)
     total_weight = sum(weights)
     rollouts = first_start_losses if cfg.predictor_starts == "first" else horizon_losses
-    pred = model.predictor
+    pred = raw_step_predictor(model.predictor, segments.actions, cfg) if raw else model.predictor
     Z = torch.as_tensor(np.asarray(latents, dtype=np.float32))
     opt = torch.optim.AdamW(pred.parameters(), lr=cfg.predictor_lr, weight_decay=cfg.wd_pred)
     rng = np.random.default_rng([cfg.seed, 1])
@@ -519,11 +563,17 @@ def fit_predictor(
         if bar is not None:
             bar.close()
     pred.eval()
-    say(f"phase 1b done: {step} predictor steps of {S} segments ({horizon}-step rollouts), {cpu:.0f} CPU-s")
+    unit = " raw" if raw else ""
+    say(f"phase 1b done: {step} predictor steps of {S} segments ({horizon}{unit}-step rollouts), {cpu:.0f} CPU-s")
+    if raw:  # the model step's P(z, a) is the raw-step predictor composed over its raw actions
+        from jlaw_gtsam.models.predictor import SubstepPredictor
+
+        model.predictor = SubstepPredictor(pred, cfg.frameskip).eval()
     return {
         "steps": step,
         "cpu_seconds": cpu,
         "rollout": horizon,
+        "substeps": cfg.frameskip if raw else None,
         "long_weight": cfg.predictor_long_weight,
         "starts": cfg.predictor_starts,
         "seg_len": segments.L,
@@ -534,6 +584,7 @@ def fit_predictor(
 __all__ = [
     "fit_predictor",
     "phase_1b_segments",
+    "raw_step_predictor",
     "horizon_weights",
     "first_start_losses",
     "horizon_losses",

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from clitools import CKPT as PKG_CKPT
 from clitools import cli, cut_sample, one_line_error
 
@@ -63,6 +64,38 @@ def test_train_keypoint_recipe_with_plot_then_eval_model(rec, tmp_path):
     # the same recording twice: two columns
     rc, stdout, err = cli(["eval-model", rec, rec, "--checkpoint", ck, "--quiet"])
     assert rc == 0 and stdout.splitlines()[1].count("mix.h5") == 2
+
+
+def test_train_with_substeps_ships_a_raw_step_predictor_composed_over_the_model_step(rec, tmp_path):
+    """--predictor-substeps: phase 1b replaces the phase-1 predictor by a fresh raw-step one (one raw action wide,
+    width --substep-hidden) trained on frames one raw step apart, its horizon in raw steps (default --rollout x
+    --frameskip), and the checkpoint's P(z, a) still takes a model step's 5 raw actions."""
+    from jlaw_gtsam.models import load_world_model
+    from jlaw_gtsam.models.predictor import SubstepPredictor
+
+    ck = tmp_path / "sub"
+    args = ["train", "pusht", rec, "-o", ck, "--quiet", *TINY, "--predictor-minutes", "0.02"]
+    rc, _, err = cli([*args, "--predictor-substeps", "--substep-hidden", "16", "--predictor-starts", "first"])
+    assert rc == 0, err
+    wm = load_world_model(ck)
+    pred = wm.transition()
+    assert isinstance(wm.predictor, SubstepPredictor) and wm.predictor.substeps == wm.frameskip == 5
+    assert wm.predictor.step.action_dim == 2 and wm.predictor.step.config()["hidden"] == 16
+    meta = load_checkpoint(ck).meta
+    assert (meta["phase1b"]["rollout"], meta["phase1b"]["seg_len"], meta["phase1b"]["substeps"]) == (20, 21, 5)
+    assert meta["args"]["predictor_substeps"] is True and meta["args"]["substep_hidden"] == 16
+    with Recording.open(rec) as r:
+        z = torch.as_tensor(wm.encode(r.column("pixels")[:3]), dtype=torch.float32)
+        a = torch.as_tensor(r.column("action")[:5].reshape(1, -1), dtype=torch.float32).expand(3, -1)
+    with torch.no_grad():  # the composition by hand: the step over the five raw actions in order
+        hand = z
+        for i in range(5):
+            hand = wm.predictor.step(hand, a[:, 2 * i : 2 * i + 2])
+        assert torch.allclose(pred(z, a), hand, atol=1e-6)
+    rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", "--predictor-substeps", *TINY])
+    one_line_error(rc, err, "predictor_substeps is a phase-1b predictor", command="train")
+    rc, _, err = cli([*args[:4], tmp_path / "k", *args[5:], "--predictor-substeps", "--substep-hidden", "0"])
+    one_line_error(rc, err, "substep_hidden must be an integer >= 1", command="train")
 
 
 def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_path):
@@ -179,8 +212,9 @@ def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
         if name not in ("log_every", "stop_if_no_gain", "seed"):
             # predictor_rollout is newer than the shipped run, whose phase 1b rolled out `rollout` steps
             # (and predictor_long_weight too: its phase 1b weighed every horizon the same; and predictor_starts:
-            # its rollouts started at every frame of a segment)
+            # its rollouts started at every frame of a segment; and the substep fields: it kept its phase-1 predictor)
             newer = {"predictor_rollout": shipped["rollout"], "predictor_long_weight": 1.0, "predictor_starts": "all"}
+            newer.update(predictor_substeps=False, substep_hidden=256, substep_depth=None)
             recorded = shipped.get(name, newer[name]) if name in newer else shipped[name]
             assert recorded == value, (name, recorded, value)
     assert {k: shipped["encoder"][k] for k in KEYPOINT_ENCODER} == KEYPOINT_ENCODER

@@ -19,6 +19,7 @@ from jlaw_gtsam.data.squares import moving_squares
 from jlaw_gtsam.eval.world_model import evaluate_world_model, fit_probe, r2_score
 from jlaw_gtsam.models import load_world_model
 from jlaw_gtsam.models.checkpoint import load_checkpoint
+from jlaw_gtsam.models.predictor import build_predictor
 from jlaw_gtsam.models.world_model import build_world_model
 from jlaw_gtsam.pipelines.pusht_train import train_pusht_world_model
 from jlaw_gtsam.training.recipe import RecipeConfig, Segments, train_world_model
@@ -301,6 +302,69 @@ def test_phase_1b_horizon_is_its_own_and_its_loss_matches_a_hand_rollout():
             RecipeConfig(predictor_long_weight=bad).validate()
     with pytest.raises(JlawError, match="predictor_rollout"):
         RecipeConfig(predictor_rollout=0).validate()
+
+
+def test_phase_1b_substeps_fit_a_raw_step_predictor_and_compose_it_over_the_model_step():
+    """``predictor_substeps``: phase 1b builds a fresh raw-step predictor (head at zero, so its first batch's
+    loss is the hold-first MSE of segments one raw step apart, computed here by hand), rolls it out
+    ``rollout`` x ``frameskip`` raw steps, must learn the raw step (beat the identity on the next raw frame) and
+    leaves the model's P(z, a) as that step composed over the model step's raw actions."""
+    from jlaw_gtsam.models.predictor import SubstepPredictor
+    from jlaw_gtsam.training.recipe import fit_predictor, phase_1b_segments, raw_step_predictor
+
+    k, R, S = 2, 3, 16
+    d = moving_squares(n_episodes=12, length=LENGTH, size=32, square=8, max_step=3.0, seed=5)
+    pos = d["proprio"].astype(np.float64)
+    z = (pos @ np.random.default_rng(2).normal(size=(2, 6)) / 10.0).astype(np.float32)  # latents of the square
+    model = build_world_model(
+        2, encoder={"kind": "keypoint", **TINY_ENCODER}, predictor={"kind": "resmlp", **TINY_PREDICTOR}, frameskip=k
+    )
+    model.predictor = build_predictor({"kind": "resmlp", "latent_dim": 6, "action_dim": 2 * k, "hidden": 8})
+    seg = Segments(d["pixels"], d["action"], d["ep_len"], R + 1, k)
+    cfg = RecipeConfig(
+        minutes=None,
+        steps=1,
+        frameskip=k,
+        seg_len=R + 1,
+        rollout=R,
+        predictor_minutes=0.05,
+        predictor_segments=S,
+        predictor_starts="first",
+        predictor_substeps=True,
+        substep_hidden=24,
+        log_every=1,
+        warmup=5,
+        predictor_lr=3e-3,
+    ).validate()
+    assert cfg.predictor_rollout == R * k  # the same time span, in raw steps
+    raw_seg = phase_1b_segments(seg, cfg)
+    assert (raw_seg.k, raw_seg.L) == (1, R * k + 1)
+    step0 = raw_step_predictor(model.predictor, d["action"], cfg)
+    with torch.no_grad():  # head at zero: the identity
+        zt = torch.from_numpy(z[:5])
+        assert torch.equal(step0(zt, torch.from_numpy(d["action"][:5])), zt)
+    starts = raw_seg.draw(S, np.random.default_rng([cfg.seed, 1]))  # phase 1b's first batch
+    hold = [float(np.mean((z[starts + h] - z[starts]) ** 2)) for h in range(1, R * k + 1)]
+    info = fit_predictor(model, seg, z, cfg, progress=False)
+    assert (info["rollout"], info["seg_len"], info["substeps"]) == (R * k, R * k + 1, k)
+    assert math.isclose(info["curve"][0]["pred"], sum(hold) / len(hold), rel_tol=1e-5)
+    pred = model.predictor
+    assert isinstance(pred, SubstepPredictor) and pred.substeps == k and pred.action_dim == 2 * k
+    assert pred.step.action_dim == 2 and pred.step.config()["hidden"] == 24
+    zz, aa = torch.from_numpy(z), torch.from_numpy(d["action"]).float()
+    ok = np.concatenate([np.arange(e * LENGTH, (e + 1) * LENGTH - k) for e in range(12)])
+    with torch.no_grad():
+        err_step = float(((pred.step(zz[ok], aa[ok]) - zz[ok + 1]) ** 2).mean())
+        err_model = float(((pred(zz[ok], torch.cat([aa[ok], aa[ok + 1]], -1)) - zz[ok + k]) ** 2).mean())
+    identity, identity_k = float(((zz[ok] - zz[ok + 1]) ** 2).mean()), float(((zz[ok] - zz[ok + k]) ** 2).mean())
+    assert err_step < 0.5 * identity and err_model < 0.5 * identity_k, (err_step, identity, err_model, identity_k)
+    with pytest.raises(JlawError, match="predictor_substeps is a phase-1b predictor"):
+        RecipeConfig(predictor_substeps=True, predictor_minutes=0.0).validate()
+    with pytest.raises(JlawError, match="substep_depth"):
+        RecipeConfig(substep_depth=-1).validate()
+    mlp = build_predictor({"kind": "mlp", "latent_dim": 6, "action_dim": 2 * k})
+    with pytest.raises(JlawError, match="needs the resmlp predictor"):
+        raw_step_predictor(mlp, d["action"], cfg)
 
 
 def test_bad_settings_are_named():

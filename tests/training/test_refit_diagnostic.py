@@ -189,6 +189,7 @@ def test_substep_refit_learns_raw_steps_and_ships_them_composed(tmp_path):
         str(tmp_path / "train.h5"),
         "--fresh",
         "--substeps",
+        "--zero-init",
         "--hidden",
         "32",
         "--depth",
@@ -220,3 +221,5 @@ def test_substep_refit_learns_raw_steps_and_ships_them_composed(tmp_path):
     assert err_next < 0.5 * err_identity and err_next < 0.5 * err_k_on
     with pytest.raises(SystemExit):  # a raw-step predictor is a fresh one
         mod.main(argv[:4] + ["--substeps", "-o", str(tmp_path / "x")])
+    with pytest.raises(SystemExit):  # ... with its head at zero (the recipe's raw_step_predictor)
+        mod.main(argv[:4] + ["--fresh", "--substeps", "-o", str(tmp_path / "x")])
