@@ -22,7 +22,9 @@ beside the plain one). ``--substeps`` trains, instead of a frameskip-k predictor
 raw steps, and ships it composed over the k raw actions of a model step (`SubstepPredictor`: the checkpoint's
 predictor interface unchanged). ``--first-start`` rolls the loss out from each segment's first frame only
 (``predictor_starts="first"``): ``--rollout`` predictor calls a segment instead of about ``--rollout``² / 2, so
-a step of the same cost sees more segments. The output is a checkpoint directory that `jlaw eval-model` scores as it
+a step of the same cost sees more segments. ``--then-rollout R --then-minutes M`` continues the trained
+predictor (the raw step under ``--substeps``) for M more CPU minutes at horizon R (a short-then-long horizon
+curriculum; ``--then-lr``). The output is a checkpoint directory that `jlaw eval-model` scores as it
 scores the shipped one; its meta keeps the source's and adds ``refit`` (the flags, steps and CPU seconds).
 """
 
@@ -31,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -303,6 +306,11 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--first-start", action="store_true", help="roll out from each segment's first frame only (not every frame)"
     )
+    ap.add_argument(
+        "--then-rollout", type=int, help="a second phase 1b, from where the first ended, at this longer horizon"
+    )
+    ap.add_argument("--then-minutes", type=float, default=0.0, help="that second phase's CPU minutes (default 0)")
+    ap.add_argument("--then-lr", type=float, help="that second phase's peak lr (default --lr)")
     ap.add_argument("--eval", nargs="*", default=[], metavar="REC.h5", help="score on these (evaluate_world_model)")
     ap.add_argument("--json", type=Path, help="write the refit's record and the scores here")
     ap.add_argument("-o", "--output", help="checkpoint directory to write (not with --contact / --block-frame)")
@@ -317,6 +325,10 @@ def main(argv=None) -> int:
         ap.error("--substeps trains a fresh raw-step predictor with its head at zero: give --fresh --zero-init")
     if args.substeps and (args.contact or args.block_frame or args.pushforward or args.input_noise):
         ap.error("--substeps goes with the plain rollout loss only")
+    if (args.then_rollout is None) != (args.then_minutes <= 0):
+        ap.error("--then-rollout and --then-minutes > 0 go together")
+    if args.then_rollout is not None and (args.then_rollout < 1 or args.pushforward or args.input_noise):
+        ap.error("--then-rollout must be >= 1, with the plain rollout loss only")
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as the recipe does
     ck = load_checkpoint(args.checkpoint)
@@ -372,6 +384,18 @@ def main(argv=None) -> int:
     holder = SimpleNamespace(predictor=pred)
     info = fit_predictor(holder, seg, z, cfg, progress=False, say=print, extra_loss=extra)
     pred = holder.predictor  # under --substeps: the raw-step predictor composed over a model step
+    then = None
+    if args.then_rollout is not None:  # the same predictor (the raw step under --substeps), a longer horizon
+        cfg2 = replace(
+            cfg,
+            predictor_minutes=args.then_minutes,
+            predictor_rollout=args.then_rollout,
+            predictor_lr=args.then_lr or args.lr,
+            predictor_substeps=False,
+        )
+        seg2 = Segments(rows, actions, ep_len, seg_len, 1, state) if args.substeps else seg
+        inner = SimpleNamespace(predictor=pred.step if args.substeps else pred)
+        then = fit_predictor(inner, seg2, z, cfg2, progress=False, say=print)
     comps = {**ck.components, "predictor": pred.eval()}
     refit = {
         "source": str(args.checkpoint),
@@ -403,6 +427,9 @@ def main(argv=None) -> int:
         "curve": info["curve"],
     }
     refit["contact"], refit["block_frame"] = args.contact, args.block_frame
+    if then is not None:
+        refit["then"] = {"rollout": args.then_rollout, "minutes": args.then_minutes, "lr": args.then_lr or args.lr}
+        refit["then"].update(then)
     if args.output and not (args.contact or args.block_frame):  # research wrappers: no checkpoint kind of their own
         save_checkpoint(args.output, comps, meta={**ck.meta, "refit": refit}, frameskip=k)
     print(json.dumps({k_: v for k_, v in refit.items() if k_ != "curve"}), flush=True)

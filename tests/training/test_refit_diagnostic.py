@@ -205,9 +205,11 @@ def test_substep_refit_learns_raw_steps_and_ships_them_composed(tmp_path):
         "-o",
         str(out),
     ]
-    assert mod.main(argv) == 0
+    then = ["--then-rollout", "4", "--then-minutes", "0.02"]  # the raw step again, at a longer horizon
+    assert mod.main(argv + then) == 0
     ck = load_checkpoint(out)
     pred = ck["predictor"]
+    assert ck.meta["refit"]["then"]["steps"] > 0 and ck.meta["refit"]["then"]["seg_len"] == 5
     assert isinstance(pred, SubstepPredictor) and pred.substeps == k and pred.action_dim == 2 * k
     assert pred.step.action_dim == 2 and ck.meta["refit"]["substeps"] is True
     assert load_world_model(out).frameskip == k
