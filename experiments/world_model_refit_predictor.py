@@ -393,7 +393,7 @@ def main(argv=None) -> int:
             predictor_lr=args.then_lr or args.lr,
             predictor_substeps=False,
         )
-        seg2 = Segments(rows, actions, ep_len, seg_len, 1, state) if args.substeps else seg
+        seg2 = seg.with_length(seg.L, frameskip=1) if args.substeps else seg  # the raw-step cut phase 1b used
         inner = SimpleNamespace(predictor=pred.step if args.substeps else pred)
         then = fit_predictor(inner, seg2, z, cfg2, progress=False, say=print)
     comps = {**ck.components, "predictor": pred.eval()}
