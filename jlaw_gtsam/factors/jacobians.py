@@ -272,6 +272,17 @@ class TangentTracer:
         self.modules = dict(gm.named_modules())
         self.nodes = list(gm.graph.nodes)
         self.placeholders = [n for n in self.nodes if n.op == "placeholder"]
+        # the nodes whose last reader is each node: `run` drops their (value, tangent) once it has run, so a
+        # deep or repeated network (a raw-step predictor composed five times) holds a few (B, K, width)
+        # tangents at a time, not one per node
+        last_reader: dict[torch.fx.Node, torch.fx.Node] = {}
+        for n in self.nodes:
+            for u in n.all_input_nodes:
+                last_reader[u] = n
+        self.release: dict[torch.fx.Node, list[torch.fx.Node]] = {}
+        for u, n in last_reader.items():
+            self.release.setdefault(n, []).append(u)
+        self.peak_live = 0  # the most (value, tangent) pairs one `run` held at once (tests/factors/test_jacobians.py)
 
     @classmethod
     def build(cls, module: nn.Module, example_args: tuple) -> TangentTracer | None:
@@ -382,6 +393,9 @@ class TangentTracer:
                     env[n] = self._function(n, val, tan_raw, batch)
                 else:
                     env[n] = self._function(n, val, tan, batch)
+                self.peak_live = max(self.peak_live, len(env))
+                for u in self.release.get(n, ()):
+                    del env[u]
         raise Unsupported("no output node")
 
     @staticmethod

@@ -116,6 +116,27 @@ def test_traced_jacobian_of_the_package_networks_and_a_pose_decoder():
     np.testing.assert_allclose(Jp, reference_decode(dec, T), rtol=0, atol=1e-13)
 
 
+def test_traced_jacobian_of_a_composed_raw_step_predictor_holds_few_tangents_at_once():
+    """The shipped kind of predictor (a residual MLP composed over 5 raw actions): the traced pass must match
+    jvp and drop each node's (value, tangent) after its last reader: a pass that kept every one (as it did,
+    4 GB for a chunk of 256 factors of the shipped checkpoint) would hold about as many as the graph has nodes."""
+    from jlaw_gtsam.models.networks import ResidualMLPPredictor
+    from jlaw_gtsam.models.predictor import SubstepPredictor
+
+    torch.manual_seed(0)
+    step = ResidualMLPPredictor(D, A, hidden=12, depth=3).double()
+    with torch.no_grad():  # the shipped step starts at zero; a non-zero head makes the composition matter
+        for p in step.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    pred = SubstepPredictor(step, 5).eval()
+    z, a5 = _inputs(5)[0], np.random.default_rng(6).normal(size=(B, 5 * A))
+    _, J = predict_latents(pred, z, a5, True)
+    np.testing.assert_allclose(J, reference_predict(pred, z, a5), rtol=0, atol=1e-12)
+    tracer = jacobians._tracer(pred, (torch.as_tensor(z), torch.as_tensor(a5)))
+    assert tracer is not None and len(tracer.nodes) > 50
+    assert tracer.peak_live <= 8, (tracer.peak_live, len(tracer.nodes))
+
+
 class WithGroupNorm(nn.Module):
     """A normalisation the tangent pass has no rule for (LayerNorm over the last axis has one)."""
 
