@@ -1,4 +1,5 @@
-"""Shared test setup: torch on one thread (the machines are small and shared) and the helper modules in tests/."""
+"""Shared test setup: torch on one thread (the machines are small and shared), IEEE floating point in every
+test, and the helper modules in tests/."""
 
 from __future__ import annotations
 
@@ -13,3 +14,11 @@ def _one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(autouse=True)
+def _ieee_denormals():
+    """Every test starts with subnormal floats on: a shared library built with -ffast-math, loaded by an earlier
+    test in the same worker process (the order depends on how pytest-xdist deals files out), turns on
+    flush-to-zero for the whole process, and hypothesis' float strategies then refuse to run."""
+    torch.set_flush_denormal(False)

@@ -151,8 +151,11 @@ def load_model(path=None, action_stats=None) -> PushTModel:
         dec = dec.to(torch.float64).eval()
     enc = enc.eval()
     stats = pred_mod.config()
-    mean = np.asarray(stats.get("action_mean"), np.float64) if "action_mean" in stats else None
-    std = np.asarray(stats.get("action_std"), np.float64) if "action_std" in stats else None
+    reps = 1
+    if stats.get("kind") == "substep":  # a raw-step predictor composed over the model step: its raw action's
+        stats, reps = stats["step"], int(stats["substeps"])  # statistics, once for each raw action of a step
+    mean = np.tile(np.asarray(stats["action_mean"], np.float64), reps) if "action_mean" in stats else None
+    std = np.tile(np.asarray(stats["action_std"], np.float64), reps) if "action_std" in stats else None
     model = PushTModel(
         enc,
         pred,

@@ -22,6 +22,7 @@ from jlaw_gtsam.data.actions import (
     stats_warnings,
 )
 from jlaw_gtsam.data.recording import Recording, write_recording
+from jlaw_gtsam.models.checkpoint import load_checkpoint
 from jlaw_gtsam.pipelines.pusht import DEFAULT_CHECKPOINT, load_model
 
 
@@ -73,6 +74,23 @@ def test_inference_from_values_and_from_statistics():
     assert model_convention({"action_convention": "relative", "action_scale": 50}, None, None).scale == 50
     with pytest.raises(JlawError, match="action_convention is 'sideways'"):
         model_convention({"action_convention": "sideways"}, None, None)
+
+
+def test_a_substep_checkpoint_has_the_statistics_of_its_raw_step_once_per_raw_action():
+    """A raw-step predictor composed over the model step (`jlaw train pusht --predictor-substeps`) keeps the
+    raw action's statistics on its step; the model must see them for each of the step's raw actions, or the
+    convention checks go blind (they did: 'unknown', and no warning about relative actions)."""
+    from pathlib import Path
+
+    candidate = Path(__file__).parents[2] / "docs" / "results" / "world-model" / "candidate-substeps-s1"
+    model = load_model(candidate)
+    step = load_checkpoint(candidate).predictor.step.config()
+    assert model.action_mean.shape == model.action_std.shape == (model.action_dim,) == (10,)
+    np.testing.assert_allclose(model.action_mean, np.tile(step["action_mean"], 5))
+    np.testing.assert_allclose(model.action_std, np.tile(step["action_std"], 5))
+    assert model.action_convention.name == ABSOLUTE
+    judged = model_convention({}, model.action_mean, model.action_std)
+    assert judged.name == ABSOLUTE and "statistics" in judged.source
 
 
 def test_the_spread_test_catches_what_a_mean_test_misses(pair):
