@@ -48,6 +48,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 import torch.fx
 import torch.nn.functional as F
@@ -500,6 +501,19 @@ class SubstepPredictor(nn.Module):
         return self(z_seq, a_seq)
 
 
+def model_action_stats(predictor: nn.Module) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The statistics a predictor standardises a model step's action with, as (mean, std) of length
+    ``action_dim`` (None where its config keeps none): a `SubstepPredictor`'s are its raw step's, once for each
+    raw action of the step."""
+    cfg, reps = predictor.config(), 1
+    if cfg.get("kind") == SubstepPredictor.kind:
+        cfg, reps = cfg["step"], int(cfg["substeps"])
+    return tuple(
+        np.tile(np.asarray(cfg[name], np.float64), reps) if name in cfg else None
+        for name in ("action_mean", "action_std")
+    )
+
+
 def transition_network(predictor: nn.Module) -> nn.Module:
     """The module the graph calls as P(z, a) with (B, D), (B, A) -> (B, D)."""
     if isinstance(predictor, TransformerPredictor):
@@ -602,6 +616,7 @@ __all__ = [
     "ActionEncoder",
     "AdaLNBlock",
     "transition_network",
+    "model_action_stats",
     "build_predictor",
     "build_decoder",
     "lewm_predictor_config",

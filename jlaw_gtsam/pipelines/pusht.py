@@ -58,7 +58,7 @@ from jlaw_gtsam.factors.proprio import proprio_coupling_factors
 from jlaw_gtsam.models.checkpoint import load_checkpoint
 from jlaw_gtsam.models.encoder import encode
 from jlaw_gtsam.models.lewm import is_lewm_checkpoint, load_lewm, read_lewm_config, resolve_lewm_weights
-from jlaw_gtsam.models.predictor import transition_network
+from jlaw_gtsam.models.predictor import model_action_stats, transition_network
 from jlaw_gtsam.solvers.baselines import open_loop
 from jlaw_gtsam.solvers.lm import LMParams, optimize
 from jlaw_gtsam.solvers.report import SolveReport
@@ -150,12 +150,7 @@ def load_model(path=None, action_stats=None) -> PushTModel:
     if dec is not None:
         dec = dec.to(torch.float64).eval()
     enc = enc.eval()
-    stats = pred_mod.config()
-    reps = 1
-    if stats.get("kind") == "substep":  # a raw-step predictor composed over the model step: its raw action's
-        stats, reps = stats["step"], int(stats["substeps"])  # statistics, once for each raw action of a step
-    mean = np.tile(np.asarray(stats["action_mean"], np.float64), reps) if "action_mean" in stats else None
-    std = np.tile(np.asarray(stats["action_std"], np.float64), reps) if "action_std" in stats else None
+    mean, std = model_action_stats(pred_mod)
     model = PushTModel(
         enc,
         pred,
