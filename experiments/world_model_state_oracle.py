@@ -268,6 +268,8 @@ def main(argv=None) -> int:
                 predictor_lr=args.lr,
                 predictor_rollout=args.rollout,
                 push_weight=args.push_weight,
+                predictor_starts="all",  # this study's runs: rollouts from every frame, no raw-step predictor
+                predictor_substeps=False,
             ),
             progress=False,
         )

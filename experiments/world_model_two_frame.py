@@ -165,6 +165,8 @@ def main(argv=None) -> int:
         predictor_lr=args.lr,
         seg_len=L,
         rollout=args.rollout,
+        predictor_starts="all",  # this study's runs: rollouts from every frame, the predictor itself refined
+        predictor_substeps=False,
     )
     info = fit_predictor(SimpleNamespace(predictor=pred), seg, Z2, recipe, progress=False)
     pred.eval()

@@ -29,13 +29,13 @@ KEYPOINT_DEFAULTS = {
     "lr": 1e-3,
     "push_weight": 1.0,
     "eval_every": 300.0,
-    "predictor_minutes": None,  # 0.6 x --minutes, none with --steps
-    "predictor_batch": 256,
+    "predictor_minutes": None,  # 1.2 x --minutes, none with --steps
+    "predictor_batch": 128,
     "predictor_lr": 3e-4,
     "predictor_rollout": None,  # --rollout
     "predictor_long_weight": 1.0,
-    "predictor_starts": "all",
-    "predictor_substeps": False,
+    "predictor_starts": "first",
+    "predictor_substeps": None,  # whenever phase 1b runs
     "substep_hidden": 256,
 }
 K = KEYPOINT_DEFAULTS
@@ -59,9 +59,10 @@ def register(sub) -> None:
         "batches of --batch-size segments of --seg-len frames with the mean MSE of 1..--rollout-step open-loop "
         "rollouts + --sigreg x SIGReg (per latent part, pooled and per step), AdamW lr --lr (warm-up 100 steps, "
         "cosine to 5 %), for --minutes of CPU time (torch on --threads threads; or --steps); phase 1b then trains "
-        "the predictor alone for --predictor-minutes on the frozen encoder's latents of every training frame "
-        "(batches of --predictor-batch segments). The encoder's latent also carries 16 colour mass maps "
-        "(--mass-maps), whose moments give the block's angle. Every "
+        "a fresh raw-step predictor alone for --predictor-minutes on the frozen encoder's latents of every "
+        "training frame (batches of --predictor-batch segments rolled out --rollout x --frameskip raw steps from "
+        "their first frame), and the checkpoint composes it over the model step's raw actions. The encoder's "
+        "latent also carries 16 colour mass maps (--mass-maps), whose moments give the block's angle. Every "
         "--eval-every CPU seconds the model is scored on the first --val recording (jlaw eval-model's "
         "metrics; not counted in the budget), at the end on all of them; without --val the split's val "
         "episodes of each training recording are held out. Phase 2 fits h(proprio) ~ E(o_t) on up to 20,000 "
@@ -173,14 +174,14 @@ def register(sub) -> None:
         "--predictor-minutes",
         type=float,
         help="keypoint: phase 1b, CPU minutes of training the predictor alone on the frozen encoder's latents of "
-        "every training frame (encoding them first costs about 0.7 CPU-ms a frame; default 0.6 x --minutes, 15 of "
+        "every training frame (encoding them first costs about 0.7 CPU-ms a frame; default 1.2 x --minutes, 30 of "
         "the default 25, and none with --steps; 0: none)",
     )
     q.add_argument(
         "--predictor-batch",
         type=int,
         default=K["predictor_batch"],
-        help="keypoint: segments per phase-1b batch (default 256)",
+        help="keypoint: segments per phase-1b batch (default 128)",
     )
     q.add_argument(
         "--predictor-lr", type=float, default=K["predictor_lr"], help="keypoint: phase-1b peak lr (default 3e-4)"
@@ -190,7 +191,7 @@ def register(sub) -> None:
         type=int,
         default=K["predictor_rollout"],
         help="keypoint: phase 1b's loss rolls the predictor out 1..this many steps open-loop, on segments of this "
-        "+ 1 frames (default: --rollout; docs/world_model.md, 'Phase 1b')",
+        "+ 1 frames (default: --rollout, in raw steps with --predictor-substeps; docs/world_model.md, 'Phase 1b')",
     )
     q.add_argument(
         "--predictor-long-weight",
@@ -203,17 +204,19 @@ def register(sub) -> None:
         "--predictor-starts",
         choices=("all", "first"),
         default=K["predictor_starts"],
-        help="keypoint: phase 1b rolls out from every frame of a segment (all, the default) or from its first "
-        "frame only (first: fewer predictor calls a segment, more segments a step; docs/world_model.md, "
+        help="keypoint: phase 1b rolls out from every frame of a segment (all) or from its first frame only "
+        "(first, the default: fewer predictor calls a segment, more segments a step; docs/world_model.md, "
         "'Substeps')",
     )
     q.add_argument(
         "--predictor-substeps",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=K["predictor_substeps"],
         help="keypoint: phase 1b fits a fresh raw-step predictor (its head at zero) on frames one raw step apart, "
         "--predictor-rollout counted in raw steps (default --rollout x --frameskip), and the checkpoint keeps it "
         "composed over a model step's raw actions instead of the phase-1 predictor (docs/world_model.md, "
-        "'Substeps')",
+        "'Substeps'; the default whenever phase 1b runs). --no-predictor-substeps: phase 1b refines the phase-1 "
+        "predictor itself (the checkpoint shipped before)",
     )
     q.add_argument(
         "--substep-hidden",

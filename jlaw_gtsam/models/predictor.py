@@ -489,6 +489,29 @@ class SubstepPredictor(nn.Module):
     def config(self) -> dict[str, Any]:
         return {"kind": self.kind, "step": self.step.config(), "substeps": self.substeps}
 
+    def set_action_stats(self, mean, std) -> None:
+        """Sets the raw step's statistics from a raw action's (length ``raw_action_dim``) or a model step's
+        (length ``action_dim``, the same raw statistics once per raw action: one step standardises every one)."""
+        A, k = self.raw_action_dim, self.substeps
+        parts = []
+        for name, v in (("mean", mean), ("std", std)):
+            v = np.asarray(v, np.float64).reshape(-1)
+            if len(v) == self.action_dim and k > 1:
+                raw = v.reshape(k, A)
+                if not np.allclose(raw, raw[0], rtol=1e-9, atol=0.0):
+                    raise JlawError(
+                        f"a substep predictor standardises each of its {k} raw actions the same way: the action "
+                        f"{name} must repeat one raw action's {A} values, got {np.round(v, 6).tolist()}"
+                    )
+                v = raw[0]
+            elif len(v) != A:
+                raise JlawError(
+                    f"action {name} has {len(v)} values; a substep predictor takes {A} (one raw action) or "
+                    f"{self.action_dim} ({k} raw actions)"
+                )
+            parts.append(v)
+        self.step.set_action_stats(*parts)
+
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         _check_last_dim(a, self.action_dim, "action a")
         A = self.raw_action_dim

@@ -24,9 +24,11 @@ Weight-free encoder features (the colour mass maps, `KeypointEncoder.constant_fe
 frame and handed to `Segments` (``features``); a step then reads them instead of recomputing them, with the same
 result. Phase 1b (`fit_predictor`, ``predictor_minutes`` > 0) trains the predictor alone on the frozen encoder's
 latents of every training frame, in batches of ``predictor_segments`` segments, with a 1..``predictor_rollout``-
-step loss (default: ``rollout``; the horizons beyond ``rollout`` weighed ``predictor_long_weight`` each against 1,
-default 1): a joint step pays the encoder for each of its 80 frames, so phase 1 shows the predictor few
-transitions, and on cached latents a longer horizon costs predictor steps only.
+step loss (the horizons beyond ``rollout`` weighed ``predictor_long_weight`` each against 1, default 1): a joint
+step pays the encoder for each of its 80 frames, so phase 1 shows the predictor few transitions, and on cached
+latents a longer horizon costs predictor steps only. By default (``predictor_substeps``) phase 1b fits a fresh
+raw-step predictor on frames one raw step apart, rolled out ``rollout`` x ``frameskip`` raw steps from the first
+frame of each segment, and the checkpoint composes it over a model step's raw actions (`SubstepPredictor`).
 
 Defaults are the recipe of docs/pusht.md ("World model"), which reproduces the research runs step for step
 (same random streams: ``numpy.random.default_rng(seed)`` for the batches, torch's global generator for the
@@ -52,8 +54,8 @@ from jlaw_gtsam.models.world_model import WorldModel
 SIGREG_MODES = ("both", "pooled", "per_step")
 #: where phase 1b's open-loop rollouts start: at every frame of a segment, or at its first frame only
 PREDICTOR_STARTS = ("all", "first")
-#: phase 1b's default CPU budget as a share of phase 1's: 15 of the default 25 minutes (the shipped checkpoint)
-PHASE_1B_SHARE = 0.6
+#: phase 1b's default CPU budget as a share of phase 1's: 30 of the default 25 minutes (the shipped checkpoint)
+PHASE_1B_SHARE = 1.2
 PUSH_MOVED = 5.0  # a segment counts as "pushed" when the block's path inside it is longer than this (units)
 
 
@@ -81,9 +83,9 @@ class RecipeConfig:
     log_every: int = 50
     seed: int = 0
     # phase 1b: the predictor alone on the frozen encoder's latents of every training frame (0: none; None:
-    # PHASE_1B_SHARE x ``minutes``, 15 of the default 25, and none with a step budget)
+    # PHASE_1B_SHARE x ``minutes``, 30 of the default 25, and none with a step budget)
     predictor_minutes: float | None = None
-    predictor_segments: int = 256
+    predictor_segments: int = 128
     predictor_lr: float = 3e-4
     # phase 1b's open-loop horizon (None: ``rollout``); its segments are ``predictor_rollout`` + 1 frames long
     predictor_rollout: int | None = None
@@ -91,20 +93,22 @@ class RecipeConfig:
     # every horizon the same; below 1 the long horizons shape the rollout without outweighing the short ones
     predictor_long_weight: float = 1.0
     # "all": phase 1b rolls out from every frame of a segment (about L^2 / 2 predictor calls a segment); "first":
-    # from its first frame only (``predictor_rollout`` calls), so a step of the same cost sees more segments
-    predictor_starts: str = "all"
+    # from its first frame only (``predictor_rollout`` calls, the default), so a step of the same cost sees more
+    # segments
+    predictor_starts: str = "first"
     # phase 1b fits a fresh raw-step predictor (the phase-1 predictor's kind, width ``substep_hidden``,
     # depth ``substep_depth`` (None: the phase-1 predictor's), its residual head at zero) on segments one raw
     # step apart, rolled out ``predictor_rollout`` RAW steps (default: ``rollout`` x ``frameskip``, the same
     # time span), and the checkpoint keeps it composed over the model step's raw actions (`SubstepPredictor`)
-    # in place of the phase-1 predictor (docs/world_model.md "Substeps")
-    predictor_substeps: bool = False
+    # in place of the phase-1 predictor (docs/world_model.md "Substeps"). None (the default): whenever phase 1b
+    # runs; False: phase 1b refines the phase-1 predictor itself
+    predictor_substeps: bool | None = None
     substep_hidden: int = 256
     substep_depth: int | None = None
 
     def validate(self) -> RecipeConfig:
-        """Checks every field; returns the config with ``predictor_minutes`` and ``predictor_rollout`` resolved
-        (never None)."""
+        """Checks every field; returns the config with ``predictor_minutes``, ``predictor_substeps`` and
+        ``predictor_rollout`` resolved (never None)."""
         if (self.minutes is None) == (self.steps is None):
             raise JlawError("give exactly one of a CPU budget (minutes) and a number of steps")
         if self.minutes is not None and not (math.isfinite(self.minutes) and self.minutes > 0):
@@ -132,8 +136,8 @@ class RecipeConfig:
             raise JlawError(
                 f"predictor_starts must be one of {', '.join(PREDICTOR_STARTS)}, got {self.predictor_starts!r}"
             )
-        if not isinstance(self.predictor_substeps, bool):
-            raise JlawError(f"predictor_substeps must be True or False, got {self.predictor_substeps!r}")
+        if self.predictor_substeps is not None and not isinstance(self.predictor_substeps, bool):
+            raise JlawError(f"predictor_substeps must be True, False or None, got {self.predictor_substeps!r}")
         if isinstance(self.substep_hidden, bool) or not (
             isinstance(self.substep_hidden, int) and self.substep_hidden >= 1
         ):
@@ -145,10 +149,13 @@ class RecipeConfig:
         if self.predictor_minutes is None:
             share = PHASE_1B_SHARE * self.minutes if self.minutes is not None else 0.0
             resolved = replace(self, predictor_minutes=share)
+        if resolved.predictor_substeps is None:
+            runs_1b = isinstance(resolved.predictor_minutes, (int, float)) and resolved.predictor_minutes > 0
+            resolved = replace(resolved, predictor_substeps=bool(runs_1b))
         if resolved.predictor_substeps and not resolved.predictor_minutes:
             raise JlawError("predictor_substeps is a phase-1b predictor: give predictor_minutes > 0")
         if resolved.predictor_rollout is None:
-            horizon = self.rollout * (self.frameskip if self.predictor_substeps else 1)
+            horizon = self.rollout * (self.frameskip if resolved.predictor_substeps else 1)
             resolved = replace(resolved, predictor_rollout=horizon)
         if not (isinstance(resolved.predictor_rollout, int) and resolved.predictor_rollout >= 1):
             raise JlawError(f"predictor_rollout must be an integer >= 1, got {resolved.predictor_rollout!r}")

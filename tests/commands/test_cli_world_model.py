@@ -115,10 +115,10 @@ def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_pa
         z = wm.encode(r.column("pixels")[:5])
     assert z.shape == (5, 24) and np.isfinite(z).all()
     assert "mass_merge" not in cfg and "members" not in wm.encoder.mass.state_dict()
-    # with phase 1b: the predictor alone on the frozen encoder's latents (5-step rollouts on 6-frame segments,
-    # 25 raw steps, while phase 1 rolls out 4), recorded in the meta
+    # with phase 1b refining the phase-1 predictor: the predictor alone on the frozen encoder's latents (5-step
+    # rollouts on 6-frame segments, 25 raw steps, while phase 1 rolls out 4), recorded in the meta
     phase_1b = ["--predictor-minutes", "0.02", "--predictor-rollout", "5", "--predictor-long-weight", "0.5"]
-    phase_1b += ["--predictor-starts", "first"]
+    phase_1b += ["--predictor-starts", "first", "--no-predictor-substeps"]
     rc, _, err = cli([*merged_by_default, "--latent-dim", "24", *phase_1b, "-o", tmp_path / "merged"])
     assert rc == 0, err
     meta = load_checkpoint(tmp_path / "merged").meta
@@ -127,7 +127,9 @@ def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_pa
     assert meta["phase1b"]["long_weight"] == meta["args"]["predictor_long_weight"] == 0.5
     assert meta["phase1b"]["starts"] == meta["args"]["predictor_starts"] == "first"
     assert meta["args"]["predictor_minutes"] == 0.02 and meta["feature_cache_seconds"] > 0
+    assert meta["args"]["predictor_substeps"] is False and meta["phase1b"]["substeps"] is None
     merged = load_world_model(tmp_path / "merged")
+    assert merged.predictor.kind == "resmlp"
     assert merged.encoder.config()["mass_merge"] is True and merged.encoder.mass.merge
     assert merged.encoder.mass.members.shape == (2, 3) and float(merged.encoder.mass.members.sum()) >= 2
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", "--mass-maps", "-1", *TINY])
@@ -138,7 +140,7 @@ def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_pa
     one_line_error(rc, err, "--predictor-rollout must be at least 1", command="train")
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", "--predictor-long-weight", "-1", *TINY])
     one_line_error(rc, err, "--predictor-long-weight must be a non-negative number", command="train")
-    long_1b = ["--predictor-minutes", "0.02", "--predictor-rollout", "9"]  # 45 raw steps: longer than every episode
+    long_1b = ["--predictor-minutes", "0.02", "--predictor-rollout", "9", "--no-predictor-substeps"]  # 45 raw steps
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", *long_1b, "--quiet", *TINY])
     one_line_error(rc, err, "no episode is long enough for a segment of 10 frames", command="train")
     assert not (tmp_path / "k").exists()  # refused before phase 1
@@ -200,22 +202,20 @@ def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
     cli_cfg = _recipe_config(args)
     lib_cfg = RecipeConfig().validate()
     assert asdict(cli_cfg) == asdict(lib_cfg)
-    assert lib_cfg.minutes == 25.0 and lib_cfg.predictor_minutes == 15.0  # phase 1b: 0.6 x the phase-1 budget
-    assert RecipeConfig(minutes=None, steps=5).validate().predictor_minutes == 0.0  # a step budget: none
-    assert RecipeConfig(minutes=10.0).validate().predictor_minutes == 6.0
+    assert lib_cfg.minutes == 25.0 and lib_cfg.predictor_minutes == 30.0  # phase 1b: 1.2 x the phase-1 budget
+    assert lib_cfg.predictor_substeps is True  # phase 1b runs: a raw-step predictor...
+    assert lib_cfg.predictor_rollout == lib_cfg.rollout * lib_cfg.frameskip == 20  # ...over phase 1's time span
+    assert RecipeConfig(minutes=10.0).validate().predictor_minutes == 12.0
+    stepped = RecipeConfig(minutes=None, steps=5).validate()  # a step budget: no phase 1b, so no substeps
+    assert (stepped.predictor_minutes, stepped.predictor_substeps, stepped.predictor_rollout) == (0.0, False, 4)
+    refined = RecipeConfig(predictor_substeps=False).validate()  # phase 1b on the phase-1 predictor itself
+    assert (refined.predictor_minutes, refined.predictor_rollout) == (30.0, 4)
     cli_enc = {k: getattr(args, k) for k in ("mass_maps", "mass_keep", "mass_head", "mass_clip", "mass_merge")}
     assert cli_enc == {k: KEYPOINT_ENCODER[k] for k in cli_enc}
     assert args.latent_dim == KEYPOINT_ENCODER["latent_dim"]
     shipped = load_checkpoint(PKG_CKPT).meta["args"]
-    assert lib_cfg.predictor_rollout == lib_cfg.rollout == 4  # phase 1b's horizon defaults to phase 1's
     for name, value in asdict(lib_cfg).items():
         if name not in ("log_every", "stop_if_no_gain", "seed"):
-            # predictor_rollout is newer than the shipped run, whose phase 1b rolled out `rollout` steps
-            # (and predictor_long_weight too: its phase 1b weighed every horizon the same; and predictor_starts:
-            # its rollouts started at every frame of a segment; and the substep fields: it kept its phase-1 predictor)
-            newer = {"predictor_rollout": shipped["rollout"], "predictor_long_weight": 1.0, "predictor_starts": "all"}
-            newer.update(predictor_substeps=False, substep_hidden=256, substep_depth=None)
-            recorded = shipped.get(name, newer[name]) if name in newer else shipped[name]
-            assert recorded == value, (name, recorded, value)
+            assert shipped[name] == value, (name, shipped[name], value)
     assert {k: shipped["encoder"][k] for k in KEYPOINT_ENCODER} == KEYPOINT_ENCODER
     assert shipped["seed"] == 1  # the shipped run: `jlaw train pusht ... --seed 1` (docs/pusht.md)

@@ -93,6 +93,42 @@ def test_a_substep_checkpoint_has_the_statistics_of_its_raw_step_once_per_raw_ac
     assert judged.name == ABSOLUTE and "statistics" in judged.source
 
 
+def test_explicit_action_statistics_reach_every_raw_step_of_a_substep_checkpoint():
+    """`load_model(..., action_stats=)` (jlaw smooth --action-stats) on a substep checkpoint: the model step's
+    statistics (one raw action's, tiled) become the raw step's, and P(z, a) standardises each raw action with
+    them (checked against the step run by hand on (a - mean) / std); statistics that differ between the raw
+    actions of a step cannot be honoured by one step and are refused."""
+    import torch
+
+    from jlaw_gtsam.models.predictor import SubstepPredictor
+
+    ck = load_checkpoint(DEFAULT_CHECKPOINT)
+    assert isinstance(ck.predictor, SubstepPredictor)
+    k, A = ck.predictor.substeps, ck.predictor.raw_action_dim
+    raw_mean, raw_std = np.array([200.0, 310.0][:A]), np.array([90.0, 70.0][:A])
+    model = load_model(DEFAULT_CHECKPOINT, (np.tile(raw_mean, k), np.tile(raw_std, k)))
+    np.testing.assert_allclose(model.action_mean, np.tile(raw_mean, k))
+    np.testing.assert_allclose(model.action_std, np.tile(raw_std, k))
+    step = ck.predictor.step.to(torch.float64)
+    step.set_action_stats(np.zeros(A), np.ones(A))  # the step alone, with standardisation done by hand
+    gen = torch.Generator().manual_seed(0)
+    z = torch.randn(3, model.latent_dim, generator=gen, dtype=torch.float64)
+    a = 250.0 + 80.0 * torch.randn(3, k * A, generator=gen, dtype=torch.float64)
+    want = z
+    for i in range(k):
+        ai = a[:, i * A : (i + 1) * A]
+        want = step(want, (ai - torch.as_tensor(raw_mean)) / torch.as_tensor(raw_std))
+    with torch.no_grad():
+        torch.testing.assert_close(model.predictor(z, a), want)
+    uneven = np.r_[raw_mean, raw_mean + 1.0, np.tile(raw_mean, k - 2)]
+    with pytest.raises(JlawError, match="must repeat one raw action"):
+        load_model(DEFAULT_CHECKPOINT, (uneven, np.tile(raw_std, k)))
+    with pytest.raises(JlawError, match=f"takes {A} .one raw action. or {k * A}"):
+        ck.predictor.set_action_stats(np.zeros(A + 1), np.ones(A + 1))
+    shipped = load_checkpoint(DEFAULT_CHECKPOINT).predictor.step.config()["action_mean"]
+    np.testing.assert_allclose(load_model(DEFAULT_CHECKPOINT).action_mean, np.tile(shipped, k))  # not overwritten
+
+
 def test_the_spread_test_catches_what_a_mean_test_misses(pair):
     """Relative actions under the shipped checkpoint's statistics: z is about -2.4 (under a median |z| > 3
     rule), but its spread is about 0.002 instead of 1."""

@@ -150,7 +150,8 @@ def test_shipped_checkpoint_loads_through_the_public_names():
     wm = load_world_model(DEFAULT_CHECKPOINT)
     assert isinstance(wm, WorldModel)
     assert wm.frameskip == 5 and wm.action_dim == 10 and wm.action_dim % wm.frameskip == 0
-    assert type(wm.encoder).__name__ == "KeypointEncoder" and type(wm.predictor).__name__ == "ResMLPPredictor"
+    assert type(wm.encoder).__name__ == "KeypointEncoder" and type(wm.predictor).__name__ == "SubstepPredictor"
+    assert wm.predictor.substeps == wm.frameskip and type(wm.predictor.step).__name__ == "ResMLPPredictor"
     pix = np.zeros((2, 96, 96, 3), dtype=np.uint8)
     z = wm.encode(pix)
     assert z.shape == (2, wm.latent_dim)

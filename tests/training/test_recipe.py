@@ -192,7 +192,9 @@ def test_phase_1b_fits_the_predictor_on_frozen_latents_and_lowers_its_held_out_e
     before = evaluate_world_model(model, rec, steps=(1,))["one_step_ratio"]
     enc_before = {k: v.clone() for k, v in model.encoder.state_dict().items()}
     z = encode(model.encoder, d["pixels"]).astype(np.float32)
-    cfg_1b = RecipeConfig(**{**cfg.__dict__, "predictor_minutes": 0.1, "predictor_segments": 64, "warmup": 10})
+    phase_1b = {"predictor_minutes": 0.1, "predictor_segments": 64, "warmup": 10}
+    phase_1b.update(predictor_starts="all", predictor_substeps=False)  # refine the phase-1 predictor itself
+    cfg_1b = RecipeConfig(**{**cfg.__dict__, **phase_1b})
     info = fit_predictor(model, seg, z, cfg_1b, progress=False)
     after = evaluate_world_model(model, rec, steps=(1,))["one_step_ratio"]
     assert info["steps"] > 20 and info["cpu_seconds"] >= 6.0 and info["curve"]
@@ -231,6 +233,8 @@ def test_phase_1b_horizon_is_its_own_and_its_loss_matches_a_hand_rollout():
         predictor_rollout=R,
         predictor_minutes=0.002,
         predictor_segments=S,
+        predictor_starts="all",
+        predictor_substeps=False,
         log_every=1,
         warmup=1,
     )
@@ -296,7 +300,8 @@ def test_phase_1b_horizon_is_its_own_and_its_loss_matches_a_hand_rollout():
     assert not math.isclose(sum(per_h0) / R, sum(per_h) / R, rel_tol=1e-3)  # the starts change this loss
     with pytest.raises(JlawError, match="predictor_starts"):
         RecipeConfig(predictor_starts="every").validate()
-    assert RecipeConfig().validate().predictor_rollout == 4  # None: phase 1's rollout
+    assert RecipeConfig(predictor_substeps=False).validate().predictor_rollout == 4  # None: phase 1's rollout
+    assert RecipeConfig().validate().predictor_rollout == 20  # ... in raw steps with the default substeps
     for bad in (-0.5, float("nan"), float("inf")):
         with pytest.raises(JlawError, match="predictor_long_weight"):
             RecipeConfig(predictor_long_weight=bad).validate()
