@@ -87,7 +87,8 @@ class RecipeConfig:
     predictor_minutes: float | None = None
     predictor_segments: int = 128
     predictor_lr: float = 3e-4
-    # phase 1b's open-loop horizon (None: ``rollout``); its segments are ``predictor_rollout`` + 1 frames long
+    # phase 1b's open-loop horizon (None: ``rollout``, x ``frameskip`` raw steps with ``predictor_substeps``); its
+    # segments are ``predictor_rollout`` + 1 frames long
     predictor_rollout: int | None = None
     # the weight of each horizon beyond ``rollout`` in phase 1b's loss, against 1 for h = 1..``rollout``: 1 weighs
     # every horizon the same; below 1 the long horizons shape the rollout without outweighing the short ones

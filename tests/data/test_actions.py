@@ -80,11 +80,8 @@ def test_a_substep_checkpoint_has_the_statistics_of_its_raw_step_once_per_raw_ac
     """A raw-step predictor composed over the model step (`jlaw train pusht --predictor-substeps`) keeps the
     raw action's statistics on its step; the model must see them for each of the step's raw actions, or the
     convention checks go blind (they did: 'unknown', and no warning about relative actions)."""
-    from pathlib import Path
-
-    candidate = Path(__file__).parents[2] / "docs" / "results" / "world-model" / "candidate-substeps-s1"
-    model = load_model(candidate)
-    step = load_checkpoint(candidate).predictor.step.config()
+    model = load_model(DEFAULT_CHECKPOINT)  # the shipped checkpoint is a substep one
+    step = load_checkpoint(DEFAULT_CHECKPOINT).predictor.step.config()
     assert model.action_mean.shape == model.action_std.shape == (model.action_dim,) == (10,)
     np.testing.assert_allclose(model.action_mean, np.tile(step["action_mean"], 5))
     np.testing.assert_allclose(model.action_std, np.tile(step["action_std"], 5))

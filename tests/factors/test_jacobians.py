@@ -117,10 +117,10 @@ def test_traced_jacobian_of_the_package_networks_and_a_pose_decoder():
 
 
 def test_traced_jacobian_of_a_composed_raw_step_predictor_holds_few_tangents_at_once():
-    """The substep candidate's kind of predictor (a residual MLP composed over 5 raw actions): the traced pass
+    """The shipped checkpoint's kind of predictor (a residual MLP composed over 5 raw actions): the traced pass
     must match jvp and drop each node's (value, tangent) after its last reader: a pass that kept every one (as
-    it did, 4 GB for a chunk of 256 factors of the candidate checkpoint) would hold about as many as the graph
-    has nodes."""
+    it did, 4 GB for a chunk of 256 factors of that checkpoint) would hold about as many as the graph has
+    nodes."""
     from jlaw_gtsam.models.networks import ResidualMLPPredictor
     from jlaw_gtsam.models.predictor import SubstepPredictor
 

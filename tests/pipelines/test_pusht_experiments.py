@@ -1,9 +1,9 @@
-"""PushT Tables I and III (quick paths on the shipped sample), the loop model's metrics, `jlaw demo`."""
+"""PushT Tables I and III (quick paths on the shipped sample) and the loop model's metrics (`jlaw demo`:
+test_pusht_demo.py, a file of its own so that pytest-xdist runs it beside these)."""
 
 import numpy as np
 import pytest
 
-from jlaw_gtsam.cli import main
 from jlaw_gtsam.experiments import pusht_table1, pusht_table3
 from jlaw_gtsam.models.loops import LoopModel, choose_threshold, fit_loop_model, precision_recall, propose_loops
 from jlaw_gtsam.pipelines.pusht import prepare
@@ -87,12 +87,6 @@ def test_loop_model_separates_near_from_far_pairs():
 def test_bootstrap_ci_contains_the_mean():
     m, lo, hi = bootstrap_ci(np.random.default_rng(1).normal(0.5, 1.0, 500))
     assert lo < m < hi and lo > 0.3 and hi < 0.7
-
-
-def test_demo_prints_both_tables(capsys):
-    assert main(["demo", "--max-windows", "2", "--quiet"]) == 0
-    out = capsys.readouterr().out
-    assert pusht_table1.TITLE in out and pusht_table3.TITLE in out and "Permuted coupling control" in out
 
 
 def test_loop_components_make_one_landmark_per_cluster():
