@@ -32,7 +32,7 @@ KEYPOINT_DEFAULTS = {
     "predictor_minutes": None,  # 1.2 x --minutes, none with --steps
     "predictor_batch": 128,
     "predictor_lr": 3e-4,
-    "predictor_rollout": None,  # --rollout
+    "predictor_rollout": None,  # --rollout (x --frameskip raw steps with --predictor-substeps)
     "predictor_long_weight": 1.0,
     "predictor_starts": "first",
     "predictor_substeps": None,  # whenever phase 1b runs

@@ -152,7 +152,7 @@ class RecipeConfig:
             resolved = replace(self, predictor_minutes=share)
         if resolved.predictor_substeps is None:
             runs_1b = isinstance(resolved.predictor_minutes, (int, float)) and resolved.predictor_minutes > 0
-            resolved = replace(resolved, predictor_substeps=bool(runs_1b))
+            resolved = replace(resolved, predictor_substeps=runs_1b)
         if resolved.predictor_substeps and not resolved.predictor_minutes:
             raise JlawError("predictor_substeps is a phase-1b predictor: give predictor_minutes > 0")
         if resolved.predictor_rollout is None:
