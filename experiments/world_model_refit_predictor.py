@@ -50,6 +50,12 @@ from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit
 STATE_DIMS = 6  # agent x, y, block x, y, cos, sin of the block angle
 
 
+def source_step_config(predictor) -> dict:
+    """The config of the predictor a fresh raw step copies its shape from: a substep predictor's raw step."""
+    cfg = predictor.config()
+    return cfg["step"] if cfg.get("kind") == "substep" else cfg
+
+
 def state_features(state: np.ndarray) -> np.ndarray:
     return np.c_[state[:, :4], np.cos(state[:, 4]), np.sin(state[:, 4])]
 
@@ -370,7 +376,7 @@ def main(argv=None) -> int:
         predictor_starts="first" if args.first_start else "all",
         frameskip=k,
         predictor_substeps=args.substeps,
-        substep_hidden=args.hidden or ck["predictor"].config().get("hidden", 256),
+        substep_hidden=args.hidden or source_step_config(ck["predictor"]).get("hidden", 256),
         substep_depth=args.depth,
     )
     extra = None

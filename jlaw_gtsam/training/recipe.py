@@ -476,9 +476,13 @@ def raw_step_predictor(predictor: torch.nn.Module, actions: np.ndarray, config: 
     width ``substep_hidden``, depth ``substep_depth`` (default ``predictor``'s), one raw action wide (z-scored by
     ``actions``' statistics), its residual head at zero (P = identity at the start: an ordinary head's random
     residual, composed over the rollout's raw steps, starts the loss orders of magnitude too high;
-    docs/world_model.md "Substeps"). Initialised from torch's generator seeded with ``config.seed``."""
-    from jlaw_gtsam.models.predictor import build_predictor
+    docs/world_model.md "Substeps"). Initialised from torch's generator seeded with ``config.seed``. A
+    ``SubstepPredictor`` (a substep checkpoint's, phase 1b run again on its encoder) gives its raw step's kind
+    and depth."""
+    from jlaw_gtsam.models.predictor import SubstepPredictor, build_predictor
 
+    if isinstance(predictor, SubstepPredictor):
+        predictor = predictor.step
     cfg = {k: v for k, v in predictor.config().items() if k not in ("action_mean", "action_std")}
     if cfg.get("kind") != "resmlp":
         raise JlawError(f"predictor_substeps needs the resmlp predictor, not {cfg.get('kind')!r}")

@@ -367,9 +367,22 @@ def test_phase_1b_substeps_fit_a_raw_step_predictor_and_compose_it_over_the_mode
         RecipeConfig(predictor_substeps=True, predictor_minutes=0.0).validate()
     with pytest.raises(JlawError, match="substep_depth"):
         RecipeConfig(substep_depth=-1).validate()
+    again = raw_step_predictor(pred, d["action"], cfg)  # from the substep predictor just made: its raw step's shape
+    assert again.config() == {
+        **step0.config(),
+        "action_mean": again.config()["action_mean"],
+        "action_std": again.config()["action_std"],
+    }
+    assert all(torch.equal(a, b) for a, b in zip(again.state_dict().values(), step0.state_dict().values()))
     mlp = build_predictor({"kind": "mlp", "latent_dim": 6, "action_dim": 2 * k})
     with pytest.raises(JlawError, match="needs the resmlp predictor"):
         raw_step_predictor(mlp, d["action"], cfg)
+    with pytest.raises(JlawError, match="needs the resmlp predictor"):
+        raw_step_predictor(
+            SubstepPredictor(build_predictor({"kind": "mlp", "latent_dim": 6, "action_dim": 2}), k),
+            d["action"],
+            cfg,
+        )
 
 
 def test_bad_settings_are_named():

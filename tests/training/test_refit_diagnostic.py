@@ -221,6 +221,13 @@ def test_substep_refit_learns_raw_steps_and_ships_them_composed(tmp_path):
     err_k_on = float(((one - z[:, k:]) ** 2).mean())
     err_identity = float(((z[:, :-k] - z[:, 1 : T - k + 1]) ** 2).mean())
     assert err_next < 0.5 * err_identity and err_next < 0.5 * err_k_on
+    # phase 1b again from the substep checkpoint just written: the fresh raw step takes its raw step's shape
+    again = tmp_path / "again"
+    drop = {"--hidden", "--depth", "-o"}
+    argv2 = [x for i, x in enumerate(argv) if x not in drop and (i == 0 or argv[i - 1] not in drop)]
+    assert mod.main(["--checkpoint", str(out)] + argv2[2:] + ["-o", str(again)]) == 0
+    step2 = load_checkpoint(again)["predictor"].step.config()
+    assert (step2["hidden"], step2["depth"]) == (32, 1) and step2["kind"] == "resmlp"
     with pytest.raises(SystemExit):  # a raw-step predictor is a fresh one
         mod.main(argv[:4] + ["--substeps", "-o", str(tmp_path / "x")])
     with pytest.raises(SystemExit):  # ... with its head at zero (the recipe's raw_step_predictor)
