@@ -93,11 +93,15 @@ def main(argv: list[str] | None = None) -> int:
 
         fig, axes = plt.subplots(1, len(CELLS), figsize=(4.2 * len(CELLS), 3.4))
         for ax, (k, title, target) in zip(axes, CELLS):
-            for rec in recs:
+            for rec in recs:  # every run a dot, the line through the mean at each budget (seeds share one)
                 pts = [(r["minutes"], r["cells"][rec][k]) for r in rows if k in r["cells"].get(rec, {})]
-                ax.plot(*zip(*pts), marker="o", label=rec.removesuffix(".h5"))
+                budgets = sorted({m for m, _ in pts})
+                means = [sum(v for m, v in pts if m == b) / sum(m == b for m, _ in pts) for b in budgets]
+                (line,) = ax.plot(budgets, means, label=rec.removesuffix(".h5"))
+                ax.scatter(*zip(*pts), color=line.get_color(), s=14)
             ax.axhline(target, color="k", ls="--", lw=0.8)
-            ax.set(title=title, xlabel="phase 1b CPU minutes", xscale="log")
+            ax.set(title=title, xlabel="phase 1b CPU minutes")
+            ax.set_xticks(sorted({r["minutes"] for r in rows}))
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=7)
         fig.tight_layout()
