@@ -8,13 +8,15 @@
   against a copy of the package (``PYTHONPATH=COPY pytest ...``) tests that copy everywhere;
 - ``interrupted_smooth``: a real ``jlaw smooth`` SIGKILLed once N windows are finished;
 - ``one_line_error``: exit 2 and one ``jlaw CMD: error: ...`` line naming what it must name;
-- ``cut_sample``: small recordings cut from the shipped sample.
+- ``cut_sample``: small recordings cut from the shipped sample;
+- ``experiment_script``: a standalone research script of ``experiments/`` imported as a module.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib.util
 import io
 import os
 import signal
@@ -30,6 +32,7 @@ from jlaw_gtsam.data.recording import Recording, write_recording
 PKG = Path(jlaw_gtsam.__file__).resolve().parent
 SAMPLE = PKG / "assets" / "pusht_sample.h5"
 CKPT = PKG / "assets" / "pusht_ckpt"
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 #: the environment of every subprocess: one thread, and the same jlaw_gtsam this process imported
 SUB_ENV = {
     **os.environ,
@@ -156,3 +159,11 @@ def g2o_example(name: str = "noisyToyGraph.txt") -> Path:
 
 def mode(path) -> int:
     return os.stat(path).st_mode & 0o777
+
+
+def experiment_script(name: str):
+    """``experiments/<name>.py`` as a module: the world-model diagnostics are scripts, not a package."""
+    spec = importlib.util.spec_from_file_location(name, EXPERIMENTS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

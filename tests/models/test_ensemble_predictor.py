@@ -4,20 +4,17 @@ encoder."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 import transition_checks
+from clitools import experiment_script
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
 from jlaw_gtsam.models.predictor import EnsemblePredictor, MLPPredictor, ResMLPPredictor, build_predictor
 from jlaw_gtsam.models.world_model import build_world_model
 
-SCRIPT = Path(__file__).resolve().parents[2] / "experiments" / "world_model_ensemble.py"
 TINY_CNN = dict(kind="cnn", image_size=32, latent_dim=8, channels=[4, 8], projector_hidden=16)
 
 
@@ -84,15 +81,8 @@ def test_bad_ensembles_are_refused(members, weights, match):
         EnsemblePredictor(members, weights)
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("world_model_ensemble", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_ensemble_script_keeps_the_encoder_and_refuses_another(tmp_path):
-    mod = _script()
+    mod = experiment_script("world_model_ensemble")
     base = build_world_model(2, encoder=TINY_CNN, predictor=dict(hidden=8), frameskip=2, seed=0)
     other = build_world_model(2, encoder=TINY_CNN, predictor=dict(hidden=8), frameskip=2, seed=1)
     save_checkpoint(tmp_path / "base", base, meta={"note": "base"})

@@ -3,20 +3,10 @@ with the targets counted as issue 9 counts them (one-step and 16-step <= 0.1, bl
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[2] / "experiments" / "world_model_budget_curve.py"
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("world_model_budget_curve", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from clitools import experiment_script
 
 
 def _cells(one, six, block):
@@ -24,7 +14,7 @@ def _cells(one, six, block):
 
 
 def test_rows_keep_each_runs_figures_and_count_the_targets(tmp_path, capsys):
-    mod = _script()
+    mod = experiment_script("world_model_budget_curve")
     long = {"refit": {"minutes": 40.0, "steps": 900, "cpu_seconds": 2400.0}}
     long["scores"] = {"test_goal.h5": _cells(0.04, 0.05, 0.2), "test_jab.h5": _cells(0.07, 0.15, 0.71)}
     short = {"refit": {"minutes": 10.0, "steps": 200, "cpu_seconds": 600.0}}

@@ -3,21 +3,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
 import torch
-
-SCRIPT = Path(__file__).resolve().parents[2] / "experiments" / "world_model_state_oracle.py"
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("world_model_state_oracle", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from clitools import experiment_script
 
 
 def _z(pred, s):
@@ -31,7 +21,7 @@ def _world(pred, z):
 
 
 def test_block_frame_predictor_commutes_with_moving_the_scene():
-    mod = _script()
+    mod = experiment_script("world_model_state_oracle")
     mean, std = np.array([256.0, 256, 256, 256, 0, 0]), np.array([100.0, 90, 80, 110, 0.7, 0.7])
     pred = mod.BlockFramePredictor(mean, std, n_raw=10, hidden=32, depth=2).double()
     torch.manual_seed(0)
@@ -59,7 +49,7 @@ def test_block_frame_predictor_commutes_with_moving_the_scene():
 
 
 def test_block_frame_predictor_starts_as_the_identity():
-    mod = _script()
+    mod = experiment_script("world_model_state_oracle")
     mean, std = np.array([256.0, 256, 256, 256, 0, 0]), np.array([100.0, 90, 80, 110, 0.7, 0.7])
     pred = mod.BlockFramePredictor(mean, std, n_raw=10, hidden=32, depth=2).double()
     rng = np.random.default_rng(2)

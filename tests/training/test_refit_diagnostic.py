@@ -3,29 +3,19 @@ them starts as the predictor it widens (zero weights on the new inputs)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from clitools import experiment_script
 
 from jlaw_gtsam.models.predictor import build_predictor
 
-SCRIPT = Path(__file__).resolve().parents[2] / "experiments" / "world_model_refit_predictor.py"
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("world_model_refit_predictor", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
 
 def test_block_frame_undoes_the_blocks_pose():
-    mod = _script()
+    mod = experiment_script("world_model_refit_predictor")
     th, bx, by = 0.7, 10.0, -20.0
     state = torch.tensor([0.0, 0.0, bx, by, math.cos(th), math.sin(th)], dtype=torch.float64)
     local = torch.tensor([[3.0, 2.0], [-1.0, 4.0]], dtype=torch.float64)
@@ -37,7 +27,7 @@ def test_block_frame_undoes_the_blocks_pose():
 
 
 def test_contact_refit_starts_as_the_predictor_it_widens():
-    mod = _script()
+    mod = experiment_script("world_model_refit_predictor")
     rng = np.random.default_rng(0)
     D, k, n = 8, 2, 300
     torch.manual_seed(0)
@@ -68,7 +58,7 @@ def test_pushforward_loss_steps_from_the_own_rollout_without_its_gradient():
     but the gradient stops at the m-step start (the same gradient as starting from that rollout, detached)."""
     from jlaw_gtsam.training.recipe import horizon_losses
 
-    mod = _script()
+    mod = experiment_script("world_model_refit_predictor")
     torch.manual_seed(0)
     pred = build_predictor({"kind": "resmlp", "latent_dim": 4, "action_dim": 3, "hidden": 16, "depth": 1})
     S, L, m, R = 3, 8, 3, 2
@@ -105,7 +95,7 @@ def test_pushforward_loss_steps_from_the_own_rollout_without_its_gradient():
 def test_block_frame_branch_starts_as_its_base_and_moves_the_block_in_its_own_frame():
     """``--block-frame``: zero last layer -> the source predictor; a branch that pushes the block by d in the
     block's frame moves it by R(angle) d in the world (read-out and render the identity on a state latent)."""
-    mod = _script()
+    mod = experiment_script("world_model_refit_predictor")
 
     class Same(torch.nn.Module):  # P0(z, a) = z
         latent_dim, action_dim = 6, 10
@@ -174,7 +164,7 @@ def test_substep_refit_learns_raw_steps_and_ships_them_composed(tmp_path):
     save_checkpoint(tmp_path / "src", {"encoder": encoder, "predictor": source}, meta={"frameskip": k}, frameskip=k)
     # latents that carry the square (a random encoder's barely move): a fixed linear map of its position,
     # handed to the script through its latent cache
-    mod = _script()
+    mod = experiment_script("world_model_refit_predictor")
     pos = d["proprio"].astype(np.float64)
     M = np.random.default_rng(1).normal(size=(2, 6)) / 10.0
     z_all = (pos @ M).astype(np.float32)
