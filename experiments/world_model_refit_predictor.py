@@ -257,23 +257,42 @@ def contact_predictor(base, z: np.ndarray, state: np.ndarray, actions: np.ndarra
 
 
 def load(paths):
-    pixels, actions, ep_len, state = [], [], [], []
+    """(actions, episode lengths, states) of the recordings, concatenated; the pixels stay on disk."""
+    actions, ep_len, state = [], [], []
     for p in paths:
         with Recording.open(p, require=("pixels", "action", "state")) as rec:
-            pixels.append(rec.column("pixels"))
             actions.append(np.nan_to_num(rec.column("action").astype(np.float32)))
             state.append(rec.column("state").astype(np.float64))
             ep_len.append(np.asarray(rec.ep_len, dtype=np.int64))
-    return np.concatenate(pixels), np.concatenate(actions), np.concatenate(ep_len), np.concatenate(state)
+    return np.concatenate(actions), np.concatenate(ep_len), np.concatenate(state)
 
 
-def latents_for(encoder, pixels: np.ndarray, cache: Path | None, digest: str) -> tuple[np.ndarray, float]:
+def load_pixels(paths) -> np.ndarray:
+    """Every frame of the recordings in one array, filled recording by recording (no second copy)."""
+    sizes = []
+    for p in paths:
+        with Recording.open(p, require=("pixels",)) as rec:
+            sizes.append(rec.num_steps)
+            first = rec.rows(0, 1, ["pixels"])["pixels"]
+    out = np.empty((sum(sizes), *first.shape[1:]), first.dtype)
+    row = 0
+    for p, n in zip(paths, sizes):
+        with Recording.open(p, require=("pixels",)) as rec:
+            out[row : row + n] = rec.column("pixels")
+        row += n
+    return out
+
+
+def latents_for(encoder, paths, rows: int, cache: Path | None, digest: str) -> tuple[np.ndarray, float]:
+    """The encoder's latents of every frame of ``paths`` (``rows`` in all), from ``cache`` when it holds them;
+    the pixels are read only when they must be encoded."""
     if cache is not None and cache.exists():
         z = np.load(cache)
         tag = json.loads(cache.with_suffix(".json").read_text())
-        if z.shape[0] == len(pixels) and tag.get("encoder") == digest:
+        if z.shape[0] == rows and tag.get("encoder") == digest:
             return z, 0.0
         raise SystemExit(f"{cache}: cached for another encoder or recording set ({tag}, {z.shape[0]} rows); remove it")
+    pixels = load_pixels(paths)
     c0 = time.process_time()
     z = encode(encoder, pixels).astype(np.float32)
     cpu = time.process_time() - c0
@@ -300,6 +319,7 @@ def main(argv=None) -> int:
         "--zero-init", action="store_true", help="with --fresh: its residual head starts at zero (P = identity)"
     )
     ap.add_argument("--seed", type=int, default=1, help="batches (and a fresh predictor's initialisation)")
+    ap.add_argument("--wd", type=float, default=0.0, help="AdamW weight decay of the predictor (default 0)")
     ap.add_argument(
         "--pushforward", type=int, default=0, metavar="M", help="add the loss from 1..M-step own rollouts (default 0)"
     )
@@ -339,11 +359,10 @@ def main(argv=None) -> int:
     torch.set_flush_denormal(True)  # as the recipe does
     ck = load_checkpoint(args.checkpoint)
     k = ck.frameskip
-    pixels, actions, ep_len, state = load(args.train)
+    actions, ep_len, state = load(args.train)
     digest = encoder_digest(ck["encoder"])
-    z, enc_cpu = latents_for(ck["encoder"], pixels, args.latents, digest)
+    z, enc_cpu = latents_for(ck["encoder"], args.train, len(actions), args.latents, digest)
     print(f"{len(z)} latents ({enc_cpu:.0f} CPU-s to encode)", flush=True)
-    del pixels  # phase 1b reads the latents only; Segments needs a row count
     rows = np.zeros((len(z), 1, 1, 3), np.uint8)
     seg_len = max(5, args.pushforward + args.rollout + 1) if args.pushforward else 5
     seg = Segments(rows, actions, ep_len, seg_len, k, state)  # phase_1b_segments: raw steps under --substeps
@@ -368,6 +387,7 @@ def main(argv=None) -> int:
         pred = ck["predictor"]
     cfg = RecipeConfig(
         seed=args.seed,
+        wd_pred=args.wd,
         predictor_minutes=args.minutes,
         predictor_segments=args.batch,
         predictor_lr=args.lr,
@@ -419,6 +439,7 @@ def main(argv=None) -> int:
                 "rollout",
                 "long_weight",
                 "seed",
+                "wd",
                 "hidden",
                 "depth",
                 "pushforward",

@@ -222,3 +222,59 @@ def test_substep_refit_learns_raw_steps_and_ships_them_composed(tmp_path):
         mod.main(argv[:4] + ["--substeps", "-o", str(tmp_path / "x")])
     with pytest.raises(SystemExit):  # ... with its head at zero (the recipe's raw_step_predictor)
         mod.main(argv[:4] + ["--fresh", "--substeps", "-o", str(tmp_path / "x")])
+
+
+def test_refit_reads_pixels_only_to_encode_and_passes_its_weight_decay(tmp_path, monkeypatch):
+    """The refit encodes every training frame once, recording after recording, and reads no pixels when its
+    latent cache holds them (8 recordings of 96 px frames are 9 GB); ``--wd`` is phase 1b's weight decay."""
+    from jlaw_gtsam.data.recording import write_recording
+    from jlaw_gtsam.data.squares import moving_squares
+    from jlaw_gtsam.models.checkpoint import save_checkpoint
+    from jlaw_gtsam.models.encoder import build_encoder, encode
+
+    k, T = 2, 12
+    paths = []
+    for i, n_ep in enumerate((3, 2)):
+        d = moving_squares(n_episodes=n_ep, length=T, size=32, square=8, max_step=3.0, seed=i)
+        pos = d["proprio"]
+        state = np.c_[pos, pos, np.zeros((len(pos), 3))].astype(np.float32)
+        eps = [
+            {
+                "pixels": d["pixels"][e * T : (e + 1) * T],
+                "action": d["action"][e * T : (e + 1) * T],
+                "proprio": np.c_[pos[e * T : (e + 1) * T], np.zeros((T, 2), np.float32)],
+                "state": state[e * T : (e + 1) * T],
+            }
+            for e in range(n_ep)
+        ]
+        paths.append(str(tmp_path / f"r{i}.h5"))
+        write_recording(paths[-1], eps)
+    torch.manual_seed(0)
+    encoder = build_encoder(
+        {"kind": "keypoint", "image_size": 32, "latent_dim": 6, "channels": [8], "strides": [2], "kernels": [3],
+         "num_keypoints": 3, "mass_maps": 0}
+    )  # fmt: skip
+    mod = experiment_script("world_model_refit_predictor")
+    pixels = mod.load_pixels(paths)
+    assert pixels.shape[0] == 5 * T
+    cache = tmp_path / "z.npy"
+    z, cpu = mod.latents_for(encoder, paths, 5 * T, cache, "tag")
+    assert np.array_equal(z, encode(encoder, pixels).astype(np.float32)) and cpu > 0
+    monkeypatch.setattr(mod, "load_pixels", lambda p: pytest.fail("pixels read although the cache holds them"))
+    z2, cpu2 = mod.latents_for(encoder, paths, 5 * T, cache, "tag")
+    assert np.array_equal(z, z2) and cpu2 == 0.0
+    with pytest.raises(SystemExit, match="another encoder or recording set"):
+        mod.latents_for(encoder, paths[:1], 3 * T, cache, "tag")
+    source = build_predictor({"kind": "resmlp", "latent_dim": 6, "action_dim": 2 * k, "hidden": 8, "depth": 1})
+    save_checkpoint(tmp_path / "src", {"encoder": encoder, "predictor": source}, meta={"frameskip": k}, frameskip=k)
+    seen = {}
+
+    def capture(holder, seg, z, cfg, **kw):
+        seen["wd"] = cfg.wd_pred
+        return {"steps": 0, "cpu_seconds": 0.0, "curve": []}
+
+    monkeypatch.setattr(mod, "fit_predictor", capture)
+    cache.with_suffix(".json").write_text(json.dumps({"encoder": mod.encoder_digest(encoder), "rows": 5 * T}))
+    argv = ["--checkpoint", str(tmp_path / "src"), "--train", *paths, "--latents", str(cache), "--minutes", "0.01"]
+    assert mod.main(argv + ["--wd", "0.25"]) == 0 and seen["wd"] == 0.25
+    assert mod.main(argv) == 0 and seen["wd"] == 0.0
