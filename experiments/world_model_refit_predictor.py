@@ -451,6 +451,7 @@ def main(argv=None) -> int:
         },
         **{k_: v for k_, v in info.items() if k_ not in ("curve", "substeps")},  # substeps: the flag above
         "encode_cpu_seconds": enc_cpu,
+        "train_frames": int(len(z)),
         "curve": info["curve"],
     }
     refit["contact"], refit["block_frame"] = args.contact, args.block_frame

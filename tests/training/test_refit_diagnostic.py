@@ -226,7 +226,8 @@ def test_substep_refit_learns_raw_steps_and_ships_them_composed(tmp_path):
 
 def test_refit_reads_pixels_only_to_encode_and_passes_its_weight_decay(tmp_path, monkeypatch):
     """The refit encodes every training frame once, recording after recording, and reads no pixels when its
-    latent cache holds them (8 recordings of 96 px frames are 9 GB); ``--wd`` is phase 1b's weight decay."""
+    latent cache holds them (8 recordings of 96 px frames are 9 GB); ``--wd`` is phase 1b's weight decay, and the
+    record counts the training frames (the data curve's x)."""
     from jlaw_gtsam.data.recording import write_recording
     from jlaw_gtsam.data.squares import moving_squares
     from jlaw_gtsam.models.checkpoint import save_checkpoint
@@ -276,5 +277,7 @@ def test_refit_reads_pixels_only_to_encode_and_passes_its_weight_decay(tmp_path,
     monkeypatch.setattr(mod, "fit_predictor", capture)
     cache.with_suffix(".json").write_text(json.dumps({"encoder": mod.encoder_digest(encoder), "rows": 5 * T}))
     argv = ["--checkpoint", str(tmp_path / "src"), "--train", *paths, "--latents", str(cache), "--minutes", "0.01"]
-    assert mod.main(argv + ["--wd", "0.25"]) == 0 and seen["wd"] == 0.25
+    assert mod.main(argv + ["--wd", "0.25", "--json", str(tmp_path / "r.json")]) == 0 and seen["wd"] == 0.25
+    refit = json.loads((tmp_path / "r.json").read_text())["refit"]
+    assert refit["wd"] == 0.25 and refit["train_frames"] == 5 * T
     assert mod.main(argv) == 0 and seen["wd"] == 0.0
