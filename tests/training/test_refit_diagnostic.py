@@ -14,6 +14,23 @@ from clitools import experiment_script
 from jlaw_gtsam.models.predictor import build_predictor
 
 
+def _squares_recording(path, n_ep: int, T: int, seed: int) -> dict:
+    """A recording of moving squares (the square as agent and block) at ``path``; returns moving_squares' arrays."""
+    from jlaw_gtsam.data.recording import write_recording
+    from jlaw_gtsam.data.squares import moving_squares
+
+    d = moving_squares(n_episodes=n_ep, length=T, size=32, square=8, max_step=3.0, seed=seed)
+    eps = []
+    for e in range(n_ep):
+        rows = slice(e * T, (e + 1) * T)
+        pos = d["proprio"][rows]
+        state = np.c_[pos, pos, np.zeros((T, 3))].astype(np.float32)
+        proprio = np.c_[pos, np.zeros((T, 2), np.float32)]
+        eps.append({"pixels": d["pixels"][rows], "action": d["action"][rows], "proprio": proprio, "state": state})
+    write_recording(path, eps)
+    return d
+
+
 def test_block_frame_undoes_the_blocks_pose():
     mod = experiment_script("world_model_refit_predictor")
     th, bx, by = 0.7, 10.0, -20.0
@@ -130,23 +147,13 @@ def test_substep_refit_learns_raw_steps_and_ships_them_composed(tmp_path):
     over the k raw actions of a model step, so the checkpoint's predictor takes k x A actions as before. Its
     step must predict the next raw frame, not the frame k raw steps on (which a predictor trained on the
     checkpoint's own frameskip would)."""
-    from jlaw_gtsam.data.recording import write_recording
-    from jlaw_gtsam.data.squares import moving_squares
     from jlaw_gtsam.models import load_world_model
     from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
     from jlaw_gtsam.models.encoder import build_encoder
     from jlaw_gtsam.models.predictor import SubstepPredictor
 
     n_ep, T, k = 12, 30, 3
-    d = moving_squares(n_episodes=n_ep, length=T, size=32, square=8, max_step=3.0, seed=0)
-    eps = []
-    for e in range(n_ep):
-        rows = slice(e * T, (e + 1) * T)
-        pos = d["proprio"][rows]
-        state = np.c_[pos, pos, np.zeros((T, 3))].astype(np.float32)  # the square as agent and block
-        proprio = np.c_[pos, np.zeros((T, 2), np.float32)]
-        eps.append({"pixels": d["pixels"][rows], "action": d["action"][rows], "proprio": proprio, "state": state})
-    write_recording(tmp_path / "train.h5", eps)
+    d = _squares_recording(tmp_path / "train.h5", n_ep, T, seed=0)
     torch.manual_seed(0)
     encoder = build_encoder(
         {
@@ -228,28 +235,13 @@ def test_refit_reads_pixels_only_to_encode_and_passes_its_weight_decay(tmp_path,
     """The refit encodes every training frame once, recording after recording, and reads no pixels when its
     latent cache holds them (8 recordings of 96 px frames are 9 GB); ``--wd`` is phase 1b's weight decay, and the
     record counts the training frames (the data curve's x)."""
-    from jlaw_gtsam.data.recording import write_recording
-    from jlaw_gtsam.data.squares import moving_squares
     from jlaw_gtsam.models.checkpoint import save_checkpoint
     from jlaw_gtsam.models.encoder import build_encoder, encode
 
     k, T = 2, 12
-    paths = []
+    paths = [str(tmp_path / f"r{i}.h5") for i in range(2)]
     for i, n_ep in enumerate((3, 2)):
-        d = moving_squares(n_episodes=n_ep, length=T, size=32, square=8, max_step=3.0, seed=i)
-        pos = d["proprio"]
-        state = np.c_[pos, pos, np.zeros((len(pos), 3))].astype(np.float32)
-        eps = [
-            {
-                "pixels": d["pixels"][e * T : (e + 1) * T],
-                "action": d["action"][e * T : (e + 1) * T],
-                "proprio": np.c_[pos[e * T : (e + 1) * T], np.zeros((T, 2), np.float32)],
-                "state": state[e * T : (e + 1) * T],
-            }
-            for e in range(n_ep)
-        ]
-        paths.append(str(tmp_path / f"r{i}.h5"))
-        write_recording(paths[-1], eps)
+        _squares_recording(paths[i], n_ep, T, seed=i)
     torch.manual_seed(0)
     encoder = build_encoder(
         {"kind": "keypoint", "image_size": 32, "latent_dim": 6, "channels": [8], "strides": [2], "kernels": [3],
