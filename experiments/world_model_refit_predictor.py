@@ -321,6 +321,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="batches (and a fresh predictor's initialisation)")
     ap.add_argument("--wd", type=float, default=0.0, help="AdamW weight decay of the predictor (default 0)")
     ap.add_argument(
+        "--dropout", type=float, default=0.0, help="with --substeps: residual dropout of the raw step (default 0)"
+    )
+    ap.add_argument(
         "--pushforward", type=int, default=0, metavar="M", help="add the loss from 1..M-step own rollouts (default 0)"
     )
     ap.add_argument("--input-noise", type=float, default=0.0, help="std of noise on that loss's start (default 0)")
@@ -351,6 +354,8 @@ def main(argv=None) -> int:
         ap.error("--substeps trains a fresh raw-step predictor with its head at zero: give --fresh --zero-init")
     if args.substeps and (args.contact or args.block_frame or args.pushforward or args.input_noise):
         ap.error("--substeps goes with the plain rollout loss only")
+    if args.dropout and not args.substeps:
+        ap.error("--dropout applies to the raw-step predictor: give --substeps")
     if (args.then_rollout is None) != (args.then_minutes <= 0):
         ap.error("--then-rollout and --then-minutes > 0 go together")
     if args.then_rollout is not None and (args.then_rollout < 1 or args.pushforward or args.input_noise):
@@ -398,6 +403,7 @@ def main(argv=None) -> int:
         predictor_substeps=args.substeps,
         substep_hidden=args.hidden or source_step_config(ck["predictor"]).get("hidden", 256),
         substep_depth=args.depth,
+        substep_dropout=args.dropout,
     )
     extra = None
     if args.pushforward or args.input_noise:
@@ -440,6 +446,7 @@ def main(argv=None) -> int:
                 "long_weight",
                 "seed",
                 "wd",
+                "dropout",
                 "hidden",
                 "depth",
                 "pushforward",

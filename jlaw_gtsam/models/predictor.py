@@ -162,6 +162,9 @@ class ResMLPPredictor(nn.Module):
     ``depth`` residual blocks ``h + W2 GELU(W1 LN(h))`` of width ``hidden``. The head starts from torch's
     ordinary initialisation (``zero_init=False``, the default) and the recipe puts no weight decay on it, so
     nothing pulls the model towards the identity (the PushT world model, docs/pusht.md "World model").
+    ``dropout`` > 0 drops each block's residual branch in training mode only (a regulariser tried against the
+    fit-generalisation gap, docs/world_model.md); the config keeps it only when it is not 0, so checkpoints
+    without it load as before.
     """
 
     kind = "resmlp"
@@ -176,10 +179,13 @@ class ResMLPPredictor(nn.Module):
         zero_init: bool = False,
         action_mean=None,
         action_std=None,
+        dropout: float = 0.0,
     ):
         super().__init__()
         if depth < 0:
             raise JlawError(f"ResMLPPredictor depth must be >= 0, got {depth}")
+        if isinstance(dropout, bool) or not (isinstance(dropout, (int, float)) and 0.0 <= dropout < 1.0):
+            raise JlawError(f"ResMLPPredictor dropout must be in [0, 1), got {dropout!r}")
         self.latent_dim, self.action_dim = int(latent_dim), int(action_dim)
         self._cfg = dict(
             latent_dim=self.latent_dim,
@@ -188,6 +194,9 @@ class ResMLPPredictor(nn.Module):
             depth=int(depth),
             zero_init=bool(zero_init),
         )
+        if dropout:
+            self._cfg["dropout"] = float(dropout)
+        self.drop = nn.Dropout(float(dropout))  # no parameters: the state dict is the same at any rate
         self.action_norm = _Standardize(action_dim, action_mean, action_std, "action")
         H = int(hidden)
         self.inp = nn.Linear(self.latent_dim + self.action_dim, H)
@@ -212,7 +221,7 @@ class ResMLPPredictor(nn.Module):
         a = self.action_norm(a.to(z.dtype))
         h = self.inp(torch.cat([z, a], dim=-1))
         for blk in self.blocks:
-            h = h + blk(h)
+            h = h + self.drop(blk(h))
         return z + self.head(F.gelu(self.out_norm(h)))
 
     def forward_sequence(self, z_seq: torch.Tensor, a_seq: torch.Tensor) -> torch.Tensor:

@@ -106,6 +106,9 @@ class RecipeConfig:
     predictor_substeps: bool | None = None
     substep_hidden: int = 256
     substep_depth: int | None = None
+    # dropout on the raw-step predictor's residual branches while phase 1b trains it (0: none; a regulariser
+    # measured against the fit-generalisation gap, docs/world_model.md)
+    substep_dropout: float = 0.0
 
     def validate(self) -> RecipeConfig:
         """Checks every field; returns the config with ``predictor_minutes``, ``predictor_substeps`` and
@@ -146,6 +149,9 @@ class RecipeConfig:
         d = self.substep_depth
         if d is not None and (isinstance(d, bool) or not (isinstance(d, int) and d >= 0)):
             raise JlawError(f"substep_depth must be None or an integer >= 0, got {d!r}")
+        p = self.substep_dropout
+        if isinstance(p, bool) or not (isinstance(p, (int, float)) and 0.0 <= p < 1.0):
+            raise JlawError(f"substep_dropout must be in [0, 1), got {p!r}")
         resolved = self
         if self.predictor_minutes is None:
             share = PHASE_1B_SHARE * self.minutes if self.minutes is not None else 0.0
@@ -473,12 +479,13 @@ def phase_1b_segments(segments: Segments, config: RecipeConfig) -> Segments:
 
 def raw_step_predictor(predictor: torch.nn.Module, actions: np.ndarray, config: RecipeConfig) -> torch.nn.Module:
     """Phase 1b's fresh raw-step predictor under ``predictor_substeps``: ``predictor``'s kind and latent size,
-    width ``substep_hidden``, depth ``substep_depth`` (default ``predictor``'s), one raw action wide (z-scored by
-    ``actions``' statistics), its residual head at zero (P = identity at the start: an ordinary head's random
-    residual, composed over the rollout's raw steps, starts the loss orders of magnitude too high;
-    docs/world_model.md "Substeps"). Initialised from torch's generator seeded with ``config.seed``. A
-    ``SubstepPredictor`` (a substep checkpoint's, phase 1b run again on its encoder) gives its raw step's kind
-    and depth."""
+    width ``substep_hidden``, depth ``substep_depth`` (default ``predictor``'s), dropout ``substep_dropout``,
+    one raw action wide (z-scored by ``actions``' statistics), its residual head at zero (P = identity at the
+    start: an ordinary head's random residual, composed over the rollout's raw steps, starts the loss orders of
+    magnitude too high; docs/world_model.md "Substeps"). Initialised from torch's generator seeded with
+    ``config.seed``. A ``SubstepPredictor`` (a substep checkpoint's, phase 1b run again on its encoder) gives its
+    raw step's kind and depth."""
+
     from jlaw_gtsam.models.predictor import SubstepPredictor, build_predictor
 
     if isinstance(predictor, SubstepPredictor):
@@ -489,6 +496,9 @@ def raw_step_predictor(predictor: torch.nn.Module, actions: np.ndarray, config: 
     cfg.update(hidden=int(config.substep_hidden), zero_init=True, action_dim=int(actions.shape[1]))
     if config.substep_depth is not None:
         cfg["depth"] = int(config.substep_depth)
+    cfg.pop("dropout", None)
+    if config.substep_dropout:
+        cfg["dropout"] = float(config.substep_dropout)
     torch.manual_seed(config.seed)
     step = build_predictor(cfg)
     step.set_action_stats(*action_stats(actions, 1))

@@ -62,3 +62,40 @@ def test_a_wrong_action_width_is_refused():
         sub(torch.zeros(2, 4), torch.zeros(2, 4))
     with pytest.raises(JlawError, match="not a predictor"):
         SubstepPredictor(torch.nn.Linear(2, 2), 2)
+
+
+def test_residual_dropout_acts_in_training_only_and_keeps_the_state_dict(tmp_path):
+    """``dropout`` drops the residual branches in train mode; in eval mode the predictor equals the same weights
+    without dropout (what the factor graph linearizes), the state dict has the same keys, the rate survives a
+    save and load, and the recipe's raw step takes it from ``substep_dropout``."""
+    from jlaw_gtsam.training.recipe import RecipeConfig, raw_step_predictor
+
+    torch.manual_seed(0)
+    kw = dict(hidden=16, depth=2, action_mean=np.zeros(2), action_std=np.ones(2))
+    plain = ResMLPPredictor(4, 2, **kw).double()
+    torch.nn.init.normal_(plain.head.weight)  # a non-zero residual, so the blocks matter
+    drop = ResMLPPredictor(4, 2, dropout=0.5, **kw).double()
+    assert list(drop.state_dict()) == list(plain.state_dict())
+    drop.load_state_dict(plain.state_dict())
+    g = torch.Generator().manual_seed(1)
+    z, a = torch.randn(64, 4, generator=g, dtype=torch.float64), torch.randn(64, 2, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        torch.testing.assert_close(drop.eval()(z, a), plain.eval()(z, a), rtol=0, atol=0)
+        drop.train()
+        torch.manual_seed(3)
+        first, second = drop(z, a), drop(z, a)
+        assert (first - second).abs().max() > 1e-3  # a fresh mask each call
+        assert (first - plain(z, a)).abs().max() > 1e-3
+    assert drop.config()["dropout"] == 0.5 and "dropout" not in plain.config()
+    save_checkpoint(tmp_path / "d", {"predictor": drop}, frameskip=1)
+    back = load_checkpoint(tmp_path / "d")["predictor"]
+    assert back.config() == drop.config() and back.drop.p == 0.5
+    with pytest.raises(JlawError, match="dropout must be in"):
+        ResMLPPredictor(4, 2, dropout=1.0)
+    acts = np.random.default_rng(0).normal(size=(50, 2)).astype(np.float32)
+    cfg = RecipeConfig(predictor_substeps=True, predictor_minutes=1.0, substep_dropout=0.25).validate()
+    assert raw_step_predictor(plain, acts, cfg).config()["dropout"] == 0.25
+    again = raw_step_predictor(drop, acts, RecipeConfig(predictor_substeps=True, predictor_minutes=1.0).validate())
+    assert "dropout" not in again.config()  # the rate is the config's, not the source predictor's
+    with pytest.raises(JlawError, match="substep_dropout"):
+        RecipeConfig(substep_dropout=-0.1).validate()
