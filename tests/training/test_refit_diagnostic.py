@@ -233,8 +233,8 @@ def test_substep_refit_learns_raw_steps_and_ships_them_composed(tmp_path):
 
 def test_refit_reads_pixels_only_to_encode_and_passes_its_weight_decay(tmp_path, monkeypatch):
     """The refit encodes every training frame once, recording after recording, and reads no pixels when its
-    latent cache holds them (8 recordings of 96 px frames are 9 GB); ``--wd`` is phase 1b's weight decay, and the
-    record counts the training frames (the data curve's x)."""
+    latent cache holds them (8 recordings of 96 px frames are 9 GB); ``--wd`` is phase 1b's weight decay and
+    ``--dropout`` the raw step's, and the record counts the training frames (the data curve's x)."""
     from jlaw_gtsam.models.checkpoint import save_checkpoint
     from jlaw_gtsam.models.encoder import build_encoder, encode
 
@@ -263,7 +263,7 @@ def test_refit_reads_pixels_only_to_encode_and_passes_its_weight_decay(tmp_path,
     seen = {}
 
     def capture(holder, seg, z, cfg, **kw):
-        seen["wd"] = cfg.wd_pred
+        seen["wd"], seen["dropout"] = cfg.wd_pred, cfg.substep_dropout
         return {"steps": 0, "cpu_seconds": 0.0, "curve": []}
 
     monkeypatch.setattr(mod, "fit_predictor", capture)
@@ -272,4 +272,9 @@ def test_refit_reads_pixels_only_to_encode_and_passes_its_weight_decay(tmp_path,
     assert mod.main(argv + ["--wd", "0.25", "--json", str(tmp_path / "r.json")]) == 0 and seen["wd"] == 0.25
     refit = json.loads((tmp_path / "r.json").read_text())["refit"]
     assert refit["wd"] == 0.25 and refit["train_frames"] == 5 * T
-    assert mod.main(argv) == 0 and seen["wd"] == 0.0
+    assert mod.main(argv) == 0 and seen["wd"] == 0.0 and seen["dropout"] == 0.0
+    raw = ["--fresh", "--substeps", "--zero-init", "--json", str(tmp_path / "d.json")]
+    assert mod.main(argv + raw + ["--dropout", "0.2"]) == 0 and seen["dropout"] == 0.2
+    assert json.loads((tmp_path / "d.json").read_text())["refit"]["dropout"] == 0.2
+    with pytest.raises(SystemExit):  # dropout shapes the raw-step predictor only
+        mod.main(argv + ["--dropout", "0.2"])
