@@ -214,8 +214,11 @@ def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
     assert cli_enc == {k: KEYPOINT_ENCODER[k] for k in cli_enc}
     assert args.latent_dim == KEYPOINT_ENCODER["latent_dim"]
     shipped = load_checkpoint(PKG_CKPT).meta["args"]
+    # settings added after the shipped run, with the value their absence from its meta stands for
+    added_since = {"substep_dropout": 0.0}
     for name, value in asdict(lib_cfg).items():
         if name not in ("log_every", "stop_if_no_gain", "seed"):
-            assert shipped[name] == value, (name, shipped[name], value)
+            was = shipped[name] if name in shipped else added_since[name]
+            assert was == value, (name, was, value)
     assert {k: shipped["encoder"][k] for k in KEYPOINT_ENCODER} == KEYPOINT_ENCODER
     assert shipped["seed"] == 1  # the shipped run: `jlaw train pusht ... --seed 1` (docs/pusht.md)
