@@ -72,4 +72,14 @@ def check_int(value, what: str, low: int | None = None, high: int | None = None)
     return v
 
 
-__all__ = ["check_key", "check_vector", "check_array", "check_positive", "check_int"]
+def check_rate(value, what: str) -> float:
+    """A number in [0, 1): a dropout or other probability that must leave something."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise JlawError(f"{what} must be in [0, 1), got {value!r}")
+    v = float(value)
+    if not 0.0 <= v < 1.0:  # NaN fails too
+        raise JlawError(f"{what} must be in [0, 1), got {value!r}")
+    return v
+
+
+__all__ = ["check_key", "check_vector", "check_array", "check_positive", "check_int", "check_rate"]

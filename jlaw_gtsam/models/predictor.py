@@ -55,6 +55,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.validation import check_rate
 from jlaw_gtsam.models.encoder import ProjectorMLP, construct
 from jlaw_gtsam.models.networks import MeasurementDecoder, PoseDecoder, ResidualMLPPredictor
 
@@ -184,8 +185,7 @@ class ResMLPPredictor(nn.Module):
         super().__init__()
         if depth < 0:
             raise JlawError(f"ResMLPPredictor depth must be >= 0, got {depth}")
-        if isinstance(dropout, bool) or not (isinstance(dropout, (int, float)) and 0.0 <= dropout < 1.0):
-            raise JlawError(f"ResMLPPredictor dropout must be in [0, 1), got {dropout!r}")
+        dropout = check_rate(dropout, "ResMLPPredictor dropout")
         self.latent_dim, self.action_dim = int(latent_dim), int(action_dim)
         self._cfg = dict(
             latent_dim=self.latent_dim,
@@ -195,8 +195,9 @@ class ResMLPPredictor(nn.Module):
             zero_init=bool(zero_init),
         )
         if dropout:
-            self._cfg["dropout"] = float(dropout)
-        self.drop = nn.Dropout(float(dropout))  # no parameters: the state dict is the same at any rate
+            self._cfg["dropout"] = dropout
+        # no parameters, so the state dict is the same at any rate; None keeps the factor graph's forward as before
+        self.drop = nn.Dropout(dropout) if dropout else None
         self.action_norm = _Standardize(action_dim, action_mean, action_std, "action")
         H = int(hidden)
         self.inp = nn.Linear(self.latent_dim + self.action_dim, H)
@@ -221,7 +222,7 @@ class ResMLPPredictor(nn.Module):
         a = self.action_norm(a.to(z.dtype))
         h = self.inp(torch.cat([z, a], dim=-1))
         for blk in self.blocks:
-            h = h + self.drop(blk(h))
+            h = h + (blk(h) if self.drop is None else self.drop(blk(h)))
         return z + self.head(F.gelu(self.out_norm(h)))
 
     def forward_sequence(self, z_seq: torch.Tensor, a_seq: torch.Tensor) -> torch.Tensor:

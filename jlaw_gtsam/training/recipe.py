@@ -48,6 +48,7 @@ import torch
 import torch.nn.functional as F
 
 from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.validation import check_rate
 from jlaw_gtsam.models.sigreg import sigreg
 from jlaw_gtsam.models.world_model import WorldModel
 
@@ -149,9 +150,7 @@ class RecipeConfig:
         d = self.substep_depth
         if d is not None and (isinstance(d, bool) or not (isinstance(d, int) and d >= 0)):
             raise JlawError(f"substep_depth must be None or an integer >= 0, got {d!r}")
-        p = self.substep_dropout
-        if isinstance(p, bool) or not (isinstance(p, (int, float)) and 0.0 <= p < 1.0):
-            raise JlawError(f"substep_dropout must be in [0, 1), got {p!r}")
+        check_rate(self.substep_dropout, "substep_dropout")
         resolved = self
         if self.predictor_minutes is None:
             share = PHASE_1B_SHARE * self.minutes if self.minutes is not None else 0.0
