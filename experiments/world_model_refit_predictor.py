@@ -45,6 +45,7 @@ from jlaw_gtsam.models.checkpoint import load_checkpoint, save_checkpoint
 from jlaw_gtsam.models.checkpoint import state_digest as encoder_digest
 from jlaw_gtsam.models.encoder import encode
 from jlaw_gtsam.models.predictor import build_predictor
+from jlaw_gtsam.training.jepa import resolve_device
 from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit_predictor
 
 STATE_DIMS = 6  # agent x, y, block x, y, cos, sin of the block angle
@@ -283,19 +284,31 @@ def load_pixels(paths) -> np.ndarray:
     return out
 
 
-def latents_for(encoder, paths, rows: int, cache: Path | None, digest: str) -> tuple[np.ndarray, float]:
+def latents_for(
+    encoder, paths, rows: int, cache: Path | None, digest: str, device: str = "cpu"
+) -> tuple[np.ndarray, float]:
     """The encoder's latents of every frame of ``paths`` (``rows`` in all), from ``cache`` when it holds them;
-    the pixels are read only when they must be encoded."""
+    the pixels are read only when they must be encoded, one recording at a time (733,678 frames of 96 px are
+    20 GB), on ``device``."""
     if cache is not None and cache.exists():
         z = np.load(cache)
         tag = json.loads(cache.with_suffix(".json").read_text())
         if z.shape[0] == rows and tag.get("encoder") == digest:
             return z, 0.0
         raise SystemExit(f"{cache}: cached for another encoder or recording set ({tag}, {z.shape[0]} rows); remove it")
-    pixels = load_pixels(paths)
-    c0 = time.process_time()
-    z = encode(encoder, pixels).astype(np.float32)
-    cpu = time.process_time() - c0
+    z, row, cpu = np.empty((rows, encoder.latent_dim), np.float32), 0, 0.0
+    encoder.to(device)
+    try:
+        for p in paths:
+            pixels = load_pixels([p])
+            c0 = time.process_time()
+            z[row : row + len(pixels)] = encode(encoder, pixels)
+            cpu += time.process_time() - c0
+            row += len(pixels)
+    finally:
+        encoder.to("cpu")
+    if row != rows:
+        raise SystemExit(f"the recordings hold {row} frames with pixels and {rows} with actions")
     if cache is not None:
         np.save(cache, z)
         cache.with_suffix(".json").write_text(json.dumps({"encoder": digest, "rows": len(z)}))
@@ -307,7 +320,11 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", required=True, help="source checkpoint directory (its encoder stays frozen)")
     ap.add_argument("--train", nargs="+", required=True, metavar="REC.h5")
     ap.add_argument("--latents", type=Path, help="cache of the training latents (.npy; written when missing)")
-    ap.add_argument("--minutes", type=float, default=15.0, help="phase 1b CPU minutes (default 15)")
+    ap.add_argument("--minutes", type=float, help="phase 1b CPU minutes (default 15, unless --steps)")
+    ap.add_argument("--steps", type=int, help="phase 1b steps instead of --minutes (the budget to give on a GPU)")
+    ap.add_argument(
+        "--device", default="cpu", help="cpu (default), cuda or auto: where the latents are encoded and phase 1b runs"
+    )
     ap.add_argument("--batch", type=int, default=256, help="segments per step (default 256)")
     ap.add_argument("--lr", type=float, default=3e-4, help="peak lr (default 3e-4)")
     ap.add_argument("--rollout", type=int, default=4, help="phase 1b's horizon (default 4)")
@@ -344,6 +361,14 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, help="write the refit's record and the scores here")
     ap.add_argument("-o", "--output", help="checkpoint directory to write (not with --contact / --block-frame)")
     args = ap.parse_args(argv)
+    if args.minutes is not None and args.steps is not None:
+        ap.error("give --minutes or --steps, not both")
+    if args.steps is not None and args.steps < 1:
+        ap.error("--steps must be at least 1")
+    if args.minutes is None and args.steps is None:
+        args.minutes = 15.0
+    if args.then_rollout is not None and args.steps is not None:
+        ap.error("--then-rollout continues a CPU-minute budget: not with --steps")
     if args.pushforward < 0 or not args.input_noise >= 0:
         ap.error("--pushforward and --input-noise must be >= 0")
     if (args.hidden is not None or args.depth is not None or args.zero_init) and not args.fresh:
@@ -366,7 +391,8 @@ def main(argv=None) -> int:
     k = ck.frameskip
     actions, ep_len, state = load(args.train)
     digest = encoder_digest(ck["encoder"])
-    z, enc_cpu = latents_for(ck["encoder"], args.train, len(actions), args.latents, digest)
+    device = str(resolve_device(args.device))
+    z, enc_cpu = latents_for(ck["encoder"], args.train, len(actions), args.latents, digest, device)
     print(f"{len(z)} latents ({enc_cpu:.0f} CPU-s to encode)", flush=True)
     rows = np.zeros((len(z), 1, 1, 3), np.uint8)
     seg_len = max(5, args.pushforward + args.rollout + 1) if args.pushforward else 5
@@ -394,6 +420,8 @@ def main(argv=None) -> int:
         seed=args.seed,
         wd_pred=args.wd,
         predictor_minutes=args.minutes,
+        predictor_steps=args.steps,
+        device=device,
         predictor_segments=args.batch,
         predictor_lr=args.lr,
         predictor_rollout=args.rollout,
@@ -440,6 +468,7 @@ def main(argv=None) -> int:
             if k_
             in (
                 "minutes",
+                "steps",
                 "batch",
                 "lr",
                 "rollout",

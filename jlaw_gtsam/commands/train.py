@@ -30,6 +30,7 @@ KEYPOINT_DEFAULTS = {
     "push_weight": 1.0,
     "eval_every": 300.0,
     "predictor_minutes": None,  # 1.2 x --minutes, none with --steps
+    "predictor_steps": None,  # instead of --predictor-minutes
     "predictor_batch": 128,
     "predictor_lr": 3e-4,
     "predictor_rollout": None,  # --rollout (x --frameskip raw steps with --predictor-substeps)
@@ -178,6 +179,13 @@ def register(sub) -> None:
         "the default 25, and none with --steps; 0: none)",
     )
     q.add_argument(
+        "--predictor-steps",
+        type=int,
+        default=K["predictor_steps"],
+        help="keypoint: phase 1b for this many steps instead of --predictor-minutes (a budget that does not "
+        "depend on the machine's load; the one to give with --device cuda)",
+    )
+    q.add_argument(
         "--predictor-batch",
         type=int,
         default=K["predictor_batch"],
@@ -227,7 +235,13 @@ def register(sub) -> None:
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
     q.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
-    q.add_argument("--device", default="auto", help="cnn: auto (cuda when available), cpu or cuda (default auto)")
+    q.add_argument(
+        "--device",
+        default="auto",
+        help="auto (cuda when torch sees one), cpu or cuda (default auto); keypoint: phases 1 and 1b train there "
+        "and the checkpoint is written for the CPU; on a GPU give --steps and --predictor-steps, since CPU "
+        "minutes there measure waiting",
+    )
     q.add_argument("--force", action="store_true", help="replace CKPT_DIR if it is a checkpoint")
     q.add_argument("--quiet", action="store_true", help="no progress bars")
     q.set_defaults(handler=run_pusht)
@@ -361,8 +375,6 @@ def run_pusht(args) -> int:
     if keypoint:
         from jlaw_gtsam.pipelines.pusht_train import train_pusht_world_model
 
-        if args.device not in ("auto", "cpu"):
-            raise JlawError("the keypoint recipe runs on the CPU (--device auto or cpu)")
         meta = train_pusht_world_model(
             args.recordings,
             out,
@@ -431,6 +443,7 @@ def run_pusht(args) -> int:
 
 
 def _recipe_config(args):
+    from jlaw_gtsam.training.jepa import resolve_device
     from jlaw_gtsam.training.recipe import RecipeConfig
 
     if args.minutes is not None and args.steps is not None:
@@ -444,6 +457,10 @@ def _recipe_config(args):
         raise JlawError(
             f"--rollout must be at least 1 and below --seg-len (got --rollout {args.rollout}, --seg-len {args.seg_len})"
         )
+    if args.predictor_minutes is not None and args.predictor_steps is not None:
+        raise JlawError("give --predictor-minutes or --predictor-steps, not both")
+    if args.predictor_steps is not None and args.predictor_steps < 1:
+        raise JlawError(f"--predictor-steps must be at least 1, got {args.predictor_steps}")
     if args.predictor_rollout is not None and args.predictor_rollout < 1:
         raise JlawError(f"--predictor-rollout must be at least 1, got {args.predictor_rollout}")
     if not (args.predictor_long_weight >= 0 and args.predictor_long_weight < float("inf")):
@@ -477,6 +494,8 @@ def _recipe_config(args):
         predictor_starts=args.predictor_starts,
         predictor_substeps=args.predictor_substeps,
         substep_hidden=args.substep_hidden,
+        predictor_steps=args.predictor_steps,
+        device=str(resolve_device(args.device)),
     ).validate()
 
 

@@ -28,7 +28,7 @@ from jlaw_gtsam.models.world_model import build_world_model
 from jlaw_gtsam.pipelines.places import loop_pairs
 from jlaw_gtsam.pipelines.pusht import WINDOW_LENGTH, make_windows
 from jlaw_gtsam.training.decoder import train_decoder
-from jlaw_gtsam.training.jepa import TrainConfig, evaluate_jepa, train_jepa
+from jlaw_gtsam.training.jepa import TrainConfig, evaluate_jepa, resolve_device, train_jepa
 from jlaw_gtsam.training.recipe import (
     RecipeConfig,
     Segments,
@@ -342,9 +342,10 @@ def train_pusht_world_model(
             data["pixels"], data["action"], data["ep_len"], cfg.seg_len, k, data["state"], cfg.push_weight, feats
         )
         # phase 1b's segments now, so that a horizon longer than the episodes fails before phase 1, not after
-        seg_1b = phase_1b_segments(seg, cfg) if cfg.predictor_minutes > 0 else None
+        seg_1b = phase_1b_segments(seg, cfg) if cfg.runs_phase_1b else None
         n_eps, n_frames = len(data["ep_len"]), int(data["ep_len"].sum())
         budget = f"{cfg.minutes:g} CPU minutes" if cfg.minutes is not None else f"{cfg.steps} steps"
+        budget += "" if cfg.device == "cpu" else f" on {resolve_device(cfg.device)}"
         say(
             f"phase 1: {n_eps} episodes ({n_frames} frames, {len(seg)} segments of {cfg.seg_len} frames, pushed "
             f"share {seg.pushed.mean():.2f}), frameskip {k}, {budget}; loaded in {time.perf_counter() - t_load:.0f} s"
@@ -357,10 +358,14 @@ def train_pusht_world_model(
         res = train_world_model(model, seg, cfg, validate=validate if val_sets else None, progress=progress, say=say)
         say(f"phase 1 done: {res.steps} steps, {res.cpu_seconds:.0f} CPU-s ({res.wall_seconds:.0f} s wall)")
         phase1b: dict = {}
-        if cfg.predictor_minutes > 0:  # the predictor alone on the frozen encoder's latents of every frame
+        if cfg.runs_phase_1b:  # the predictor alone on the frozen encoder's latents of every frame
             t_1b, c_1b = time.perf_counter(), time.process_time()
             say(f"phase 1b: encoding {n_frames} training frames")
-            latents = encode(model.encoder, data["pixels"], features=feats).astype(np.float32)
+            try:
+                latents = encode(model.encoder.to(resolve_device(cfg.device)), data["pixels"], features=feats)
+            finally:
+                model.encoder.to("cpu")
+            latents = latents.astype(np.float32)
             enc_cpu = time.process_time() - c_1b
             phase1b = fit_predictor(model, seg_1b, latents, cfg, progress=progress, say=say)
             phase1b.update(encode_cpu_seconds=enc_cpu, wall_seconds=time.perf_counter() - t_1b)

@@ -12,23 +12,25 @@ encoder's sharp and soft halves) on its own and averaged; ``sigreg_mode`` "both"
 all S x L embeddings pooled ("pooled": keeps the within-segment spread, the agent) and a test per time step over
 the S independent segments ("per_step", LeWM's convention: keeps the across-episode spread, the block).
 
-Optimiser: AdamW, encoder weight decay ``wd_enc``, predictor ``wd_pred`` (0: nothing pulls the predictor to
-the identity), lr ``lr`` with a linear warm-up over ``warmup`` steps and a cosine to 5 % over the budget,
-gradient norm clipped to ``grad_clip``. The budget is ``minutes`` of CPU time of this process
-(``time.process_time``; the recipe runs torch on one thread, so wall time on a shared machine does not change
-it) or a number of ``steps``; ``validate`` (a callback) runs every ``eval_every`` CPU seconds and its time is
-not counted. ``push_weight`` w > 1 draws a segment whose block path exceeds 5 units w times as often (the
-recorded state chooses data only; the recipe's default is 1).
+Optimiser: AdamW, encoder weight decay ``wd_enc``, predictor ``wd_pred`` (0: nothing pulls the predictor to the
+identity), lr ``lr`` with a linear warm-up over ``warmup`` steps and a cosine to 5 % over the budget, gradient norm
+clipped to ``grad_clip``. The budget is ``minutes`` of CPU time of this process (``time.process_time``; the recipe
+runs torch on one thread, so wall time on a shared machine does not change it) or a number of ``steps`` (phase 1b:
+``predictor_minutes`` or ``predictor_steps``; on a GPU, ``device``, give steps: CPU seconds there measure waiting,
+not work); ``validate`` (a callback) runs every ``eval_every`` CPU seconds and its time is not counted.
+``push_weight`` w > 1 draws a segment whose block path exceeds 5 units w times as often (the recorded state chooses
+data only; the recipe's default is 1).
 
 Weight-free encoder features (the colour mass maps, `KeypointEncoder.constant_features`) can be computed once per
 frame and handed to `Segments` (``features``); a step then reads them instead of recomputing them, with the same
-result. Phase 1b (`fit_predictor`, ``predictor_minutes`` > 0) trains the predictor alone on the frozen encoder's
-latents of every training frame, in batches of ``predictor_segments`` segments, with a 1..``predictor_rollout``-
-step loss (the horizons beyond ``rollout`` weighed ``predictor_long_weight`` each against 1, default 1): a joint
-step pays the encoder for each of its 80 frames, so phase 1 shows the predictor few transitions, and on cached
-latents a longer horizon costs predictor steps only. By default (``predictor_substeps``) phase 1b fits a fresh
-raw-step predictor on frames one raw step apart, rolled out ``rollout`` x ``frameskip`` raw steps from the first
-frame of each segment, and the checkpoint composes it over a model step's raw actions (`SubstepPredictor`).
+result. Phase 1b (`fit_predictor`, ``predictor_minutes`` > 0 or ``predictor_steps``) trains the predictor alone on
+the frozen encoder's latents of every training frame, in batches of ``predictor_segments`` segments, with a
+1..``predictor_rollout``-step loss (the horizons beyond ``rollout`` weighed ``predictor_long_weight`` each against
+1, default 1): a joint step pays the encoder for each of its 80 frames, so phase 1 shows the predictor few
+transitions, and on cached latents a longer horizon costs predictor steps only. By default (``predictor_substeps``)
+phase 1b fits a fresh raw-step predictor on frames one raw step apart, rolled out ``rollout`` x ``frameskip`` raw
+steps from the first frame of each segment, and the checkpoint composes it over a model step's raw actions
+(`SubstepPredictor`).
 
 Defaults are the recipe of docs/pusht.md ("World model"), which reproduces the research runs step for step
 (same random streams: ``numpy.random.default_rng(seed)`` for the batches, torch's global generator for the
@@ -51,6 +53,7 @@ from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.validation import check_rate
 from jlaw_gtsam.models.sigreg import sigreg
 from jlaw_gtsam.models.world_model import WorldModel
+from jlaw_gtsam.training.jepa import resolve_device
 
 SIGREG_MODES = ("both", "pooled", "per_step")
 #: where phase 1b's open-loop rollouts start: at every frame of a segment, or at its first frame only
@@ -110,6 +113,17 @@ class RecipeConfig:
     # dropout on the raw-step predictor's residual branches while phase 1b trains it (0: none; a regulariser
     # measured against the fit-generalisation gap, docs/world_model.md)
     substep_dropout: float = 0.0
+    # phase 1b for this many steps instead of ``predictor_minutes`` (then None, resolved to 0): a budget that does not
+    # depend on the machine's load, and the one to give on a GPU, where CPU seconds do not measure the work
+    predictor_steps: int | None = None
+    # where both phases train: "cpu" (the shipped recipe), "cuda" / "cuda:N", or "auto" (cuda when torch sees
+    # one); the trained model comes back on the CPU either way (the factor graph runs there)
+    device: str = "cpu"
+
+    @property
+    def runs_phase_1b(self) -> bool:
+        """Whether phase 1b runs (on a resolved config)."""
+        return bool(self.predictor_steps) or bool(self.predictor_minutes and self.predictor_minutes > 0)
 
     def validate(self) -> RecipeConfig:
         """Checks every field; returns the config with ``predictor_minutes``, ``predictor_substeps`` and
@@ -151,15 +165,24 @@ class RecipeConfig:
         if d is not None and (isinstance(d, bool) or not (isinstance(d, int) and d >= 0)):
             raise JlawError(f"substep_depth must be None or an integer >= 0, got {d!r}")
         check_rate(self.substep_dropout, "substep_dropout")
+        resolve_device(self.device)  # an unknown device, or cuda where torch sees none, fails here
+        n = self.predictor_steps
+        if n is not None:
+            if isinstance(n, bool) or not (isinstance(n, int) and n >= 1):
+                raise JlawError(f"predictor_steps must be None or an integer >= 1, got {n!r}")
+            if self.predictor_minutes:  # None, or the 0 that a resolved config holds
+                raise JlawError("give phase 1b a CPU budget (predictor_minutes) or a number of steps, not both")
         resolved = self
         if self.predictor_minutes is None:
-            share = PHASE_1B_SHARE * self.minutes if self.minutes is not None else 0.0
+            share = PHASE_1B_SHARE * self.minutes if self.minutes is not None and n is None else 0.0
             resolved = replace(self, predictor_minutes=share)
         if resolved.predictor_substeps is None:
-            runs_1b = isinstance(resolved.predictor_minutes, (int, float)) and resolved.predictor_minutes > 0
+            runs_1b = n is not None or (
+                isinstance(resolved.predictor_minutes, (int, float)) and resolved.predictor_minutes > 0
+            )
             resolved = replace(resolved, predictor_substeps=runs_1b)
-        if resolved.predictor_substeps and not resolved.predictor_minutes:
-            raise JlawError("predictor_substeps is a phase-1b predictor: give predictor_minutes > 0")
+        if resolved.predictor_substeps and not (resolved.predictor_minutes or n):
+            raise JlawError("predictor_substeps is a phase-1b predictor: give predictor_minutes > 0 or predictor_steps")
         if resolved.predictor_rollout is None:
             horizon = self.rollout * (self.frameskip if resolved.predictor_substeps else 1)
             resolved = replace(resolved, predictor_rollout=horizon)
@@ -380,6 +403,8 @@ def train_world_model(
     if model.frameskip != cfg.frameskip:
         raise JlawError(f"the model's frameskip {model.frameskip} is not the recipe's {cfg.frameskip}")
     say = say or (lambda m: None)
+    dev = resolve_device(cfg.device)
+    model.to(dev)
     enc_p, pred_p = list(model.encoder.parameters()), list(model.predictor.parameters())
     opt = torch.optim.AdamW(
         [{"params": enc_p, "weight_decay": cfg.wd_enc}, {"params": pred_p, "weight_decay": cfg.wd_pred}], lr=cfg.lr
@@ -406,6 +431,9 @@ def train_world_model(
             for g in opt.param_groups:
                 g["lr"] = lr
             pix, act, feats = segments.sample(cfg.segments, rng)
+            if dev.type != "cpu":
+                pix, act = pix.to(dev, non_blocking=True), act.to(dev, non_blocking=True)
+                feats = None if feats is None else feats.to(dev, non_blocking=True)
             loss, pred_l, reg, per_h = rollout_loss(model, pix, act, cfg, feats)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -434,9 +462,9 @@ def train_world_model(
             more = (cpu < budget) if budget is not None else (step < cfg.steps)
             if validate is not None and cpu >= next_eval and more:
                 t = time.perf_counter()
-                model.eval()
+                model.to("cpu").eval()  # validation scores the model where the factor graph will run it
                 val = {name: dict(v) for name, v in validate(model, False).items()}
-                model.train()
+                model.to(dev).train()
                 dt = time.perf_counter() - t
                 res.eval_seconds += dt
                 next_eval += cfg.eval_every
@@ -458,13 +486,14 @@ def train_world_model(
     finally:
         if bar is not None:
             bar.close()
+        model.to("cpu")  # also when a step fails: the caller's model is never left on the GPU
     if acc:
         m = np.mean(acc, 0)
         res.train_curve.append(
             dict(step=step, cpu_s=cpu, wall_s=wall, loss=m[0], pred=m[1], sigreg=m[2], h1=m[3], hK=m[4], lr=lr)
         )
         res.train_curve[-1] = {k: float(v) for k, v in res.train_curve[-1].items()}
-    model.eval()
+    model.to("cpu").eval()
     res.steps, res.cpu_seconds, res.wall_seconds = step, cpu, wall
     return res
 
@@ -522,11 +551,12 @@ def fit_predictor(
     latents it must predict no longer move. The rollout loss over h = 1..``predictor_rollout`` steps from every
     frame of a segment, or from its first frame only (``predictor_starts``; no SIGReg:
     the encoder is fixed; a horizon beyond ``seg_len`` - 1 draws segments of ``predictor_rollout`` + 1 frames from
-    the same episodes), AdamW at ``predictor_lr`` (warm-up, cosine to 5 %) for ``predictor_minutes`` CPU minutes;
+    the same episodes), AdamW at ``predictor_lr`` (warm-up, cosine to 5 %) for ``predictor_minutes`` CPU minutes
+    or ``predictor_steps`` steps, on ``device`` (the predictor comes back on the CPU);
     batches from the same segment distribution (``push_weight``). ``extra_loss(predictor, emb, act, rng)``, for
     research on other losses (experiments/world_model_refit_predictor.py), is added to every step's loss; it gets
-    the batch's (S, L, D) latents and (S, L - 1, A) actions and the batch generator. Returns the steps, CPU
-    seconds, the horizon, the segment length and the training curve."""
+    the batch's (S, L, D) latents and (S, L - 1, A) actions (on ``device``) and the batch generator. Returns the
+    steps, CPU and wall seconds, the device, the horizon, the segment length and the training curve."""
     cfg = config.validate()
     if len(latents) != len(segments.pixels):
         raise JlawError(f"latents has {len(latents)} rows for {len(segments.pixels)} frames")
@@ -537,26 +567,34 @@ def fit_predictor(
     total_weight = sum(weights)
     rollouts = first_start_losses if cfg.predictor_starts == "first" else horizon_losses
     pred = raw_step_predictor(model.predictor, segments.actions, cfg) if raw else model.predictor
-    Z = torch.as_tensor(np.asarray(latents, dtype=np.float32))
+    dev = resolve_device(cfg.device)
+    pred.to(dev)
+    Z = torch.as_tensor(np.asarray(latents, dtype=np.float32)).to(dev)
     opt = torch.optim.AdamW(pred.parameters(), lr=cfg.predictor_lr, weight_decay=cfg.wd_pred)
     rng = np.random.default_rng([cfg.seed, 1])
-    budget, S = cfg.predictor_minutes * 60.0, cfg.predictor_segments
+    n_steps, S = cfg.predictor_steps, cfg.predictor_segments
+    budget = None if n_steps is not None else cfg.predictor_minutes * 60.0
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=int(math.ceil(budget)), unit="cpu-s", desc="predictor", leave=False, dynamic_ncols=True)
-    cpu, step, curve, acc = 0.0, 0, [], []
+        total, unit = (n_steps, "step") if budget is None else (int(math.ceil(budget)), "cpu-s")
+        bar = tqdm(total=total, unit=unit, desc="predictor", leave=False, dynamic_ncols=True)
+    cpu, wall, step, curve, acc = 0.0, 0.0, 0, [], []
+
+    def more() -> bool:
+        return step < n_steps if budget is None else cpu < budget
+
     pred.train()
     try:
-        while cpu < budget:
-            t0 = time.process_time()
-            lr = cfg.predictor_lr * lr_factor(step, cpu / budget, cfg)
+        while more():
+            t0, w0 = time.process_time(), time.perf_counter()
+            lr = cfg.predictor_lr * lr_factor(step, step / n_steps if budget is None else cpu / budget, cfg)
             for g in opt.param_groups:
                 g["lr"] = lr
             s = segments.draw(S, rng)
-            emb = Z[segments.frame_rows(s)]
-            act = torch.from_numpy(segments.segment_actions(s)).float()
+            emb = Z[torch.from_numpy(segments.frame_rows(s)).to(dev)]
+            act = torch.from_numpy(segments.segment_actions(s)).float().to(dev)
             losses = rollouts(pred, emb, act, horizon)
             loss = sum(w * x for w, x in zip(weights, losses)) / total_weight
             if extra_loss is not None:
@@ -567,25 +605,32 @@ def fit_predictor(
                 torch.nn.utils.clip_grad_norm_(pred.parameters(), cfg.grad_clip)
             opt.step()
             step += 1
+            value = float(loss.detach())  # on a GPU this waits for the step: the clocks below measure it
             cpu += time.process_time() - t0
-            value = float(loss.detach())
+            wall += time.perf_counter() - w0
             if not math.isfinite(value):
                 raise JlawError(f"phase 1b diverged at step {step}: loss is {value} (lower --predictor-lr)")
             acc.append([value, float(losses[0].detach()), float(losses[-1].detach())])
-            if step % cfg.log_every == 0 or cpu >= budget:
+            if step % cfg.log_every == 0 or not more():
                 m = np.mean(acc, 0)
                 acc = []
-                curve.append(dict(step=step, cpu_s=cpu, pred=float(m[0]), h1=float(m[1]), hK=float(m[2]), lr=lr))
+                row = dict(step=step, cpu_s=cpu, wall_s=wall, pred=float(m[0]), h1=float(m[1]), hK=float(m[2]), lr=lr)
+                curve.append(row)
                 if bar is not None:
                     bar.set_postfix(pred=f"{m[0]:.4f}")
             if bar is not None:
-                bar.update(max(0, min(int(cpu), bar.total) - bar.n))
+                bar.update(1 if budget is None else max(0, min(int(cpu), bar.total) - bar.n))
     finally:
         if bar is not None:
             bar.close()
+        pred.to("cpu")  # back where the factor graph runs it, also when a step failed
     pred.eval()
     unit = " raw" if raw else ""
-    say(f"phase 1b done: {step} predictor steps of {S} segments ({horizon}{unit}-step rollouts), {cpu:.0f} CPU-s")
+    where = "" if dev.type == "cpu" else f" on {dev}"
+    say(
+        f"phase 1b done: {step} predictor steps of {S} segments ({horizon}{unit}-step rollouts){where}, "
+        f"{cpu:.0f} CPU-s, {wall:.0f} s wall"
+    )
     if raw:  # the model step's P(z, a) is the raw-step predictor composed over its raw actions
         from jlaw_gtsam.models.predictor import SubstepPredictor
 
@@ -593,6 +638,8 @@ def fit_predictor(
     return {
         "steps": step,
         "cpu_seconds": cpu,
+        "train_wall_seconds": wall,
+        "device": str(dev),
         "rollout": horizon,
         "substeps": cfg.frameskip if raw else None,
         "long_weight": cfg.predictor_long_weight,

@@ -92,6 +92,21 @@ def test_train_with_substeps_ships_a_raw_step_predictor_composed_over_the_model_
         for i in range(5):
             hand = wm.predictor.step(hand, a[:, 2 * i : 2 * i + 2])
         assert torch.allclose(pred(z, a), hand, atol=1e-6)
+    # a step budget for phase 1b instead of CPU minutes: exactly that many steps, whatever the machine's load
+    stepped = ["train", "pusht", rec, "-o", tmp_path / "stepped", "--quiet", *TINY, "--predictor-steps", "7"]
+    rc, _, err = cli([*stepped, "--substep-hidden", "16", "--device", "cpu"])
+    assert rc == 0, err
+    meta = load_checkpoint(tmp_path / "stepped").meta
+    assert meta["phase1b"]["steps"] == meta["args"]["predictor_steps"] == 7 and meta["phase1b"]["curve"]
+    assert meta["args"]["predictor_minutes"] == 0.0 and meta["args"]["predictor_substeps"] is True
+    assert meta["args"]["device"] == meta["phase1b"]["device"] == "cpu"
+    rc, _, err = cli([*stepped, "--predictor-minutes", "0.02"])
+    one_line_error(rc, err, "give --predictor-minutes or --predictor-steps, not both", command="train")
+    rc, _, err = cli([*stepped[:-1], "0"])
+    one_line_error(rc, err, "--predictor-steps must be at least 1", command="train")
+    if not torch.cuda.is_available():
+        rc, _, err = cli([*stepped, "--device", "cuda"])
+        one_line_error(rc, err, "torch sees no CUDA device", command="train")
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", "--predictor-substeps", *TINY])
     one_line_error(rc, err, "predictor_substeps is a phase-1b predictor", command="train")
     rc, _, err = cli([*args[:4], tmp_path / "k", *args[5:], "--predictor-substeps", "--substep-hidden", "0"])
@@ -190,18 +205,22 @@ def test_eval_model_errors_are_one_line(tmp_path, rec):
 def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
     """`jlaw train pusht` with no options, `RecipeConfig()` / `KEYPOINT_ENCODER` and the meta of the shipped
     checkpoint must name one recipe: a default changed in one place only fails here."""
-    from dataclasses import asdict
+    from dataclasses import asdict, replace
 
     from jlaw_gtsam.cli import build_parser
     from jlaw_gtsam.commands.train import KEYPOINT_DEFAULTS, _recipe_config
     from jlaw_gtsam.pipelines.pusht_train import KEYPOINT_ENCODER
+    from jlaw_gtsam.training.jepa import resolve_device
     from jlaw_gtsam.training.recipe import RecipeConfig
 
     args = build_parser().parse_args(["train", "pusht", "r.h5", "-o", "ck"])
     assert {name: getattr(args, name) for name in KEYPOINT_DEFAULTS} == KEYPOINT_DEFAULTS  # what cnn refuses
     cli_cfg = _recipe_config(args)
     lib_cfg = RecipeConfig().validate()
-    assert asdict(cli_cfg) == asdict(lib_cfg)
+    # the one setting that depends on the machine: the CLI's --device auto is cuda where torch sees one, the
+    # library's default the CPU the shipped checkpoint was trained on
+    assert cli_cfg.device == str(resolve_device("auto")) and lib_cfg.device == "cpu"
+    assert asdict(replace(cli_cfg, device="cpu")) == asdict(lib_cfg)
     assert lib_cfg.minutes == 25.0 and lib_cfg.predictor_minutes == 30.0  # phase 1b: 1.2 x the phase-1 budget
     assert lib_cfg.predictor_substeps is True  # phase 1b runs: a raw-step predictor...
     assert lib_cfg.predictor_rollout == lib_cfg.rollout * lib_cfg.frameskip == 20  # ...over phase 1's time span
@@ -215,7 +234,7 @@ def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
     assert args.latent_dim == KEYPOINT_ENCODER["latent_dim"]
     shipped = load_checkpoint(PKG_CKPT).meta["args"]
     # settings added after the shipped run, with the value their absence from its meta stands for
-    added_since = {"substep_dropout": 0.0}
+    added_since = {"substep_dropout": 0.0, "predictor_steps": None, "device": "cpu"}
     for name, value in asdict(lib_cfg).items():
         if name not in ("log_every", "stop_if_no_gain", "seed"):
             was = shipped[name] if name in shipped else added_since[name]

@@ -397,3 +397,64 @@ def test_bad_settings_are_named():
         Segments(d["pixels"], d["action"], d["ep_len"], 5, 5)
     with pytest.raises(JlawError, match="state column"):
         Segments(d["pixels"], d["action"], d["ep_len"], 2, 1, push_weight=3.0)
+
+
+def _phase_1b_run(d, z, **settings):
+    """One tiny phase 1b (a fresh raw-step predictor, the recipe's default) on frozen latents ``z``."""
+    from types import SimpleNamespace
+
+    from jlaw_gtsam.training.recipe import fit_predictor
+
+    pred = build_predictor({"kind": "resmlp", "latent_dim": z.shape[1], "action_dim": 4, **TINY_PREDICTOR})
+    holder = SimpleNamespace(predictor=pred)
+    seg = Segments(d["pixels"], d["action"], d["ep_len"], 3, 2)
+    cfg = RecipeConfig(
+        minutes=None, steps=1, frameskip=2, seg_len=3, rollout=2, predictor_segments=8, warmup=5, log_every=5
+    )
+    info = fit_predictor(holder, seg, z, replace(cfg, **settings), progress=False)
+    return holder.predictor, info
+
+
+def test_phase_1b_step_budget_is_exact_and_reproducible_and_the_predictor_comes_back_on_the_cpu():
+    """``predictor_steps``: exactly that many steps with the cosine run to its end (a CPU budget gives a step count
+    that follows the machine's load), and two runs with one seed give the same weights bit for bit; the
+    predictor is on the CPU afterwards, where the factor graph runs it, and a CUDA device that torch does not see
+    is refused before any work."""
+    d = moving_squares(n_episodes=6, length=LENGTH, size=32, square=8, max_step=3.0, seed=5)
+    z = np.cumsum(np.random.default_rng(1).normal(size=(len(d["pixels"]), 6)), 0).astype(np.float32)
+    a, info = _phase_1b_run(d, z, predictor_steps=23, device="cpu")
+    b, again = _phase_1b_run(d, z, predictor_steps=23)
+    assert info["steps"] == again["steps"] == 23 and info["device"] == "cpu"
+    assert [row["step"] for row in info["curve"]] == [5, 10, 15, 20, 23]  # every log_every, and the last step
+    lr = RecipeConfig().predictor_lr
+    assert info["curve"][-1]["lr"] == pytest.approx(lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * 22 / 23))))
+    assert info["train_wall_seconds"] > 0 and info["cpu_seconds"] > 0
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert all(p.device.type == "cpu" for p in a.parameters())
+    c, _ = _phase_1b_run(d, z, predictor_steps=23, seed=1)  # the seed does reach the run
+    assert not torch.equal(c.state_dict()["step.inp.weight"], sa["step.inp.weight"])
+    with pytest.raises(JlawError, match="not both"):
+        RecipeConfig(predictor_minutes=1.0, predictor_steps=3).validate()
+    with pytest.raises(JlawError, match="predictor_steps must be None or an integer >= 1"):
+        RecipeConfig(predictor_steps=0).validate()
+    resolved = RecipeConfig(predictor_steps=3).validate()
+    assert resolved.validate() == resolved and resolved.runs_phase_1b and resolved.predictor_substeps
+    if not torch.cuda.is_available():
+        with pytest.raises(JlawError, match="torch sees no CUDA device"):
+            RecipeConfig(device="cuda").validate()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (not in CI)")
+def test_phase_1b_on_a_gpu_matches_the_cpu_run():
+    """The GPU route: the same steps on CUDA give a CPU predictor whose first losses agree with the CPU run's
+    (same batches; float32 kernels differ in the last digits) and which predicts alike."""
+    d = moving_squares(n_episodes=6, length=LENGTH, size=32, square=8, max_step=3.0, seed=5)
+    z = np.cumsum(np.random.default_rng(1).normal(size=(len(d["pixels"]), 6)), 0).astype(np.float32)
+    cpu, ci = _phase_1b_run(d, z, predictor_steps=10)
+    gpu, gi = _phase_1b_run(d, z, predictor_steps=10, device="cuda")
+    assert gi["device"].startswith("cuda") and all(p.device.type == "cpu" for p in gpu.parameters())
+    assert gi["curve"][0]["pred"] == pytest.approx(ci["curve"][0]["pred"], rel=1e-4)
+    zt, at = torch.from_numpy(z[:50]), torch.zeros(50, 4)
+    with torch.no_grad():
+        assert torch.allclose(cpu(zt, at), gpu(zt, at), atol=1e-3)

@@ -11,6 +11,7 @@ import pytest
 import torch
 from clitools import experiment_script
 
+from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.models.predictor import build_predictor
 
 
@@ -278,3 +279,21 @@ def test_refit_reads_pixels_only_to_encode_and_passes_its_weight_decay(tmp_path,
     assert json.loads((tmp_path / "d.json").read_text())["refit"]["dropout"] == 0.2
     with pytest.raises(SystemExit):  # dropout shapes the raw-step predictor only
         mod.main(argv + ["--dropout", "0.2"])
+
+    # --steps: phase 1b's step budget reaches the recipe (and the record), --device where it runs; with
+    # --minutes it is refused, and so is a CUDA device torch does not see
+    def capture_budget(holder, seg, z, cfg, **kw):
+        seen["steps"], seen["minutes"], seen["device"] = cfg.predictor_steps, cfg.predictor_minutes, cfg.device
+        return {"steps": cfg.predictor_steps or 0, "cpu_seconds": 0.0, "curve": []}
+
+    monkeypatch.setattr(mod, "fit_predictor", capture_budget)
+    stepped = argv[:-2] + ["--steps", "9", "--device", "cpu", "--json", str(tmp_path / "s.json")]
+    assert mod.main(stepped) == 0 and (seen["steps"], seen["minutes"], seen["device"]) == (9, None, "cpu")
+    refit = json.loads((tmp_path / "s.json").read_text())["refit"]
+    assert refit["steps"] == 9 and refit["minutes"] is None
+    assert mod.main(argv) == 0 and (seen["steps"], seen["minutes"]) == (None, 0.01)
+    with pytest.raises(SystemExit):
+        mod.main(argv + ["--steps", "9"])
+    if not torch.cuda.is_available():
+        with pytest.raises(JlawError, match="torch sees no CUDA device"):
+            mod.main(stepped[:-4] + ["--device", "cuda"])
