@@ -1,7 +1,6 @@
 """Issue 9's GPU route in one command: record PushT on every core, then phase 1b on a GPU for a step budget.
 
-    python experiments/world_model_gpu_route.py --work /tmp/route --out $OUT --shards 14 --episodes 120 \
-        --steps 60000 --device cuda
+    python experiments/world_model_gpu_route.py --work .route --out $OUT --device cuda    # the defaults below
 
 The CPU data curve (docs/world_model.md, "Fit against generalisation, and the data curve") gains about 0.012 on
 test_jab's 16-step cell per doubling of the training frames, and at 5.7 times the shipped data the raw-step
@@ -17,6 +16,12 @@ the shipped recipe's phase 1b) for ``--steps`` steps on ``--device``, and scores
 recordings, which a second call reuses (a shard is recorded again only when its file is missing, so an
 interrupted call loses only the shards it was writing). Without a GPU it runs the same way on the CPU
 (``--device cpu``), which is how the test exercises it at a tiny size.
+
+The defaults (15 shards of 300 episodes, about 940,000 frames, 7.4 times the shipped data; 20,000 steps of 512
+segments at lr 1e-3, 80 times the segments of the 20-minute CPU refits) are a first guess, not a measured optimum:
+the CPU runs favour lr 1e-3 over 3e-4 at 5.7 times the data, and on a GPU a larger batch costs about as much per
+step as a small one. ``--record-only`` splits the work into two calls of the device tool (the recordings under an
+ignored folder of the checkout stay on a machine kept warm between the calls).
 """
 
 from __future__ import annotations
@@ -90,16 +95,16 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, required=True, help="folder of the recordings (reused by a second call)")
     ap.add_argument("--out", type=Path, required=True, help="folder for the refit's JSON and checkpoint")
     ap.add_argument("--checkpoint", default=str(HERE.parent / "jlaw_gtsam/assets/pusht_ckpt"), help="frozen encoder")
-    ap.add_argument("--shards", type=int, default=14, help="training recordings, recorded in parallel (default 14)")
-    ap.add_argument("--episodes", type=int, default=120, help="episodes per training recording (default 120)")
+    ap.add_argument("--shards", type=int, default=15, help="training recordings, recorded in parallel (default 15)")
+    ap.add_argument("--episodes", type=int, default=300, help="episodes per training recording (default 300)")
     ap.add_argument("--lengths", default="120:300", help="their lengths LO:HI in steps (default 120:300)")
     ap.add_argument("--seed", type=int, default=1000, help="shard i's seed is this + i (default 1000)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="recordings at a time (default: cores)")
-    ap.add_argument("--steps", type=int, default=60000, help="phase 1b steps (default 60000)")
+    ap.add_argument("--steps", type=int, default=20000, help="phase 1b steps (default 20000)")
     ap.add_argument("--device", default="auto", help="where phase 1b runs: auto (default), cuda or cpu")
     ap.add_argument("--hidden", type=int, default=256, help="raw-step predictor width (default 256)")
-    ap.add_argument("--batch", type=int, default=128, help="segments per step (default 128)")
-    ap.add_argument("--lr", type=float, default=3e-4, help="peak lr (default 3e-4)")
+    ap.add_argument("--batch", type=int, default=512, help="segments per step (default 512)")
+    ap.add_argument("--lr", type=float, default=1e-3, help="peak lr (default 1e-3)")
     ap.add_argument("--rollout", type=int, default=20, help="raw-step horizon (default 20)")
     ap.add_argument("--record-only", action="store_true", help="stop after the recordings")
     ap.add_argument("--no-held-out", action="store_true", help="no held-out recordings, no scores (tests)")
