@@ -15,6 +15,7 @@ from jlaw_gtsam.core.errors import JlawError
 KEYPOINT_DEFAULTS = {
     "minutes": None,  # 25 unless --steps is given
     "val": [],
+    "predictor_data": [],
     "plot": None,
     "stop_if_no_gain": False,
     "seg_len": 5,
@@ -93,6 +94,15 @@ def register(sub) -> None:
         metavar="VAL.h5",
         help="keypoint: held-out recordings scored during and after training (default: the split's val "
         "episodes of each training recording)",
+    )
+    q.add_argument(
+        "--predictor-data",
+        nargs="+",
+        default=K["predictor_data"],
+        metavar="REC.h5",
+        help="keypoint: more recordings whose every episode trains phase 1b only: encoded one at a time by the "
+        "frozen encoder after phase 1, so phase 1b can see several times the frames phase 1 holds in memory "
+        "(docs/world_model.md, 'The data curve')",
     )
     q.add_argument(
         "--eval-every",
@@ -349,11 +359,16 @@ def run_pusht(args) -> int:
     # every output check before any work (training takes minutes; save_checkpoint comes last)
     if not out.resolve().parent.is_dir():
         raise JlawError(f"output directory {out.resolve().parent} does not exist")
-    for recording in [Path(r) for r in (*args.recordings, *args.val)]:
+    inputs = [Path(r) for r in (*args.recordings, *args.val, *args.predictor_data)]
+    for recording in inputs:
         if out.exists() and recording.exists() and os.path.samefile(out, recording):
             raise JlawError(f"-o {out} is the input recording {recording}; give a checkpoint directory")
         if not recording.is_file():
             raise JlawError(f"no recording {recording}")
+    for i, a in enumerate(inputs):  # a recording given twice would count its frames twice (or score on them)
+        for b in inputs[i + 1 :]:
+            if os.path.samefile(a, b):
+                raise JlawError(f"{b} is given twice (training, --val and --predictor-data recordings must differ)")
     if out.exists() and not args.force:
         raise JlawError(f"{out} exists; pass --force to replace it")
     from jlaw_gtsam.models.checkpoint import is_checkpoint_dir
@@ -379,6 +394,7 @@ def run_pusht(args) -> int:
             args.recordings,
             out,
             val=args.val,
+            predictor_data=args.predictor_data,
             config=cfg,
             encoder={
                 "image_size": image_size,

@@ -229,6 +229,31 @@ def _load_columns(path, require=("pixels", "action", "proprio")) -> tuple[dict, 
     return cols, (convention, odd)
 
 
+def _predictor_only_columns(path) -> tuple[dict, object]:
+    """A phase-1b-only recording's actions, states and episode lengths, without its pixels (read later, one
+    recording at a time, by `_encode_recording`); its action convention."""
+    with Recording.open(path, require=("pixels", "action")) as rec:
+        convention = recording_convention(rec)
+        odd = contradiction(rec, convention)
+        cols = {
+            "action": np.nan_to_num(rec.column("action").astype(np.float32)),
+            "state": rec.column("state").astype(np.float64) if "state" in rec.columns else None,
+            "ep_len": np.asarray(rec.ep_len, dtype=np.int64),
+            "name": Path(path).stem,
+            "path": str(path),
+        }
+    return cols, (convention, odd)
+
+
+def _encode_recording(encoder, path) -> np.ndarray:
+    """(N, D) float32 latents of every frame of one recording by ``encoder`` (its weight-free features
+    computed on the way, as for the training frames)."""
+    with Recording.open(path, require=("pixels",)) as rec:
+        pixels = rec.column("pixels")
+    feats = constant_features(encoder, pixels) if getattr(encoder, "mass", None) is not None else None
+    return encode(encoder, pixels, features=feats).astype(np.float32)
+
+
 def _episodes(cols: dict, episodes) -> dict:
     """The rows of ``episodes`` (indices) of flat columns, as flat columns."""
     ep_len = cols["ep_len"]
@@ -252,6 +277,7 @@ def train_pusht_world_model(
     out,
     *,
     val=(),
+    predictor_data=(),
     config: RecipeConfig | None = None,
     encoder: dict | None = None,
     predictor: dict | None = None,
@@ -270,7 +296,10 @@ def train_pusht_world_model(
     recording are held out and scored instead, and its test episodes are not used. ``encoder`` / ``predictor``
     override `KEYPOINT_ENCODER` / `RESMLP_PREDICTOR` fields. ``plot``: a PNG of the training and validation
     curves. ``warn`` (default ``warnings.warn``) is told when the predictor does not beat the identity on
-    validation, and when a recording's action convention contradicts its values.
+    validation, and when a recording's action convention contradicts its values. ``predictor_data``: more
+    recordings whose every episode trains phase 1b only, beside the training recordings' frames: after phase 1
+    each is encoded by the frozen encoder on its own and its pixels dropped, so phase 1b can see several times
+    the frames phase 1 holds in memory (docs/world_model.md, "The data curve").
     """
     from jlaw_gtsam.eval.world_model import evaluate_world_model
 
@@ -302,15 +331,20 @@ def train_pusht_world_model(
                 val_sets.append(held)
                 cols = _episodes(cols, np.sort(split.train))
             parts.append(cols)
-        convention = common_convention(conventions)
-        say(f"actions: {convention.describe()}")
         for path in val:
             held, (_, odd) = _load_columns(path, require=("pixels", "action"))
             if odd:
                 warn(odd)
             val_sets.append(held)
+        extra = [_predictor_only_columns(path) for path in predictor_data]  # no pixels yet: read after phase 1
+        for cols_x, (convention_x, odd) in extra:
+            if odd:
+                warn(odd)
+            conventions.append(convention_x)
+        convention = common_convention(conventions)
         data = _concat(parts)
         del parts, cols  # keep the concatenated copy only (127,848 frames of 96 px are 3.5 GB)
+        say(f"actions: {convention.describe()}")
         k = cfg.frameskip
         mean, std = action_stats(data["action"], k)
         enc_cfg = {**KEYPOINT_ENCODER, **(encoder or {})}
@@ -332,6 +366,14 @@ def train_pusht_world_model(
                     f"validation recording {held['name']} has {held['action'].shape[1]}-d actions, the training "
                     f"recordings {data['action'].shape[1]}-d"
                 )
+        for cols_x, _ in extra:
+            if cols_x["action"].shape[1] != data["action"].shape[1]:
+                raise JlawError(
+                    f"--predictor-data {cols_x['name']} has {cols_x['action'].shape[1]}-d actions, the training "
+                    f"recordings {data['action'].shape[1]}-d"
+                )
+        if extra and not cfg.runs_phase_1b:
+            raise JlawError("predictor_data trains phase 1b, which this config does not run (give it a budget)")
         feats, cache_s = None, 0.0
         if getattr(model.encoder, "mass", None) is not None:  # weight-free: once per frame, not every step
             t_cache = time.perf_counter()
@@ -342,7 +384,24 @@ def train_pusht_world_model(
             data["pixels"], data["action"], data["ep_len"], cfg.seg_len, k, data["state"], cfg.push_weight, feats
         )
         # phase 1b's segments now, so that a horizon longer than the episodes fails before phase 1, not after
-        seg_1b = phase_1b_segments(seg, cfg) if cfg.runs_phase_1b else None
+        seg_1b = None
+        if cfg.runs_phase_1b:
+            source = seg
+            if extra:  # the training frames, then every predictor-only recording, in that order (their latents')
+                cx = [c for c, _ in extra]
+                states = [data["state"], *(c["state"] for c in cx)]
+                n_all = len(data["action"]) + sum(len(c["action"]) for c in cx)
+                source = Segments(
+                    np.broadcast_to(np.zeros((1, 1, 1, 3), np.uint8), (n_all, 1, 1, 3)),  # phase 1b reads latents
+                    np.concatenate([data["action"], *(c["action"] for c in cx)]),
+                    np.concatenate([data["ep_len"], *(c["ep_len"] for c in cx)]),
+                    cfg.seg_len,
+                    k,
+                    np.concatenate(states) if all(x is not None for x in states) else None,
+                    cfg.push_weight,
+                )
+                say(f"phase 1b also on {len(cx)} predictor-only recordings: {n_all} frames in all")
+            seg_1b = phase_1b_segments(source, cfg)
         n_eps, n_frames = len(data["ep_len"]), int(data["ep_len"].sum())
         budget = f"{cfg.minutes:g} CPU minutes" if cfg.minutes is not None else f"{cfg.steps} steps"
         budget += "" if cfg.device == "cpu" else f" on {resolve_device(cfg.device)}"
@@ -362,13 +421,18 @@ def train_pusht_world_model(
             t_1b, c_1b = time.perf_counter(), time.process_time()
             say(f"phase 1b: encoding {n_frames} training frames")
             try:
-                latents = encode(model.encoder.to(resolve_device(cfg.device)), data["pixels"], features=feats)
+                model.encoder.to(resolve_device(cfg.device))
+                latents = [encode(model.encoder, data["pixels"], features=feats).astype(np.float32)]
+                for cols_x, _ in extra:  # one recording's pixels at a time, dropped once encoded
+                    say(f"phase 1b: encoding {len(cols_x['action'])} frames of {cols_x['name']}")
+                    latents.append(_encode_recording(model.encoder, cols_x["path"]))
             finally:
                 model.encoder.to("cpu")
-            latents = latents.astype(np.float32)
+            latents = np.concatenate(latents) if len(latents) > 1 else latents[0]
             enc_cpu = time.process_time() - c_1b
             phase1b = fit_predictor(model, seg_1b, latents, cfg, progress=progress, say=say)
             phase1b.update(encode_cpu_seconds=enc_cpu, wall_seconds=time.perf_counter() - t_1b)
+            phase1b.update(train_frames=len(latents), predictor_recordings=[c["name"] for c, _ in extra])
             del latents
         # Phase 2: the proprio decoder h(s) on training frames, the encoder frozen
         t2 = time.perf_counter()
@@ -421,6 +485,7 @@ def train_pusht_world_model(
             "train_frames": n_frames,
             "train_episodes": n_eps,
             "train_recordings": [Path(p).name for p in recordings],
+            **({"predictor_recordings": [Path(p).name for p in predictor_data]} if extra else {}),
             "val_recordings": [h["name"] for h in val_sets],
             "val": final,
             "curves": {"train": res.train_curve, "val": res.val_curve},

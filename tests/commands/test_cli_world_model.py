@@ -107,6 +107,37 @@ def test_train_with_substeps_ships_a_raw_step_predictor_composed_over_the_model_
     if not torch.cuda.is_available():
         rc, _, err = cli([*stepped, "--device", "cuda"])
         one_line_error(rc, err, "torch sees no CUDA device", command="train")
+
+
+def test_predictor_data_trains_phase_1b_on_more_frames_than_phase_1(rec, tmp_path):
+    """--predictor-data: every frame of these recordings joins phase 1b (after the training recordings' own,
+    encoded by the frozen encoder one recording at a time), none joins phase 1; the meta counts both."""
+    from jlaw_gtsam.models.encoder import constant_features, encode
+    from jlaw_gtsam.pipelines.pusht_train import _encode_recording
+
+    more = tmp_path / "more.h5"
+    rc, _, err = cli(["record", "pusht", "-o", more, "--policy", "strike", "--episodes", "2", "--lengths", "26:30"]
+                     + ["--seed", "4", "--quiet"])  # fmt: skip
+    assert rc == 0, err
+    with Recording.open(more) as r:
+        n_more, pixels = r.num_steps, r.column("pixels")
+    args = ["train", "pusht", rec, "-o", tmp_path / "ck", "--quiet", *TINY, "--mass-maps", "2", "--mass-keep", "1"]
+    args += ["--predictor-steps", "4", "--substep-hidden", "16"]
+    rc, _, err = cli([*args, "--predictor-data", more])
+    assert rc == 0, err
+    ck = load_checkpoint(tmp_path / "ck")
+    meta = ck.meta
+    assert meta["phase1b"]["train_frames"] == meta["train_frames"] + n_more and meta["phase1b"]["steps"] == 4
+    assert meta["phase1b"]["predictor_recordings"] == ["more"] and meta["predictor_recordings"] == ["more.h5"]
+    # the predictor-only frames are encoded as the encoder encodes them itself (mass features computed on the way)
+    enc = ck["encoder"]
+    direct = encode(enc, pixels).astype(np.float32)
+    assert np.allclose(_encode_recording(enc, more), direct, atol=1e-5)
+    assert np.allclose(encode(enc, pixels, features=constant_features(enc, pixels)), direct, atol=1e-5)
+    rc, _, err = cli([*args[:3], *args[5:], "-o", tmp_path / "k2", "--predictor-data", rec])
+    one_line_error(rc, err, "is given twice", command="train")
+    rc, _, err = cli([*args[:-4], "-o", tmp_path / "k3", "--predictor-minutes", "0", "--predictor-data", more])
+    one_line_error(rc, err, "predictor_data trains phase 1b", command="train")
     rc, _, err = cli(["train", "pusht", rec, "-o", tmp_path / "k", "--predictor-substeps", *TINY])
     one_line_error(rc, err, "predictor_substeps is a phase-1b predictor", command="train")
     rc, _, err = cli([*args[:4], tmp_path / "k", *args[5:], "--predictor-substeps", "--substep-hidden", "0"])
