@@ -245,13 +245,15 @@ def _predictor_only_columns(path) -> tuple[dict, object]:
     return cols, (convention, odd)
 
 
-def _encode_recording(encoder, path) -> np.ndarray:
-    """(N, D) float32 latents of every frame of one recording by ``encoder`` (its weight-free features
-    computed on the way, as for the training frames)."""
+def _encode_recording(encoder, path) -> tuple[np.ndarray, float]:
+    """(N, D) float32 latents of every frame of one recording by ``encoder``, and the CPU seconds of its
+    weight-free features (computed first, as for the training frames, and like theirs not counted as training)."""
     with Recording.open(path, require=("pixels",)) as rec:
         pixels = rec.column("pixels")
+    c0 = time.process_time()
     feats = constant_features(encoder, pixels) if getattr(encoder, "mass", None) is not None else None
-    return encode(encoder, pixels, features=feats).astype(np.float32)
+    feature_cpu = time.process_time() - c0
+    return encode(encoder, pixels, features=feats).astype(np.float32), feature_cpu
 
 
 def _episodes(cols: dict, episodes) -> dict:
@@ -422,17 +424,21 @@ def train_pusht_world_model(
             say(f"phase 1b: encoding {n_frames} training frames")
             try:
                 model.encoder.to(resolve_device(cfg.device))
-                latents = [encode(model.encoder, data["pixels"], features=feats).astype(np.float32)]
+                latents, extra_feature_cpu = [encode(model.encoder, data["pixels"], features=feats)], 0.0
                 for cols_x, _ in extra:  # one recording's pixels at a time, dropped once encoded
                     say(f"phase 1b: encoding {len(cols_x['action'])} frames of {cols_x['name']}")
-                    latents.append(_encode_recording(model.encoder, cols_x["path"]))
+                    z_x, f_cpu = _encode_recording(model.encoder, cols_x["path"])
+                    latents.append(z_x)
+                    extra_feature_cpu += f_cpu
             finally:
                 model.encoder.to("cpu")
-            latents = np.concatenate(latents) if len(latents) > 1 else latents[0]
-            enc_cpu = time.process_time() - c_1b
+            latents = np.concatenate(latents).astype(np.float32)
+            enc_cpu = time.process_time() - c_1b - extra_feature_cpu
             phase1b = fit_predictor(model, seg_1b, latents, cfg, progress=progress, say=say)
             phase1b.update(encode_cpu_seconds=enc_cpu, wall_seconds=time.perf_counter() - t_1b)
             phase1b.update(train_frames=len(latents), predictor_recordings=[c["name"] for c, _ in extra])
+            if extra:  # the mass maps of the predictor-only frames: weight-free, like the feature pass not counted
+                phase1b["extra_feature_cpu_seconds"] = extra_feature_cpu
             del latents
         # Phase 2: the proprio decoder h(s) on training frames, the encoder frozen
         t2 = time.perf_counter()

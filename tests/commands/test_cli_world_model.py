@@ -132,7 +132,9 @@ def test_predictor_data_trains_phase_1b_on_more_frames_than_phase_1(rec, tmp_pat
     # the predictor-only frames are encoded as the encoder encodes them itself (mass features computed on the way)
     enc = ck["encoder"]
     direct = encode(enc, pixels).astype(np.float32)
-    assert np.allclose(_encode_recording(enc, more), direct, atol=1e-5)
+    z_more, feature_cpu = _encode_recording(enc, more)
+    assert np.allclose(z_more, direct, atol=1e-5) and feature_cpu > 0
+    assert meta["phase1b"]["extra_feature_cpu_seconds"] > 0 and meta["phase1b"]["encode_cpu_seconds"] > 0
     assert np.allclose(encode(enc, pixels, features=constant_features(enc, pixels)), direct, atol=1e-5)
     rc, _, err = cli([*args[:3], *args[5:], "-o", tmp_path / "k2", "--predictor-data", rec])
     one_line_error(rc, err, "is given twice", command="train")
