@@ -365,10 +365,11 @@ def run_pusht(args) -> int:
             raise JlawError(f"-o {out} is the input recording {recording}; give a checkpoint directory")
         if not recording.is_file():
             raise JlawError(f"no recording {recording}")
-    for i, a in enumerate(inputs):  # a recording given twice would count its frames twice (or score on them)
-        for b in inputs[i + 1 :]:
+    trained = [Path(r) for r in (*args.recordings, *args.predictor_data)]
+    for i, a in enumerate(trained):  # a recording given twice would train on its frames twice
+        for b in trained[i + 1 :]:
             if os.path.samefile(a, b):
-                raise JlawError(f"{b} is given twice (training, --val and --predictor-data recordings must differ)")
+                raise JlawError(f"{b} is given twice (the training and --predictor-data recordings must differ)")
     if out.exists() and not args.force:
         raise JlawError(f"{out} exists; pass --force to replace it")
     from jlaw_gtsam.models.checkpoint import is_checkpoint_dir
