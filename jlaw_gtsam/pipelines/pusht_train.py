@@ -212,30 +212,15 @@ def train_pusht(
     return info
 
 
-def _load_columns(path, require=("pixels", "action", "proprio")) -> tuple[dict, object]:
+def _load_columns(path, require=("pixels", "action", "proprio"), pixels: bool = True) -> tuple[dict, object]:
     """Every episode of a recording as flat arrays (pixels, action, proprio, state or None, ep_len); the
-    recording's action convention."""
+    recording's action convention. ``pixels=False`` (a phase-1b-only recording, encoded later one at a time by
+    `_encode_recording`): neither pixels nor proprio are read."""
     with Recording.open(path, require=require) as rec:
         convention = recording_convention(rec)
         odd = contradiction(rec, convention)
         cols = {
-            "pixels": rec.column("pixels"),
-            "action": np.nan_to_num(rec.column("action").astype(np.float32)),
-            "proprio": rec.column("proprio").astype(np.float32),
-            "state": rec.column("state").astype(np.float64) if "state" in rec.columns else None,
-            "ep_len": np.asarray(rec.ep_len, dtype=np.int64),
-            "name": Path(path).stem,
-        }
-    return cols, (convention, odd)
-
-
-def _predictor_only_columns(path) -> tuple[dict, object]:
-    """A phase-1b-only recording's actions, states and episode lengths, without its pixels (read later, one
-    recording at a time, by `_encode_recording`); its action convention."""
-    with Recording.open(path, require=("pixels", "action")) as rec:
-        convention = recording_convention(rec)
-        odd = contradiction(rec, convention)
-        cols = {
+            **({"pixels": rec.column("pixels"), "proprio": rec.column("proprio").astype(np.float32)} if pixels else {}),
             "action": np.nan_to_num(rec.column("action").astype(np.float32)),
             "state": rec.column("state").astype(np.float64) if "state" in rec.columns else None,
             "ep_len": np.asarray(rec.ep_len, dtype=np.int64),
@@ -338,7 +323,7 @@ def train_pusht_world_model(
             if odd:
                 warn(odd)
             val_sets.append(held)
-        extra = [_predictor_only_columns(path) for path in predictor_data]  # no pixels yet: read after phase 1
+        extra = [_load_columns(p, require=("pixels", "action"), pixels=False) for p in predictor_data]  # after phase 1
         for cols_x, (convention_x, odd) in extra:
             if odd:
                 warn(odd)
