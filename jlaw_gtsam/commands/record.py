@@ -38,7 +38,7 @@ def register(sub) -> None:
         "--policy",
         metavar="MIX",
         help="a mixture of policy families, e.g. contact:0.45,wander:0.25,scripted:0.30 (families: "
-        "contact, strike, wander, scripted, goal, jab, spline; jlaw_gtsam.data.policies): each episode "
+        "contact, strike, lunge, wander, scripted, goal, jab, spline; jlaw_gtsam.data.policies): each episode "
         "draws its family by weight; its length, reset seed and policy seed come from --seed. Default: "
         "the scripted pusher of the description with --steps steps per episode",
     )

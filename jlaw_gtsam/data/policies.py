@@ -11,6 +11,7 @@ Families (``FAMILIES``):
   behind it and pushes through it in a random direction (within 70 deg of the inward normal), at a random
   speed, for a random length; sometimes chains pushes without backing off.
 - ``strike``   Striker: ContactPusher's pushes with a longer run-up at 15-45 px a step (fast contacts).
+- ``lunge``    Lunger: the same pushes from a long run-up at 20-60 px a step (the agent at top speed on contact).
 - ``wander``   Wanderer: an Ornstein-Uhlenbeck target with random fast / slow regimes, mixed with
   random-waypoint legs (half of them aimed at the block): bumps the block, revisits places.
 - ``scripted`` the package's ScriptedPusher (push / orbit / push back / orbit) with per-episode speeds.
@@ -184,6 +185,25 @@ class Striker(ContactPusher):
             chain=0.5,
             noise=noise,
             standoff=(20.0, 80.0),
+        )
+
+
+class Lunger(ContactPusher):
+    """ContactPusher's geometry with a long run-up (55-175 px behind the contact) and the fastest pushes (20-60 px
+    a step): the agent reaches its top speed before it hits, so the block leaves faster than ``strike`` (whose
+    short run-up lets the agent lag its target) makes it; the top of the speed range the physics allows, so
+    that a fast contact of a new policy lies inside the training data rather than beyond it.
+    """
+
+    def __init__(self, seed: int = 0, noise: float = 1.0):
+        super().__init__(
+            seed,
+            approach_speed=(10.0, 40.0),
+            push_speed=(20.0, 60.0),
+            push_len=(30.0, 120.0),
+            chain=0.3,
+            noise=noise,
+            standoff=(40.0, 160.0),
         )
 
 
@@ -364,6 +384,7 @@ class SplineTeleop(_Queued):
 FAMILIES = {
     "contact": ContactPusher,
     "strike": Striker,
+    "lunge": Lunger,
     "wander": Wanderer,
     "scripted": VariedScripted,
     "goal": GoalPusher,
@@ -451,6 +472,7 @@ __all__ = [
     "plan_episodes",
     "ContactPusher",
     "Striker",
+    "Lunger",
     "Wanderer",
     "VariedScripted",
     "GoalPusher",

@@ -95,6 +95,17 @@ def test_strike_pushes_the_block_faster_and_more_often_than_contact(tmp_path):
     assert np.percentile(block_s[moving_s], 90) > 1.2 * np.percentile(block_c[moving_c], 90)
 
 
+def test_lunge_reaches_higher_agent_and_block_speeds_than_strike(tmp_path):
+    kw = dict(episodes=8, seed=5, obs_type="state", progress=False, lengths=(150, 150))
+    record_pusht(tmp_path / "strike.h5", policy="strike", **kw)
+    record_pusht(tmp_path / "lunge.h5", policy="lunge", **kw)
+    (agent_s, block_s), (agent_l, block_l) = _speeds(tmp_path / "strike.h5"), _speeds(tmp_path / "lunge.h5")
+    assert np.percentile(agent_l, 99) > 1.1 * np.percentile(agent_s, 99)
+    moving_l = block_l > 1.0
+    assert moving_l.mean() > 0.2  # it does hit the block
+    assert np.percentile(block_l[moving_l], 99) > np.percentile(block_s[block_s > 1.0], 99)
+
+
 def test_the_record_help_names_every_family(capsys):
     from jlaw_gtsam.cli import main
 
