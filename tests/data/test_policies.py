@@ -84,11 +84,15 @@ def _speeds(path):
     return agent, block
 
 
+def _recorded_speeds(tmp_path, policy, kw):
+    """`_speeds` of a fresh state-only recording of ``policy`` (``kw``: record_pusht's other arguments)."""
+    record_pusht(tmp_path / f"{policy}.h5", policy=policy, **kw)
+    return _speeds(tmp_path / f"{policy}.h5")
+
+
 def test_strike_pushes_the_block_faster_and_more_often_than_contact(tmp_path):
     kw = dict(episodes=6, seed=4, obs_type="state", progress=False, lengths=(150, 150))
-    record_pusht(tmp_path / "contact.h5", policy="contact", **kw)
-    record_pusht(tmp_path / "strike.h5", policy="strike", **kw)
-    (agent_c, block_c), (agent_s, block_s) = _speeds(tmp_path / "contact.h5"), _speeds(tmp_path / "strike.h5")
+    (agent_c, block_c), (agent_s, block_s) = (_recorded_speeds(tmp_path, p, kw) for p in ("contact", "strike"))
     assert np.percentile(agent_s, 90) > 1.2 * np.percentile(agent_c, 90)
     moving_c, moving_s = block_c > 1.0, block_s > 1.0
     assert moving_s.mean() > 0.3  # it does hit the block
@@ -97,9 +101,7 @@ def test_strike_pushes_the_block_faster_and_more_often_than_contact(tmp_path):
 
 def test_lunge_reaches_higher_agent_and_block_speeds_than_strike(tmp_path):
     kw = dict(episodes=8, seed=5, obs_type="state", progress=False, lengths=(150, 150))
-    record_pusht(tmp_path / "strike.h5", policy="strike", **kw)
-    record_pusht(tmp_path / "lunge.h5", policy="lunge", **kw)
-    (agent_s, block_s), (agent_l, block_l) = _speeds(tmp_path / "strike.h5"), _speeds(tmp_path / "lunge.h5")
+    (agent_s, block_s), (agent_l, block_l) = (_recorded_speeds(tmp_path, p, kw) for p in ("strike", "lunge"))
     assert np.percentile(agent_l, 99) > 1.1 * np.percentile(agent_s, 99)
     moving_l = block_l > 1.0
     assert moving_l.mean() > 0.2  # it does hit the block
