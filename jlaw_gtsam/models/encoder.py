@@ -493,10 +493,15 @@ class ColourMassMaps(nn.Module):
 
     def weights(self, x: torch.Tensor) -> torch.Tensor:
         """(B, M, H, W) class weights of every pixel (they sum to 1 over the M classes)."""
+        return self._weights_last(x).permute(0, 3, 1, 2)
+
+    def _weights_last(self, x: torch.Tensor) -> torch.Tensor:
+        """`weights` as (B, H, W, M). Why channels last: a merged slot's map is then one (M, S) product a pixel;
+        the einsum over (B, M, H, W) it replaces made the once-per-frame feature pass ~20 % slower."""
         c = self.centres.to(x.dtype)
-        # -|x - c|^2 = 2 x.c - |c|^2 - |x|^2, and |x|^2 is the same for every class: a 1x1 convolution
-        logits = F.conv2d(x, (2.0 / self.temperature) * c[:, :, None, None], -(c * c).sum(1) / self.temperature)
-        return torch.softmax(logits, dim=1)
+        # -|x - c|^2 = 2 x.c - |c|^2 - |x|^2, and |x|^2 is the same for every class: one (3, M) product a pixel
+        logits = torch.matmul(x.permute(0, 2, 3, 1), (2.0 / self.temperature) * c.T) - (c * c).sum(1) / self.temperature
+        return torch.softmax(logits, dim=-1)
 
     def moments(self, x: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
         """Un-standardised `mass_moments` of the maps ``index`` (default: all)."""
@@ -515,9 +520,8 @@ class ColourMassMaps(nn.Module):
 
     def slot_moments(self, x: torch.Tensor) -> torch.Tensor:
         """Un-standardised `mass_moments` of each slot's map (with ``merge``, the sum of its classes' maps)."""
-        if not self.merge:
-            return self.moments(x, self.keep_index)
-        w = torch.einsum("bmhw,sm->bshw", self.weights(x), self.members.to(x.dtype))
+        w = self._weights_last(x)  # (B, H, W, M): a slot's map is one class's, or a sum of classes' with merge
+        w = (w @ self.members.T.to(x.dtype) if self.merge else w[..., self.keep_index]).permute(0, 3, 1, 2)
         return mass_moments(w / (w.sum((2, 3), keepdim=True) + 1e-6), self.scale)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

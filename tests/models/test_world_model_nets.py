@@ -378,3 +378,31 @@ def test_colour_mass_maps_give_one_object_one_slot():
     skip.fit(x, seed=0)
     assert "members" not in skip.state_dict() and skip.slot_used.tolist() == [1.0, 1.0, 0.0]
     assert {rgb[int(i)] for i in skip.keep_index[:2]} == {(143, 163, 184), (65, 105, 225)}
+
+
+@pytest.mark.parametrize("merge", [False, True])
+def test_colour_mass_map_slots_are_the_softmax_class_weights_written_out(merge):
+    """Each pixel's class weights softmax_k(-|x - c_k|^2 / T), summed over a slot's classes (one class without
+    merge) and normalised over the image, in numpy against the module's batched channels-last path."""
+    from jlaw_gtsam.models.encoder import ColourMassMaps, mass_moments
+
+    rng = np.random.default_rng(3)
+    mm = ColourMassMaps(5, keep=2, merge=merge, temperature=0.3)
+    mm.centres.copy_(torch.from_numpy(rng.normal(size=(5, 3))).float())
+    groups = [[1, 3], [4]] if merge else [[2], [0]]
+    if merge:
+        mm.members.zero_()
+        for s, g in enumerate(groups):
+            mm.members[s, g] = 1.0
+    else:
+        mm.keep_index.copy_(torch.tensor([g[0] for g in groups]))
+    x = rng.normal(size=(3, 3, 7, 9))
+    d2 = ((x[:, None] - mm.centres.double().numpy()[None, :, :, None, None]) ** 2).sum(2)  # (B, M, H, W)
+    w = np.exp(-(d2 - d2.min(1, keepdims=True)) / 0.3)
+    w /= w.sum(1, keepdims=True)
+    slot = np.stack([w[:, g].sum(1) for g in groups], 1)
+    want = mass_moments(torch.from_numpy(slot / (slot.sum((2, 3), keepdims=True) + 1e-6)), mm.scale).numpy()
+    with torch.no_grad():
+        got = mm.slot_moments(torch.from_numpy(x).float()).double().numpy()
+        np.testing.assert_allclose(mm.weights(torch.from_numpy(x).float()).double().numpy(), w, atol=1e-5)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
