@@ -39,6 +39,7 @@ KEYPOINT_DEFAULTS = {
     "predictor_starts": "first",
     "predictor_substeps": None,  # whenever phase 1b runs
     "substep_hidden": 256,
+    "encode_threads": None,  # --threads
 }
 K = KEYPOINT_DEFAULTS
 
@@ -246,6 +247,14 @@ def register(sub) -> None:
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
     q.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     q.add_argument(
+        "--encode-threads",
+        type=int,
+        default=K["encode_threads"],
+        help="keypoint: torch threads of the passes that train nothing (the mass-map features, phase 1b's "
+        "encoding of every frame); default --threads. More shorten them in wall time and give the same latents; "
+        "the training budgets count CPU time, which extra threads waste on small products, so --threads stays 1",
+    )
+    q.add_argument(
         "--device",
         default="auto",
         help="auto (cuda when torch sees one), cpu or cuda (default auto); keypoint: phases 1 and 1b train there "
@@ -333,6 +342,8 @@ def run_pusht(args) -> int:
             raise JlawError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
     if args.steps is not None and args.steps < 1:
         raise JlawError(f"--steps must be at least 1, got {args.steps}")
+    if args.encode_threads is not None and args.encode_threads < 1:
+        raise JlawError(f"--encode-threads must be at least 1, got {args.encode_threads}")
     if args.batch_size is not None and args.batch_size < 2:
         raise JlawError(f"--batch-size must be at least 2, got {args.batch_size}")
     image_size = args.image_size if args.image_size is not None else (96 if keypoint else 64)
@@ -409,6 +420,7 @@ def run_pusht(args) -> int:
             decoder_steps=args.decoder_steps,
             split_seed=args.split_seed,
             threads=args.threads,
+            encode_threads=args.encode_threads,
             plot=args.plot,
             progress=not args.quiet,
             say=say,

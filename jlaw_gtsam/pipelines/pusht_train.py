@@ -241,6 +241,20 @@ def _encode_recording(encoder, path) -> tuple[np.ndarray, float]:
     return encode(encoder, pixels, features=feats).astype(np.float32), feature_cpu
 
 
+class _threads:
+    """Torch on ``n`` threads inside the block, on ``after`` once it ends (reusable; a failure restores too)."""
+
+    def __init__(self, n: int, after: int):
+        self.n, self.after = n, after
+
+    def __enter__(self):
+        torch.set_num_threads(self.n)
+
+    def __exit__(self, *exc):
+        torch.set_num_threads(self.after)
+        return False
+
+
 def _episodes(cols: dict, episodes) -> dict:
     """The rows of ``episodes`` (indices) of flat columns, as flat columns."""
     ep_len = cols["ep_len"]
@@ -271,6 +285,7 @@ def train_pusht_world_model(
     decoder_steps: int = 1500,
     split_seed: int = 0,
     threads: int = 1,
+    encode_threads: int | None = None,
     plot: str | None = None,
     progress: bool = True,
     say: Callable[[str], None] | None = None,
@@ -286,7 +301,11 @@ def train_pusht_world_model(
     validation, and when a recording's action convention contradicts its values. ``predictor_data``: more
     recordings whose every episode trains phase 1b only, beside the training recordings' frames: after phase 1
     each is encoded by the frozen encoder on its own and its pixels dropped, so phase 1b can see several times
-    the frames phase 1 holds in memory (docs/world_model.md, "The data curve").
+    the frames phase 1 holds in memory (docs/world_model.md, "The data curve"). ``encode_threads`` (default
+    ``threads``): torch threads of the passes that train nothing (the mass-map features, phase 1b's encoding of
+    every frame, phase 2's targets): on this 2-core machine 2 threads encode at 2.4 wall-ms a frame against
+    3.7-4.8 on one, with the same latents, while training stays on ``threads`` (its budgets count CPU time,
+    summed over the threads).
     """
     from jlaw_gtsam.eval.world_model import evaluate_world_model
 
@@ -297,6 +316,7 @@ def train_pusht_world_model(
         raise JlawError("no training recording")
     old_threads = torch.get_num_threads()
     torch.set_num_threads(int(threads))
+    inference = _threads(int(threads if encode_threads is None else encode_threads), int(threads))
     torch.set_flush_denormal(True)  # as the research runs did; process-wide, so switched off again below
     try:
         t_load = time.perf_counter()
@@ -364,7 +384,8 @@ def train_pusht_world_model(
         feats, cache_s = None, 0.0
         if getattr(model.encoder, "mass", None) is not None:  # weight-free: once per frame, not every step
             t_cache = time.perf_counter()
-            feats = constant_features(model.encoder, data["pixels"])
+            with inference:
+                feats = constant_features(model.encoder, data["pixels"])
             cache_s = time.perf_counter() - t_cache
             say(f"mass-map features of {len(feats)} frames computed once in {cache_s:.0f} s")
         seg = Segments(
@@ -409,12 +430,13 @@ def train_pusht_world_model(
             say(f"phase 1b: encoding {n_frames} training frames")
             try:
                 model.encoder.to(resolve_device(cfg.device))
-                latents, extra_feature_cpu = [encode(model.encoder, data["pixels"], features=feats)], 0.0
-                for cols_x, _ in extra:  # one recording's pixels at a time, dropped once encoded
-                    say(f"phase 1b: encoding {len(cols_x['action'])} frames of {cols_x['name']}")
-                    z_x, f_cpu = _encode_recording(model.encoder, cols_x["path"])
-                    latents.append(z_x)
-                    extra_feature_cpu += f_cpu
+                with inference:
+                    latents, extra_feature_cpu = [encode(model.encoder, data["pixels"], features=feats)], 0.0
+                    for cols_x, _ in extra:  # one recording's pixels at a time, dropped once encoded
+                        say(f"phase 1b: encoding {len(cols_x['action'])} frames of {cols_x['name']}")
+                        z_x, f_cpu = _encode_recording(model.encoder, cols_x["path"])
+                        latents.append(z_x)
+                        extra_feature_cpu += f_cpu
             finally:
                 model.encoder.to("cpu")
             latents = np.concatenate(latents).astype(np.float32)
@@ -431,7 +453,8 @@ def train_pusht_world_model(
         if decoder_steps > 0:
             rows = np.random.default_rng(1).choice(n_frames, size=min(n_frames, DECODER_FRAMES), replace=False)
             rows.sort()
-            z = encode(model.encoder, data["pixels"][rows], features=None if feats is None else feats[rows])
+            with inference:
+                z = encode(model.encoder, data["pixels"][rows], features=None if feats is None else feats[rows])
             r = train_decoder(None, data["proprio"][rows], targets=z, steps=decoder_steps, progress=False, seed=0)
             dec = r.model.eval()
             dec_info = {"decoder_val_mse": r.final.get("val_mse"), "decoder_target_var": r.final.get("target_var")}

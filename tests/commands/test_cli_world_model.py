@@ -146,6 +146,39 @@ def test_predictor_data_trains_phase_1b_on_more_frames_than_phase_1(rec, tmp_pat
     one_line_error(rc, err, "substep_hidden must be an integer >= 1", command="train")
 
 
+def test_encode_threads_run_the_passes_that_train_nothing_and_change_no_weight(rec, tmp_path, monkeypatch):
+    """--encode-threads 2: the mass-map features and every encoding (phase 1b's, phase 2's targets) run on 2
+    torch threads, phases 1 and 1b train on --threads 1, and the checkpoint is the one --threads 1 alone writes."""
+    import jlaw_gtsam.pipelines.pusht_train as pt
+
+    train = tmp_path / "train.h5"  # a copy: a --predictor-data recording may not also be a training one
+    train.write_bytes(rec.read_bytes())
+    args = ["train", "pusht", train, "--quiet", *TINY, "--mass-maps", "2", "--mass-keep", "1", "--seed", "5"]
+    args += ["--predictor-steps", "3", "--substep-hidden", "16", "--predictor-data", rec]
+    rc, _, err = cli([*args, "-o", tmp_path / "one"])
+    assert rc == 0, err
+    seen: list[tuple[str, int]] = []
+    for name in ("encode", "constant_features", "train_world_model", "fit_predictor", "train_decoder"):
+
+        def spy(*a, _orig=getattr(pt, name), _name=name, **k):
+            seen.append((_name, torch.get_num_threads()))
+            return _orig(*a, **k)
+
+        monkeypatch.setattr(pt, name, spy)
+    before = torch.get_num_threads()
+    rc, _, err = cli([*args, "-o", tmp_path / "two", "--encode-threads", "2"])
+    assert rc == 0, err
+    assert torch.get_num_threads() == before
+    assert {n for n, t in seen if t == 2} == {"encode", "constant_features"}
+    assert {n for n, t in seen if t == 1} == {"train_world_model", "fit_predictor", "train_decoder"}
+    one, two = load_checkpoint(tmp_path / "one"), load_checkpoint(tmp_path / "two")
+    for part in ("encoder", "predictor", "decoder"):
+        a, b = one[part].state_dict(), two[part].state_dict()
+        assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], atol=1e-6) for k in a), part
+    rc, _, err = cli([*args, "-o", tmp_path / "bad", "--encode-threads", "0"])
+    one_line_error(rc, err, "--encode-threads must be at least 1", command="train")
+
+
 def test_train_with_mass_maps_writes_an_encoder_that_loads_with_them(rec, tmp_path):
     from jlaw_gtsam.models import load_world_model
 

@@ -34,8 +34,15 @@ def test_table1_quick_rows_and_ordering(data):
     assert r["config"]["obs_cauchy"] == 1.0
 
 
-def test_table3_quick_rows(data):
-    r = pusht_table3.run(True, 0, data=data)
+@pytest.fixture(scope="module")
+def few():
+    """Fewer windows than `data`: Table III solves every validation window once per grid point of three loop
+    kernels and the coupling weights (158 learned-factor solves at 3 test / 2 validation windows, ~6 CPU-min)."""
+    return prepare(True, 0, max_test=3, max_val=2)
+
+
+def test_table3_quick_rows(few):
+    r = pusht_table3.run(True, 0, data=few)
     got = [(x["setting"], x["method"]) for x in r["rows"]]
     want = [("Masked", m) for m in pusht_table3.MASKED + pusht_table3.ABLATION]
     assert got == want + [("Outage", m) for m in pusht_table3.OUTAGE_METHODS]
