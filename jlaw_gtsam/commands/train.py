@@ -251,8 +251,8 @@ def register(sub) -> None:
         type=int,
         default=K["encode_threads"],
         help="keypoint: torch threads of the passes that train nothing (the mass-map features, phase 1b's "
-        "encoding of every frame); default --threads. More shorten them in wall time and give the same latents; "
-        "the training budgets count CPU time, which extra threads waste on small products, so --threads stays 1",
+        "encoding of every frame, phase 2's targets); default --threads. More shorten them in wall time and give "
+        "the same latents; training stays on --threads, since its budgets count CPU time summed over threads",
     )
     q.add_argument(
         "--device",

@@ -503,14 +503,6 @@ class ColourMassMaps(nn.Module):
         logits = torch.matmul(x.permute(0, 2, 3, 1), (2.0 / self.temperature) * c.T) - (c * c).sum(1) / self.temperature
         return torch.softmax(logits, dim=-1)
 
-    def moments(self, x: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
-        """Un-standardised `mass_moments` of the maps ``index`` (default: all)."""
-        w = self.weights(x)
-        if index is not None:
-            w = w[:, index]
-        p = w / (w.sum((2, 3), keepdim=True) + 1e-6)
-        return mass_moments(p, self.scale)
-
     def slot_classes(self) -> list[list[int]]:
         """The colour classes of each used slot (one each without ``merge``)."""
         used = [i for i, u in enumerate(self.slot_used.tolist()) if u]

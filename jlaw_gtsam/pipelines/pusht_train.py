@@ -28,7 +28,7 @@ from jlaw_gtsam.models.world_model import build_world_model
 from jlaw_gtsam.pipelines.places import loop_pairs
 from jlaw_gtsam.pipelines.pusht import WINDOW_LENGTH, make_windows
 from jlaw_gtsam.training.decoder import train_decoder
-from jlaw_gtsam.training.jepa import TrainConfig, evaluate_jepa, resolve_device, train_jepa
+from jlaw_gtsam.training.jepa import TrainConfig, evaluate_jepa, resolve_device, torch_threads, train_jepa
 from jlaw_gtsam.training.recipe import (
     RecipeConfig,
     Segments,
@@ -241,20 +241,6 @@ def _encode_recording(encoder, path) -> tuple[np.ndarray, float]:
     return encode(encoder, pixels, features=feats).astype(np.float32), feature_cpu
 
 
-class _threads:
-    """Torch on ``n`` threads inside the block, on ``after`` once it ends (reusable; a failure restores too)."""
-
-    def __init__(self, n: int, after: int):
-        self.n, self.after = n, after
-
-    def __enter__(self):
-        torch.set_num_threads(self.n)
-
-    def __exit__(self, *exc):
-        torch.set_num_threads(self.after)
-        return False
-
-
 def _episodes(cols: dict, episodes) -> dict:
     """The rows of ``episodes`` (indices) of flat columns, as flat columns."""
     ep_len = cols["ep_len"]
@@ -316,7 +302,7 @@ def train_pusht_world_model(
         raise JlawError("no training recording")
     old_threads = torch.get_num_threads()
     torch.set_num_threads(int(threads))
-    inference = _threads(int(threads if encode_threads is None else encode_threads), int(threads))
+    inference = int(threads if encode_threads is None else encode_threads)  # the passes that train nothing
     torch.set_flush_denormal(True)  # as the research runs did; process-wide, so switched off again below
     try:
         t_load = time.perf_counter()
@@ -384,7 +370,7 @@ def train_pusht_world_model(
         feats, cache_s = None, 0.0
         if getattr(model.encoder, "mass", None) is not None:  # weight-free: once per frame, not every step
             t_cache = time.perf_counter()
-            with inference:
+            with torch_threads(inference):
                 feats = constant_features(model.encoder, data["pixels"])
             cache_s = time.perf_counter() - t_cache
             say(f"mass-map features of {len(feats)} frames computed once in {cache_s:.0f} s")
@@ -430,7 +416,7 @@ def train_pusht_world_model(
             say(f"phase 1b: encoding {n_frames} training frames")
             try:
                 model.encoder.to(resolve_device(cfg.device))
-                with inference:
+                with torch_threads(inference):
                     latents, extra_feature_cpu = [encode(model.encoder, data["pixels"], features=feats)], 0.0
                     for cols_x, _ in extra:  # one recording's pixels at a time, dropped once encoded
                         say(f"phase 1b: encoding {len(cols_x['action'])} frames of {cols_x['name']}")
@@ -453,7 +439,7 @@ def train_pusht_world_model(
         if decoder_steps > 0:
             rows = np.random.default_rng(1).choice(n_frames, size=min(n_frames, DECODER_FRAMES), replace=False)
             rows.sort()
-            with inference:
+            with torch_threads(inference):
                 z = encode(model.encoder, data["pixels"][rows], features=None if feats is None else feats[rows])
             r = train_decoder(None, data["proprio"][rows], targets=z, steps=decoder_steps, progress=False, seed=0)
             dec = r.model.eval()

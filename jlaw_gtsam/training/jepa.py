@@ -369,12 +369,13 @@ def train_jepa(
     if history > model.history:
         raise JlawError(f"history {history} exceeds the predictor's {model.history}")
     device = resolve_device(cfg.device)
-    with _threads(cfg.num_threads):
+    with torch_threads(cfg.num_threads):
         return _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, cfg, history, device)
 
 
-class _threads:
-    """Set torch's CPU thread count for a block (tiny models run faster on one thread on a busy machine)."""
+class torch_threads:
+    """Set torch's CPU thread count for a block, back to the caller's after it (tiny models run faster on one
+    thread on a busy machine; inference passes faster on more); ``n`` falsy: leave it."""
 
     def __init__(self, n):
         self.n, self.old = n, None
@@ -526,4 +527,13 @@ def _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, 
     return TrainResult(model, hist, final, asdict(cfg))
 
 
-__all__ = ["TrainConfig", "TrainResult", "train_jepa", "evaluate_jepa", "jepa_losses", "resolve_device", "progress_bar"]
+__all__ = [
+    "torch_threads",
+    "TrainConfig",
+    "TrainResult",
+    "train_jepa",
+    "evaluate_jepa",
+    "jepa_losses",
+    "resolve_device",
+    "progress_bar",
+]
