@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.experiments import EXPERIMENTS
-from jlaw_gtsam.experiments.doctables import BLOCK, RENDERERS, blocks, update_docs, verdict
+from jlaw_gtsam.experiments.doctables import BLOCK, blocks, eval_model_targets, renderer, update_docs, verdict
 
 ROOT = Path(__file__).resolve().parents[1]
 #: docs whose result tables must all be generated
@@ -34,7 +35,8 @@ def test_every_experiment_has_committed_results_and_a_table():
         for ext in ("json", "md"):
             assert (ROOT / "docs" / "results" / f"{name}.{ext}").is_file(), f"docs/results/{name}.{ext} missing"
         assert any(k.startswith(name + ":") for k in keys), f"no docs table from {name}"
-    assert keys <= set(RENDERERS)
+    for key in keys:
+        renderer(key)  # raises for a table nothing renders
 
 
 def test_a_changed_number_is_detected(tmp_path):
@@ -71,3 +73,23 @@ def test_verdict_materiality_follows_the_papers_own_effect():
     # the paper's effect is 0.6 % of its values: a 0.5 % effect of the opposite sign is not "immaterial"
     assert verdict(+0.006, -0.004, -0.0045, -0.0036, scale=0.7, paper_rel=0.006 / 0.945).startswith("does not")
     assert verdict(-0.012, -1e-7, -2e-7, -1e-8, scale=0.19, paper_rel=-0.012 / 1.407).startswith("no material")
+
+
+def test_eval_model_table_bolds_exactly_the_met_targets_and_names_the_recordings():
+    good = {"recording": "a/goal.h5", "checkpoint": "x/ck", "one_step_ratio": 0.05, "rollout_ratio_16": 0.0999}
+    good |= {"probe_r2_agent_xy": 0.95, "probe_r2_block_xy": 0.9, "block_after_16": 0.7, "decoder_r2": 0.5}
+    bad = good | {"recording": "jab.h5", "rollout_ratio_16": 0.1001, "probe_r2_block_xy": 0.89}
+    text = eval_model_targets([good, bad])
+    lines = text.splitlines()
+    assert lines[0] == "| metric | goal | jab | target |"
+    row = {ln.split(" | ")[0].lstrip("| "): ln.split(" | ")[1:] for ln in lines[2:] if ln.startswith("|")}
+    assert row["16-step rollout / hold-first"] == ["**0.0999**", "0.1001", "<= 0.1 |"]
+    assert row["probe R² block xy"] == ["**0.900**", "0.890", ">= 0.9 |"]  # the bound itself meets a target
+    assert row["block xy after 16 steps / hold, where it moved"][:2] == ["**0.700**", "**0.700**"]
+    assert row["h(s) proprio decoder R²"] == ["0.500", "0.500", "(reported) |"]
+    assert "probe R² block angle (cos, sin)" not in row  # no result has it
+    assert "Target cells met (bold): 8 of 10, the agent and block probes counted apart. Checkpoint `ck`." in text
+    with pytest.raises(JlawError, match="eval-model --json"):
+        eval_model_targets({"rows": []})
+    with pytest.raises(JlawError, match="unknown table"):
+        renderer("world-model/x:nothing")

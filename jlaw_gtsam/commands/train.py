@@ -13,7 +13,7 @@ from jlaw_gtsam.core.errors import JlawError
 #: the options only the keypoint recipe has, with their defaults (`--encoder cnn` refuses any other value); the
 #: defaults are `RecipeConfig()` / `KEYPOINT_ENCODER`'s, which made the shipped checkpoint (a test checks)
 KEYPOINT_DEFAULTS = {
-    "minutes": None,  # 25 unless --steps is given
+    "minutes": None,  # 10 unless --steps is given
     "val": [],
     "predictor_data": [],
     "plot": None,
@@ -30,10 +30,10 @@ KEYPOINT_DEFAULTS = {
     "lr": 1e-3,
     "push_weight": 1.0,
     "eval_every": 300.0,
-    "predictor_minutes": None,  # 1.2 x --minutes, none with --steps
+    "predictor_minutes": None,  # 4.95 x --minutes, none with --steps
     "predictor_steps": None,  # instead of --predictor-minutes
     "predictor_batch": 128,
-    "predictor_lr": 3e-4,
+    "predictor_lr": 1e-3,
     "predictor_rollout": None,  # --rollout (x --frameskip raw steps with --predictor-substeps)
     "predictor_long_weight": 1.0,
     "predictor_starts": "first",
@@ -56,15 +56,17 @@ def register(sub) -> None:
         "pusht",
         help="PushT: JEPA encoder + predictor (Phase 1), then the proprio decoder h(s_t) (Phase 2)",
         description="Default (--encoder keypoint): the world-model recipe of docs/pusht.md ('World model'), "
-        "which made the shipped checkpoint. A keypoint encoder at 96 px (16 sharp + 16 soft soft-argmax "
+        "whose settings made the shipped checkpoint (its phase 1b ran on 20 more recordings, --predictor-data, and "
+        "in a second process: docs/world_model.md). A keypoint encoder at 96 px (16 sharp + 16 soft soft-argmax "
         "heatmaps, split heads, D = 64) and a residual MLP predictor (3 x 512, no pull to identity) on frames "
         "--frameskip raw steps apart (the predictor sees the 5 raw actions concatenated, 10 inputs), trained on "
         "batches of --batch-size segments of --seg-len frames with the mean MSE of 1..--rollout-step open-loop "
         "rollouts + --sigreg x SIGReg (per latent part, pooled and per step), AdamW lr --lr (warm-up 100 steps, "
         "cosine to 5 %), for --minutes of CPU time (torch on --threads threads; or --steps); phase 1b then trains "
         "a fresh raw-step predictor alone for --predictor-minutes on the frozen encoder's latents of every "
-        "training frame (batches of --predictor-batch segments rolled out --rollout x --frameskip raw steps from "
-        "their first frame), and the checkpoint composes it over the model step's raw actions. The encoder's "
+        "training and --predictor-data frame (batches of --predictor-batch segments rolled out --rollout x "
+        "--frameskip raw steps from their first frame), and the checkpoint composes it over the model step's "
+        "raw actions. The encoder's "
         "latent also carries 16 colour mass maps (--mass-maps), whose moments give the block's angle. Every "
         "--eval-every CPU seconds the model is scored on the first --val recording (jlaw eval-model's "
         "metrics; not counted in the budget), at the end on all of them; without --val the split's val "
@@ -85,7 +87,7 @@ def register(sub) -> None:
     q.add_argument(
         "--minutes",
         type=float,
-        help="keypoint: training budget in CPU minutes of this process (default 25 unless --steps is given)",
+        help="keypoint: training budget in CPU minutes of this process (default 10 unless --steps is given)",
     )
     q.add_argument("--steps", type=int, help="optimisation steps (keypoint: instead of --minutes; cnn: default 1500)")
     q.add_argument(
@@ -186,8 +188,8 @@ def register(sub) -> None:
         "--predictor-minutes",
         type=float,
         help="keypoint: phase 1b, CPU minutes of training the predictor alone on the frozen encoder's latents of "
-        "every training frame (encoding them first costs about 0.7 CPU-ms a frame; default 1.2 x --minutes, 30 of "
-        "the default 25, and none with --steps; 0: none)",
+        "every training frame (encoding them first costs about 0.7 CPU-ms a frame; default 4.95 x --minutes, 49.5 of "
+        "the default 10, and none with --steps; 0: none)",
     )
     q.add_argument(
         "--predictor-steps",
@@ -203,7 +205,7 @@ def register(sub) -> None:
         help="keypoint: segments per phase-1b batch (default 128)",
     )
     q.add_argument(
-        "--predictor-lr", type=float, default=K["predictor_lr"], help="keypoint: phase-1b peak lr (default 3e-4)"
+        "--predictor-lr", type=float, default=K["predictor_lr"], help="keypoint: phase-1b peak lr (default 1e-3)"
     )
     q.add_argument(
         "--predictor-rollout",
@@ -477,7 +479,7 @@ def _recipe_config(args):
 
     if args.minutes is not None and args.steps is not None:
         raise JlawError("give --minutes or --steps, not both")
-    minutes = args.minutes if args.minutes is not None else (None if args.steps is not None else 25.0)
+    minutes = args.minutes if args.minutes is not None else (None if args.steps is not None else RecipeConfig.minutes)
     for name in ("minutes", "eval_every"):
         v = getattr(args, name)
         if v is not None and not (v > 0 and v < float("inf")):

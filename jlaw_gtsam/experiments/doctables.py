@@ -26,7 +26,7 @@ import numpy as np
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.pipelines.stats import bootstrap_ci
 
-BLOCK = re.compile(r"(<!-- table: (?P<key>[\w.:+-]+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
+BLOCK = re.compile(r"(<!-- table: (?P<key>[\w.:+/-]+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
 RESULTS = Path("docs") / "results"
 
 
@@ -714,17 +714,81 @@ RENDERERS: dict[str, Callable[[dict], str]] = {
 }
 
 
+# ---------------------------------------------------------------- jlaw eval-model
+
+#: issue 9's target cells, then two reported ones: (label, metric, digits)
+EVAL_ROWS = [
+    ("one-step / identity", "one_step_ratio", 4),
+    ("16-step rollout / hold-first", "rollout_ratio_16", 4),
+    ("probe R² agent xy", "probe_r2_agent_xy", 4),
+    ("probe R² block xy", "probe_r2_block_xy", 3),
+    ("block xy after 16 steps / hold, where it moved", "block_after_16", 3),
+    ("probe R² block angle (cos, sin)", "probe_r2_block_angle_cos_sin", 3),
+    ("h(s) proprio decoder R²", "decoder_r2", 3),
+]
+
+
+def eval_model_targets(res: list) -> str:
+    """`jlaw eval-model --json` output (a list, one result per recording): a column per recording, issue 9's
+    targets at the right; a cell that meets its target is bold."""
+    from jlaw_gtsam.eval.world_model import TARGETS
+
+    if not isinstance(res, list) or not res or not all(isinstance(r, dict) for r in res):
+        raise JlawError("an eval-model table needs the list that `jlaw eval-model --json` writes")
+    names = [Path(str(r.get("recording", f"#{i}"))).stem for i, r in enumerate(res)]
+    rows, met, cells = [], 0, 0
+    for label, key, nd in EVAL_ROWS:
+        if not any(key in r for r in res):
+            continue
+        target = TARGETS.get(key)
+        row = [label]
+        for r in res:
+            v = r.get(key)
+            text = num(v, nd)
+            if target is not None and v is not None:
+                ok = v <= target[1] if target[0] == "<=" else v >= target[1]
+                cells += 1
+                met += bool(ok)
+                text = f"**{text}**" if ok else text
+            row.append(text)
+        rows.append(row + [f"{target[0]} {target[1]}" if target else "(reported)"])
+    ck = {str(r.get("checkpoint", "")) for r in res} - {""}
+    line = f"Target cells met (bold): {met} of {cells}, the agent and block probes counted apart." + (
+        f" Checkpoint `{Path(ck.pop()).name}`." if len(ck) == 1 else ""
+    )
+    return table(["metric", *names, "target"], rows) + "\n\n" + line
+
+
+#: tables of files that are not experiments, by the part after the colon: ``world-model/FILE:targets`` renders
+#: docs/results/world-model/FILE.json
+FILE_RENDERERS: dict[str, Callable] = {"targets": eval_model_targets}
+
+
 # ---------------------------------------------------------------- docs files
 
 
+def renderer(key: str) -> Callable:
+    """The function that renders table ``key``: an experiment's (`RENDERERS`), or for ``world-model/FILE:PART``
+    the `FILE_RENDERERS` entry of PART."""
+    if key in RENDERERS:
+        return RENDERERS[key]
+    name, _, part = key.partition(":")
+    if name.startswith("world-model/") and part in FILE_RENDERERS:
+        return FILE_RENDERERS[part]
+    raise JlawError(
+        f"unknown table {key!r}; known: {', '.join(sorted(RENDERERS))}, and world-model/FILE:"
+        + "|".join(sorted(FILE_RENDERERS))
+    )
+
+
 def render(key: str, results: Path) -> str:
-    if key not in RENDERERS:
-        raise JlawError(f"unknown table {key!r}; known: {', '.join(sorted(RENDERERS))}")
+    draw = renderer(key)
     name = key.split(":", 1)[0]
     path = Path(results) / f"{name}.json"
     if not path.is_file():
-        raise JlawError(f"table {key}: no results file {path} (run: jlaw experiment {name} -o {results})")
-    return RENDERERS[key](json.loads(path.read_text()))
+        hint = f"run: jlaw experiment {name} -o {results}" if key in RENDERERS else "run: jlaw eval-model ... --json"
+        raise JlawError(f"table {key}: no results file {path} ({hint})")
+    return draw(json.loads(path.read_text()))
 
 
 def blocks(text: str) -> list[str]:
@@ -755,4 +819,13 @@ def update_docs(root, check: bool = False) -> list[str]:
     return changed
 
 
-__all__ = ["RENDERERS", "render", "blocks", "update_docs", "verdict"]
+__all__ = [
+    "RENDERERS",
+    "FILE_RENDERERS",
+    "eval_model_targets",
+    "renderer",
+    "render",
+    "blocks",
+    "update_docs",
+    "verdict",
+]

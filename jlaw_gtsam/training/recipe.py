@@ -58,8 +58,9 @@ from jlaw_gtsam.training.jepa import resolve_device
 SIGREG_MODES = ("both", "pooled", "per_step")
 #: where phase 1b's open-loop rollouts start: at every frame of a segment, or at its first frame only
 PREDICTOR_STARTS = ("all", "first")
-#: phase 1b's default CPU budget as a share of phase 1's: 30 of the default 25 minutes (the shipped checkpoint)
-PHASE_1B_SHARE = 1.2
+#: phase 1b's default CPU budget as a share of phase 1's: 49.5 of the default 10 minutes (the shipped checkpoint;
+#: its probes were final at phase 1's first validation, and phase 1b throws phase 1's predictor away)
+PHASE_1B_SHARE = 4.95
 PUSH_MOVED = 5.0  # a segment counts as "pushed" when the block's path inside it is longer than this (units)
 
 
@@ -67,7 +68,7 @@ PUSH_MOVED = 5.0  # a segment counts as "pushed" when the block's path inside it
 class RecipeConfig:
     """Settings of `train_world_model`; the defaults are the shipped checkpoint's recipe."""
 
-    minutes: float | None = 25.0  # CPU minutes of training (None: ``steps``)
+    minutes: float | None = 10.0  # CPU minutes of training (None: ``steps``)
     steps: int | None = None  # optimisation steps instead of a CPU budget
     frameskip: int = 5
     segments: int = 16
@@ -87,10 +88,10 @@ class RecipeConfig:
     log_every: int = 50
     seed: int = 0
     # phase 1b: the predictor alone on the frozen encoder's latents of every training frame (0: none; None:
-    # PHASE_1B_SHARE x ``minutes``, 30 of the default 25, and none with a step budget)
+    # PHASE_1B_SHARE x ``minutes``, 49.5 of the default 10, and none with a step budget)
     predictor_minutes: float | None = None
     predictor_segments: int = 128
-    predictor_lr: float = 3e-4
+    predictor_lr: float = 1e-3
     # phase 1b's open-loop horizon (None: ``rollout``, x ``frameskip`` raw steps with ``predictor_substeps``); its
     # segments are ``predictor_rollout`` + 1 frames long
     predictor_rollout: int | None = None

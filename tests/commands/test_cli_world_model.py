@@ -11,7 +11,7 @@ from clitools import CKPT as PKG_CKPT
 from clitools import cli, cut_sample, one_line_error
 
 from jlaw_gtsam.data.recording import Recording, write_recording
-from jlaw_gtsam.models.checkpoint import load_checkpoint
+from jlaw_gtsam.models.checkpoint import load_checkpoint, state_digest
 
 TINY = ["--steps", "3", "--decoder-steps", "2", "--batch-size", "4", "--latent-dim", "20", "--image-size", "32"]
 
@@ -287,23 +287,44 @@ def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
     # library's default the CPU the shipped checkpoint was trained on
     assert cli_cfg.device == str(resolve_device("auto")) and lib_cfg.device == "cpu"
     assert asdict(replace(cli_cfg, device="cpu")) == asdict(lib_cfg)
-    assert lib_cfg.minutes == 25.0 and lib_cfg.predictor_minutes == 30.0  # phase 1b: 1.2 x the phase-1 budget
+    assert lib_cfg.minutes == 10.0 and lib_cfg.predictor_minutes == 49.5  # phase 1b: 4.95 x the phase-1 budget
     assert lib_cfg.predictor_substeps is True  # phase 1b runs: a raw-step predictor...
     assert lib_cfg.predictor_rollout == lib_cfg.rollout * lib_cfg.frameskip == 20  # ...over phase 1's time span
-    assert RecipeConfig(minutes=10.0).validate().predictor_minutes == 12.0
+    assert RecipeConfig(minutes=2.0).validate().predictor_minutes == pytest.approx(9.9)
     stepped = RecipeConfig(minutes=None, steps=5).validate()  # a step budget: no phase 1b, so no substeps
     assert (stepped.predictor_minutes, stepped.predictor_substeps, stepped.predictor_rollout) == (0.0, False, 4)
     refined = RecipeConfig(predictor_substeps=False).validate()  # phase 1b on the phase-1 predictor itself
-    assert (refined.predictor_minutes, refined.predictor_rollout) == (30.0, 4)
+    assert (refined.predictor_minutes, refined.predictor_rollout) == (49.5, 4)
     cli_enc = {k: getattr(args, k) for k in ("mass_maps", "mass_keep", "mass_head", "mass_clip", "mass_merge")}
     assert cli_enc == {k: KEYPOINT_ENCODER[k] for k in cli_enc}
     assert args.latent_dim == KEYPOINT_ENCODER["latent_dim"]
-    shipped = load_checkpoint(PKG_CKPT).meta["args"]
-    # settings added after the shipped run, with the value their absence from its meta stands for
-    added_since = {"substep_dropout": 0.0, "predictor_steps": None, "device": "cpu"}
-    for name, value in asdict(lib_cfg).items():
-        if name not in ("log_every", "stop_if_no_gain", "seed"):
-            was = shipped[name] if name in shipped else added_since[name]
-            assert was == value, (name, was, value)
+    meta = load_checkpoint(PKG_CKPT).meta
+    # The shipped run: phase 1 by `jlaw train pusht ... --seed 1 --predictor-minutes 0`, then phase 1b by
+    # experiments/world_model_refit_predictor.py on its frozen encoder (the `refit` record; docs/pusht.md).
+    # Phase 1's settings are in `args`, phase 1b's in `refit`, under the refit script's names.
+    shipped, refit = meta["args"], meta["refit"]
+    phase_1b = {
+        "predictor_minutes": refit["minutes"],
+        "predictor_lr": refit["lr"],
+        "predictor_segments": refit["batch"],
+        "predictor_rollout": refit["rollout"],
+        "predictor_long_weight": refit["long_weight"],
+        "predictor_starts": refit["starts"],
+        "predictor_substeps": refit["substeps"],
+        "substep_hidden": refit["hidden"],
+        "substep_depth": refit["depth"],
+        "substep_dropout": refit["dropout"],
+        "wd_pred": refit["wd"],
+    }
+    assert refit["fresh"] and refit["zero_init"] and refit["first_start"]  # what `raw_step_predictor` builds
+    assert (refit["pushforward"], refit["input_noise"], refit["steps"] > 0) == (0, 0.0, True)  # no extra terms
+    assert refit["encoder_digest"] == state_digest(load_checkpoint(PKG_CKPT)["encoder"])  # its encoder is phase 1's
+    resolved = asdict(lib_cfg)
+    for name, value in resolved.items():
+        if name in ("log_every", "stop_if_no_gain", "seed", "predictor_steps"):
+            continue
+        was = phase_1b[name] if name in phase_1b else shipped[name]
+        assert was == value, (name, was, value)
+    assert shipped["predictor_minutes"] == 0.0  # phase 1b did not run inside phase 1's process
     assert {k: shipped["encoder"][k] for k in KEYPOINT_ENCODER} == KEYPOINT_ENCODER
-    assert shipped["seed"] == 1  # the shipped run: `jlaw train pusht ... --seed 1` (docs/pusht.md)
+    assert shipped["seed"] == 1 and refit["seed"] == 1  # `--seed 1` for both (docs/pusht.md)
