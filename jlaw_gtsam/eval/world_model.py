@@ -63,6 +63,16 @@ TARGETS = {
     "block_after_16": ("<=", 0.7),
 }
 
+
+def target_met(metric: str, value) -> bool | None:
+    """Whether ``value`` of ``metric`` meets its issue-9 target (the bound itself counts); None: no target, or
+    no value."""
+    if metric not in TARGETS or value is None:
+        return None
+    op, bound = TARGETS[metric]
+    return float(value) <= bound if op == "<=" else float(value) >= bound
+
+
 #: the printed table: (label, metric)
 ROWS = [
     ("one-step / identity", "one_step_ratio"),
@@ -367,6 +377,7 @@ __all__ = [
     "rollout_latents",
     "block_cog",
     "TARGETS",
+    "target_met",
     "ROWS",
     "MOVED_THRESHOLD",
 ]

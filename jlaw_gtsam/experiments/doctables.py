@@ -731,7 +731,7 @@ EVAL_ROWS = [
 def eval_model_targets(res: list) -> str:
     """`jlaw eval-model --json` output (a list, one result per recording): a column per recording, issue 9's
     targets at the right; a cell that meets its target is bold."""
-    from jlaw_gtsam.eval.world_model import TARGETS
+    from jlaw_gtsam.eval.world_model import TARGETS, target_met
 
     if not isinstance(res, list) or not res or not all(isinstance(r, dict) for r in res):
         raise JlawError("an eval-model table needs the list that `jlaw eval-model --json` writes")
@@ -744,11 +744,10 @@ def eval_model_targets(res: list) -> str:
         row = [label]
         for r in res:
             v = r.get(key)
-            text = num(v, nd)
-            if target is not None and v is not None:
-                ok = v <= target[1] if target[0] == "<=" else v >= target[1]
+            text, ok = num(v, nd), target_met(key, v)
+            if ok is not None:
                 cells += 1
-                met += bool(ok)
+                met += ok
                 text = f"**{text}**" if ok else text
             row.append(text)
         rows.append(row + [f"{target[0]} {target[1]}" if target else "(reported)"])

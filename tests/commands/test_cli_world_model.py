@@ -298,7 +298,8 @@ def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
     cli_enc = {k: getattr(args, k) for k in ("mass_maps", "mass_keep", "mass_head", "mass_clip", "mass_merge")}
     assert cli_enc == {k: KEYPOINT_ENCODER[k] for k in cli_enc}
     assert args.latent_dim == KEYPOINT_ENCODER["latent_dim"]
-    meta = load_checkpoint(PKG_CKPT).meta
+    ck = load_checkpoint(PKG_CKPT)
+    meta = ck.meta
     # The shipped run: phase 1 by `jlaw train pusht ... --seed 1 --predictor-minutes 0`, then phase 1b by
     # experiments/world_model_refit_predictor.py on its frozen encoder (the `refit` record; docs/pusht.md).
     # Phase 1's settings are in `args`, phase 1b's in `refit`, under the refit script's names.
@@ -318,7 +319,7 @@ def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
     }
     assert refit["fresh"] and refit["zero_init"] and refit["first_start"]  # what `raw_step_predictor` builds
     assert (refit["pushforward"], refit["input_noise"], refit["steps"] > 0) == (0, 0.0, True)  # no extra terms
-    assert refit["encoder_digest"] == state_digest(load_checkpoint(PKG_CKPT)["encoder"])  # its encoder is phase 1's
+    assert refit["encoder_digest"] == state_digest(ck["encoder"])  # its encoder is phase 1's
     resolved = asdict(lib_cfg)
     for name, value in resolved.items():
         if name in ("log_every", "stop_if_no_gain", "seed", "predictor_steps"):
