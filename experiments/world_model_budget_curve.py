@@ -26,8 +26,17 @@ import argparse
 import json
 from pathlib import Path
 
-CELLS = (("one_step_ratio", "one-step / identity", 0.1), ("rollout_ratio_16", "16-step / hold-first", 0.1))
-CELLS += (("block_after_16", "block after 16 / hold", 0.7),)
+from jlaw_gtsam.eval.world_model import TARGETS, target_met
+
+#: (metric, plot title, issue-9 bound); the bounds are eval.world_model.TARGETS', not a second copy
+CELLS = tuple(
+    (k, title, TARGETS[k][1])
+    for k, title in (
+        ("one_step_ratio", "one-step / identity"),
+        ("rollout_ratio_16", "16-step / hold-first"),
+        ("block_after_16", "block after 16 / hold"),
+    )
+)
 
 
 def scores_of(path: Path) -> tuple[dict, dict[str, dict]]:
@@ -43,7 +52,10 @@ def scores_of(path: Path) -> tuple[dict, dict[str, dict]]:
 def row(label: str, minutes: float, refit: dict, scores: dict[str, dict]) -> dict:
     cells = {rec: {k: float(s[k]) for k, _, _ in CELLS if k in s} for rec, s in sorted(scores.items())}
     met = sum(
-        cells[rec][k] <= t for rec in ("test_goal.h5", "test_jab.h5") if rec in cells for k, _, t in CELLS
+        bool(target_met(k, cells[rec].get(k)))
+        for rec in ("test_goal.h5", "test_jab.h5")
+        if rec in cells
+        for k, _, _ in CELLS
     )  # of the six rollout cells; the probes are the encoder's and the same at every budget
     return {
         "label": label,
