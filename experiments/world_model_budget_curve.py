@@ -28,7 +28,7 @@ from pathlib import Path
 
 from jlaw_gtsam.eval.world_model import TARGETS, target_met
 
-#: (metric, plot title, issue-9 bound); the bounds are eval.world_model.TARGETS', not a second copy
+#: (metric, plot title, issue-9 bound): the bounds come from eval.world_model.TARGETS, not a second copy
 CELLS = tuple(
     (k, title, TARGETS[k][1])
     for k, title in (
