@@ -335,6 +335,13 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--zero-init", action="store_true", help="with --fresh: its residual head starts at zero (P = identity)"
     )
+    ap.add_argument(
+        "--precision",
+        choices=("fp32", "bf16"),
+        default="fp32",
+        help="phase 1b's arithmetic (RecipeConfig.predictor_precision; default fp32): bf16 = matrix products in "
+        "bfloat16 under torch autocast, about half the CPU time a step where the CPU has native bfloat16",
+    )
     ap.add_argument("--seed", type=int, default=1, help="batches (and a fresh predictor's initialisation)")
     ap.add_argument("--wd", type=float, default=0.0, help="AdamW weight decay of the predictor (default 0)")
     ap.add_argument(
@@ -432,6 +439,7 @@ def main(argv=None) -> int:
         substep_hidden=args.hidden or source_step_config(ck["predictor"]).get("hidden", 256),
         substep_depth=args.depth,
         substep_dropout=args.dropout,
+        predictor_precision=args.precision,
     )
     extra = None
     if args.pushforward or args.input_noise:

@@ -28,7 +28,7 @@ ALLOWED = {
     "root": {"core", "factors", "linear", "solvers"},
     "pipelines": {"core", "factors", "linear", "solvers", "slam", "models", "data", "training", "eval"},
     "experiments": {"core", "factors", "linear", "solvers", "slam", "models", "data", "training", "eval", "pipelines"},
-    "bench": {"core", "factors", "linear", "solvers", "models", "data", "eval"},
+    "bench": {"core", "factors", "linear", "solvers", "models", "data", "training", "eval"},
     "commands": {
         "core",
         "factors",

@@ -39,6 +39,7 @@ KEYPOINT_DEFAULTS = {
     "predictor_starts": "first",
     "predictor_substeps": None,  # whenever phase 1b runs
     "substep_hidden": 256,
+    "predictor_precision": "fp32",
     "encode_threads": None,  # --threads
 }
 K = KEYPOINT_DEFAULTS
@@ -244,6 +245,14 @@ def register(sub) -> None:
         type=int,
         default=K["substep_hidden"],
         help="keypoint, with --predictor-substeps: the raw-step predictor's width (default 256)",
+    )
+    q.add_argument(
+        "--predictor-precision",
+        choices=("fp32", "bf16"),
+        default=K["predictor_precision"],
+        help="keypoint: phase 1b's arithmetic (default fp32); bf16 runs its matrix products in bfloat16 under torch "
+        "autocast (weights and optimiser stay float32), about half the CPU time a step where the CPU has "
+        "AVX512-BF16 or AMX, so the same --predictor-minutes give about twice the steps",
     )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")
@@ -525,6 +534,7 @@ def _recipe_config(args):
         predictor_starts=args.predictor_starts,
         predictor_substeps=args.predictor_substeps,
         substep_hidden=args.substep_hidden,
+        predictor_precision=args.predictor_precision,
         predictor_steps=args.predictor_steps,
         device=str(resolve_device(args.device)),
     ).validate()

@@ -39,6 +39,7 @@ SIGReg directions).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -61,6 +62,10 @@ PREDICTOR_STARTS = ("all", "first")
 #: phase 1b's default CPU budget as a share of phase 1's: 49.5 of the default 10 minutes (the shipped checkpoint;
 #: its probes were final at phase 1's first validation, and phase 1b throws phase 1's predictor away)
 PHASE_1B_SHARE = 4.95
+#: phase 1b's arithmetic: "fp32", or "bf16" (torch autocast: matrix products in bfloat16, weights, optimiser and
+#: the latents' residual sums in float32); on a CPU with native bfloat16 (AVX512-BF16 or AMX) a phase-1b step
+#: costs about half the CPU time (benchmarks/bench_phase1b_precision.py), so the same minutes give twice the steps
+PREDICTOR_PRECISIONS = ("fp32", "bf16")
 PUSH_MOVED = 5.0  # a segment counts as "pushed" when the block's path inside it is longer than this (units)
 
 
@@ -114,6 +119,9 @@ class RecipeConfig:
     # dropout on the raw-step predictor's residual branches while phase 1b trains it (0: none; a regulariser
     # measured against the fit-generalisation gap, docs/world_model.md)
     substep_dropout: float = 0.0
+    # phase 1b's arithmetic (PREDICTOR_PRECISIONS); the trained predictor is float32 either way and the factor graph
+    # runs it in float32
+    predictor_precision: str = "fp32"
     # phase 1b for this many steps instead of ``predictor_minutes`` (then None, resolved to 0): a budget that does not
     # depend on the machine's load, and the one to give on a GPU, where CPU seconds do not measure the work
     predictor_steps: int | None = None
@@ -156,6 +164,9 @@ class RecipeConfig:
             raise JlawError(
                 f"predictor_starts must be one of {', '.join(PREDICTOR_STARTS)}, got {self.predictor_starts!r}"
             )
+        if self.predictor_precision not in PREDICTOR_PRECISIONS:
+            names = ", ".join(PREDICTOR_PRECISIONS)
+            raise JlawError(f"predictor_precision must be one of {names}, got {self.predictor_precision!r}")
         if self.predictor_substeps is not None and not isinstance(self.predictor_substeps, bool):
             raise JlawError(f"predictor_substeps must be True, False or None, got {self.predictor_substeps!r}")
         if isinstance(self.substep_hidden, bool) or not (
@@ -534,6 +545,29 @@ def raw_step_predictor(predictor: torch.nn.Module, actions: np.ndarray, config: 
     return step
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` multiplies bfloat16 matrices in hardware (a CPU without AVX512-BF16 or AMX emulates them,
+    slower than float32)."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+
+
+def phase_1b_precision(
+    precision: str, device: torch.device, say: Callable[[str], None]
+) -> Callable[[], contextlib.AbstractContextManager]:
+    """The context phase 1b's forward passes run in: nothing for "fp32", torch autocast to bfloat16 for "bf16"
+    (matrix products in bfloat16; layer norms, losses, weights and AdamW stay float32), with a warning where the
+    hardware only emulates bfloat16."""
+    if precision == "fp32":
+        return contextlib.nullcontext
+    if not native_bf16(device):
+        say(f"warning: {device} has no native bfloat16; phase 1b in bf16 will be slower than in fp32 there")
+    return lambda: torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+
 def fit_predictor(
     model: WorldModel,
     segments: Segments,
@@ -569,6 +603,7 @@ def fit_predictor(
     rollouts = first_start_losses if cfg.predictor_starts == "first" else horizon_losses
     pred = raw_step_predictor(model.predictor, segments.actions, cfg) if raw else model.predictor
     dev = resolve_device(cfg.device)
+    precision = phase_1b_precision(cfg.predictor_precision, dev, say)
     pred.to(dev)
     Z = torch.as_tensor(np.asarray(latents, dtype=np.float32)).to(dev)
     opt = torch.optim.AdamW(pred.parameters(), lr=cfg.predictor_lr, weight_decay=cfg.wd_pred)
@@ -596,10 +631,11 @@ def fit_predictor(
             s = segments.draw(S, rng)
             emb = Z[torch.from_numpy(segments.frame_rows(s)).to(dev)]
             act = torch.from_numpy(segments.segment_actions(s)).float().to(dev)
-            losses = rollouts(pred, emb, act, horizon)
-            loss = sum(w * x for w, x in zip(weights, losses)) / total_weight
-            if extra_loss is not None:
-                loss = loss + extra_loss(pred, emb, act, rng)
+            with precision():
+                losses = rollouts(pred, emb, act, horizon)
+                loss = sum(w * x for w, x in zip(weights, losses)) / total_weight
+                if extra_loss is not None:
+                    loss = loss + extra_loss(pred, emb, act, rng)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
@@ -628,8 +664,9 @@ def fit_predictor(
     pred.eval()
     unit = " raw" if raw else ""
     where = "" if dev.type == "cpu" else f" on {dev}"
+    arithmetic = "" if cfg.predictor_precision == "fp32" else f", {cfg.predictor_precision}"
     say(
-        f"phase 1b done: {step} predictor steps of {S} segments ({horizon}{unit}-step rollouts){where}, "
+        f"phase 1b done: {step} predictor steps of {S} segments ({horizon}{unit}-step rollouts{arithmetic}){where}, "
         f"{cpu:.0f} CPU-s, {wall:.0f} s wall"
     )
     if raw:  # the model step's P(z, a) is the raw-step predictor composed over its raw actions
@@ -641,6 +678,7 @@ def fit_predictor(
         "cpu_seconds": cpu,
         "train_wall_seconds": wall,
         "device": str(dev),
+        "precision": cfg.predictor_precision,
         "rollout": horizon,
         "substeps": cfg.frameskip if raw else None,
         "long_weight": cfg.predictor_long_weight,
@@ -658,6 +696,8 @@ __all__ = [
     "first_start_losses",
     "horizon_losses",
     "PREDICTOR_STARTS",
+    "PREDICTOR_PRECISIONS",
+    "native_bf16",
     "RecipeConfig",
     "RecipeResult",
     "Segments",

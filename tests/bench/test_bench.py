@@ -262,3 +262,19 @@ def test_auto_uses_the_chain_solve_only_for_large_blocks():
     assert rep.details["linear_solver"] == "chain"
     ref, rep_g = jl.optimize(large.learned_graph(), large.initial, jl.LMParams(max_iterations=2))
     assert rep.final_error == pytest.approx(rep_g.final_error, rel=1e-9)
+
+
+def test_phase1b_precision_bench_times_both_precisions_on_the_same_batches():
+    """Both rows come from the recipe's own `fit_predictor` on the same batches: float32 is the baseline (ratio 1),
+    and the bfloat16 run's last loss agrees with float32's to rounding (a different problem or seed would not)."""
+    import re
+
+    from jlaw_gtsam.bench.phase1b import Phase1bSpec, run_phase1b_precision
+
+    rows = run_phase1b_precision(Phase1bSpec(steps=6, episodes=6, length=40, batch=8, rollout=5, hidden=16), 1)
+    assert [r.method for r in rows] == ["fp32", "bf16"] and rows[0].ratio == "1.00x fp32 speed"
+    loss = [float(re.search(r"loss ([0-9.]+)", r.detail).group(1)) for r in rows]
+    assert loss[0] > 0 and loss[1] == pytest.approx(loss[0], rel=0.05)
+    per_step = [float(r.figure.split()[0]) for r in rows]
+    ratio = float(rows[1].ratio.split("x")[0])
+    assert ratio == pytest.approx(per_step[0] / per_step[1], abs=0.01)

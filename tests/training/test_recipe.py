@@ -22,6 +22,7 @@ from jlaw_gtsam.models.checkpoint import load_checkpoint
 from jlaw_gtsam.models.predictor import build_predictor
 from jlaw_gtsam.models.world_model import build_world_model
 from jlaw_gtsam.pipelines.pusht_train import train_pusht_world_model
+from jlaw_gtsam.training.recipe import PREDICTOR_PRECISIONS as PRECISIONS
 from jlaw_gtsam.training.recipe import RecipeConfig, Segments, train_world_model
 
 LENGTH = 24
@@ -458,3 +459,69 @@ def test_phase_1b_on_a_gpu_matches_the_cpu_run():
     zt, at = torch.from_numpy(z[:50]), torch.zeros(50, 4)
     with torch.no_grad():
         assert torch.allclose(cpu(zt, at), gpu(zt, at), atol=1e-3)
+
+
+def test_phase_1b_in_bf16_runs_under_autocast_learns_and_leaves_a_float32_predictor(monkeypatch):
+    """``predictor_precision="bf16"``: the rollouts' matrix products are bfloat16 (seen from inside the step through
+    ``extra_loss``), the run learns the raw step as the float32 run does (both beat the identity on every raw
+    transition, scored in float32), its first losses agree with the float32 run's on the same batches, the
+    predictor comes back in float32, and a CPU without native bfloat16 is warned about."""
+    import jlaw_gtsam.training.recipe as recipe
+    from jlaw_gtsam.cli import build_parser
+    from jlaw_gtsam.commands.train import _recipe_config
+
+    k = 2
+    d = moving_squares(n_episodes=12, length=LENGTH, size=32, square=8, max_step=3.0, seed=5)
+    z = (d["proprio"].astype(np.float64) @ np.random.default_rng(2).normal(size=(2, 6)) / 10.0).astype(np.float32)
+    seg = Segments(d["pixels"], d["action"], d["ep_len"], 4, k)
+    cfg = RecipeConfig(
+        minutes=None, steps=1, frameskip=k, seg_len=4, rollout=3, predictor_steps=150, predictor_segments=16,
+        substep_hidden=24, log_every=5, warmup=5, predictor_lr=3e-3,
+    )  # fmt: skip
+    zz, aa = torch.from_numpy(z), torch.from_numpy(d["action"]).float()
+    ok = np.concatenate([np.arange(e * LENGTH, (e + 1) * LENGTH - 1) for e in range(12)])
+    identity = float(((zz[ok] - zz[ok + 1]) ** 2).mean())
+    runs, seen, said = {}, {}, []
+    for precision in PRECISIONS:
+
+        def probe(p, emb, act, rng, precision=precision):  # called inside the step's precision context
+            seen[precision] = p.inp(torch.zeros(1, p.inp.in_features)).dtype
+            return emb.new_zeros(())
+
+        model = build_world_model(
+            2, encoder={"kind": "keypoint", **TINY_ENCODER}, predictor={"kind": "resmlp", **TINY_PREDICTOR}, frameskip=k
+        )
+        model.predictor = build_predictor({"kind": "resmlp", "latent_dim": 6, "action_dim": 2 * k, "hidden": 8})
+        info = recipe.fit_predictor(
+            model,
+            seg,
+            z,
+            replace(cfg, predictor_precision=precision),
+            progress=False,
+            say=said.append,
+            extra_loss=probe,
+        )
+        step = model.predictor.step
+        assert info["precision"] == precision and all(p.dtype == torch.float32 for p in step.parameters())
+        with torch.no_grad():
+            err = float(((step(zz[ok], aa[ok]) - zz[ok + 1]) ** 2).mean())
+        assert err < 0.5 * identity, (precision, err, identity)
+        runs[precision] = info
+    assert seen == {"fp32": torch.float32, "bf16": torch.bfloat16}
+    first = [runs[p]["curve"][0]["pred"] for p in PRECISIONS]
+    assert first[1] == pytest.approx(first[0], rel=0.02) and first[1] != first[0]  # the same batches, rounded
+    assert any("(6 raw-step rollouts, bf16)" in m for m in said)  # the run's summary names it
+    if recipe.native_bf16(torch.device("cpu")):
+        assert not any("no native bfloat16" in m for m in said)
+    monkeypatch.setattr(recipe, "native_bf16", lambda device: False)
+    said.clear()
+    recipe.fit_predictor(
+        model, seg, z, replace(cfg, predictor_steps=1, predictor_precision="bf16"), progress=False, say=said.append
+    )
+    assert any("no native bfloat16" in m for m in said)
+    with pytest.raises(JlawError, match="predictor_precision must be one of fp32, bf16"):
+        RecipeConfig(predictor_precision="fp16").validate()
+    args = build_parser().parse_args(["train", "pusht", "r.h5", "-o", "ck", "--predictor-precision", "bf16"])
+    assert _recipe_config(args).predictor_precision == "bf16"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "pusht", "r.h5", "-o", "ck", "--predictor-precision", "fp16"])
