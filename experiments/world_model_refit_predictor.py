@@ -46,7 +46,7 @@ from jlaw_gtsam.models.checkpoint import state_digest as encoder_digest
 from jlaw_gtsam.models.encoder import encode
 from jlaw_gtsam.models.predictor import build_predictor
 from jlaw_gtsam.training.jepa import resolve_device
-from jlaw_gtsam.training.recipe import RecipeConfig, Segments, action_stats, fit_predictor
+from jlaw_gtsam.training.recipe import PREDICTOR_PRECISIONS, RecipeConfig, Segments, action_stats, fit_predictor
 
 STATE_DIMS = 6  # agent x, y, block x, y, cos, sin of the block angle
 
@@ -337,7 +337,7 @@ def main(argv=None) -> int:
     )
     ap.add_argument(
         "--precision",
-        choices=("fp32", "bf16"),
+        choices=PREDICTOR_PRECISIONS,
         default="fp32",
         help="phase 1b's arithmetic (RecipeConfig.predictor_precision; default fp32): bf16 = matrix products in "
         "bfloat16 under torch autocast, about half the CPU time a step where the CPU has native bfloat16",

@@ -64,7 +64,7 @@ PREDICTOR_STARTS = ("all", "first")
 PHASE_1B_SHARE = 4.95
 #: phase 1b's arithmetic: "fp32", or "bf16" (torch autocast: matrix products in bfloat16, weights, optimiser and
 #: the latents' residual sums in float32); on a CPU with native bfloat16 (AVX512-BF16 or AMX) a phase-1b step
-#: costs about half the CPU time (benchmarks/bench_phase1b_precision.py), so the same minutes give twice the steps
+#: costs about half the CPU time (benchmarks/phase1b_precision.py), so the same minutes give twice the steps
 PREDICTOR_PRECISIONS = ("fp32", "bf16")
 PUSH_MOVED = 5.0  # a segment counts as "pushed" when the block's path inside it is longer than this (units)
 
