@@ -9,7 +9,7 @@ import pytest
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.experiments import EXPERIMENTS
-from jlaw_gtsam.experiments.doctables import BLOCK, blocks, eval_model_targets, renderer, update_docs, verdict
+from jlaw_gtsam.experiments.doctables import BLOCK, blocks, eval_model_targets, render, renderer, update_docs, verdict
 
 ROOT = Path(__file__).resolve().parents[1]
 #: docs whose result tables must all be generated
@@ -93,3 +93,27 @@ def test_eval_model_table_bolds_exactly_the_met_targets_and_names_the_recordings
         eval_model_targets({"rows": []})
     with pytest.raises(JlawError, match="unknown table"):
         renderer("world-model/x:nothing")
+
+
+def test_eval_model_table_of_chosen_recordings_keeps_their_order_and_names_a_missing_one(tmp_path):
+    """``world-model/FILE:targets:B+A``: the columns are B then A, from the file's results of those recordings
+    only (their cells, not another recording's), and a name the file lacks is an error listing what it has."""
+    import json
+
+    runs = [
+        {"recording": f"rec/{n}.h5", "checkpoint": "ck", "one_step_ratio": v, "rollout_ratio_16": w}
+        for n, v, w in (("a", 0.01, 0.02), ("b", 0.06, 0.07), ("c", 0.5, 0.3))
+    ]
+    (tmp_path / "world-model").mkdir()
+    (tmp_path / "world-model" / "ev.json").write_text(json.dumps(runs))
+    text = render("world-model/ev:targets:c+a", tmp_path)
+    lines = text.splitlines()
+    assert lines[0] == "| metric | c | a | target |"
+    assert lines[2] == "| one-step / identity | 0.5000 | **0.0100** | <= 0.1 |"
+    assert "0.0600" not in text and "0.0700" not in text  # nothing of b
+    assert "met (bold): 2 of 4" in text
+    assert render("world-model/ev:targets", tmp_path).splitlines()[0] == "| metric | a | b | c | target |"
+    with pytest.raises(JlawError, match=r"no recording d \(the file has: a, b, c\)"):
+        render("world-model/ev:targets:a+d", tmp_path)
+    with pytest.raises(JlawError, match="named twice"):
+        render("world-model/ev:targets:a+a", tmp_path)

@@ -39,7 +39,7 @@ KEYPOINT_DEFAULTS = {
     "predictor_starts": "first",
     "predictor_substeps": None,  # whenever phase 1b runs
     "substep_hidden": 256,
-    "predictor_precision": "fp32",
+    "predictor_precision": "bf16",
     "encode_threads": None,  # --threads
 }
 K = KEYPOINT_DEFAULTS
@@ -250,9 +250,10 @@ def register(sub) -> None:
         "--predictor-precision",
         choices=("fp32", "bf16"),
         default=K["predictor_precision"],
-        help="keypoint: phase 1b's arithmetic (default fp32); bf16 runs its matrix products in bfloat16 under torch "
-        "autocast (weights and optimiser stay float32), about half the CPU time a step where the CPU has "
-        "AVX512-BF16 or AMX, so the same --predictor-minutes give about twice the steps",
+        help="keypoint: phase 1b's arithmetic (default bf16, the shipped recipe's): bf16 runs its matrix products in "
+        "bfloat16 under torch autocast (weights and optimiser stay float32), about half the CPU time a step where "
+        "the CPU has AVX512-BF16 or AMX, so the same --predictor-minutes give about twice the steps; give fp32 on a "
+        "CPU with neither (bfloat16 is emulated there, slower than float32)",
     )
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     q.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test episode split (default 0)")

@@ -759,8 +759,23 @@ def eval_model_targets(res: list) -> str:
 
 
 #: tables of files that are not experiments, by the part after the colon: ``world-model/FILE:targets`` renders
-#: docs/results/world-model/FILE.json
+#: docs/results/world-model/FILE.json; ``world-model/FILE:targets:A+B`` renders only its recordings A and B
+#: (file stems), in that order, so one `jlaw eval-model --json` run of many recordings can fill several tables
 FILE_RENDERERS: dict[str, Callable] = {"targets": eval_model_targets}
+
+
+def pick_recordings(res: object, names: list[str], key: str) -> list[dict]:
+    """The results of recordings ``names`` (stems, in that order) from an eval-model list; an error names the
+    ones the file lacks."""
+    if not isinstance(res, list):
+        raise JlawError(f"table {key}: a recording choice needs the list that `jlaw eval-model --json` writes")
+    by_stem = {Path(str(r.get("recording", ""))).stem: r for r in res if isinstance(r, dict)}
+    missing = [n for n in names if n not in by_stem]
+    if missing or len(set(names)) != len(names):
+        have = ", ".join(by_stem) or "none"
+        what = f"no recording {', '.join(missing)}" if missing else "a recording named twice"
+        raise JlawError(f"table {key}: {what} (the file has: {have})")
+    return [by_stem[n] for n in names]
 
 
 # ---------------------------------------------------------------- docs files
@@ -772,6 +787,7 @@ def renderer(key: str) -> Callable:
     if key in RENDERERS:
         return RENDERERS[key]
     name, _, part = key.partition(":")
+    part = part.split(":", 1)[0]
     if name.startswith("world-model/") and part in FILE_RENDERERS:
         return FILE_RENDERERS[part]
     raise JlawError(
@@ -787,7 +803,11 @@ def render(key: str, results: Path) -> str:
     if not path.is_file():
         hint = f"run: jlaw experiment {name} -o {results}" if key in RENDERERS else "run: jlaw eval-model ... --json"
         raise JlawError(f"table {key}: no results file {path} ({hint})")
-    return draw(json.loads(path.read_text()))
+    data = json.loads(path.read_text())
+    pick = key.split(":")[2:]
+    if pick and key not in RENDERERS:
+        data = pick_recordings(data, pick[0].split("+"), key)
+    return draw(data)
 
 
 def blocks(text: str) -> list[str]:
@@ -822,6 +842,7 @@ __all__ = [
     "RENDERERS",
     "FILE_RENDERERS",
     "eval_model_targets",
+    "pick_recordings",
     "renderer",
     "render",
     "blocks",

@@ -119,9 +119,10 @@ class RecipeConfig:
     # dropout on the raw-step predictor's residual branches while phase 1b trains it (0: none; a regulariser
     # measured against the fit-generalisation gap, docs/world_model.md)
     substep_dropout: float = 0.0
-    # phase 1b's arithmetic (PREDICTOR_PRECISIONS); the trained predictor is float32 either way and the factor graph
-    # runs it in float32
-    predictor_precision: str = "fp32"
+    # phase 1b's arithmetic (PREDICTOR_PRECISIONS): "bf16" (the shipped recipe's) gives about twice the steps a
+    # CPU-second where the CPU has AVX512-BF16 or AMX; "fp32" where it has neither (bf16 is emulated there, slower).
+    # The trained predictor is float32 either way and the factor graph runs it in float32
+    predictor_precision: str = "bf16"
     # phase 1b for this many steps instead of ``predictor_minutes`` (then None, resolved to 0): a budget that does not
     # depend on the machine's load, and the one to give on a GPU, where CPU seconds do not measure the work
     predictor_steps: int | None = None
@@ -564,7 +565,10 @@ def phase_1b_precision(
     if precision == "fp32":
         return contextlib.nullcontext
     if not native_bf16(device):
-        say(f"warning: {device} has no native bfloat16; phase 1b in bf16 will be slower than in fp32 there")
+        say(
+            f"warning: {device} has no native bfloat16; phase 1b in bf16 will be slower than in fp32 there "
+            "(--predictor-precision fp32)"
+        )
     return lambda: torch.autocast(device_type=device.type, dtype=torch.bfloat16)
 
 

@@ -316,8 +316,7 @@ def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
         "substep_depth": refit["depth"],
         "substep_dropout": refit["dropout"],
         "wd_pred": refit["wd"],
-        # a refit record from before the option (the shipped one) ran in float32
-        "predictor_precision": refit.get("precision", "fp32"),
+        "predictor_precision": refit["precision"],
     }
     assert refit["fresh"] and refit["zero_init"] and refit["first_start"]  # what `raw_step_predictor` builds
     assert (refit["pushforward"], refit["input_noise"], refit["steps"] > 0) == (0, 0.0, True)  # no extra terms

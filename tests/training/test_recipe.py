@@ -236,6 +236,7 @@ def test_phase_1b_horizon_is_its_own_and_its_loss_matches_a_hand_rollout():
         predictor_segments=S,
         predictor_starts="all",
         predictor_substeps=False,
+        predictor_precision="fp32",  # the hand rollout below is float32
         log_every=1,
         warmup=1,
     )
