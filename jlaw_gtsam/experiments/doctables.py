@@ -781,13 +781,19 @@ def pick_recordings(res: object, names: list[str], key: str) -> list[dict]:
 # ---------------------------------------------------------------- docs files
 
 
+def _file_key(key: str) -> tuple[str, str, list[str]]:
+    """``world-model/FILE:PART[:A+B]`` -> (``world-model/FILE``, PART, [A, B] or [])."""
+    name, _, rest = key.partition(":")
+    part, _, pick = rest.partition(":")
+    return name, part, pick.split("+") if pick else []
+
+
 def renderer(key: str) -> Callable:
     """The function that renders table ``key``: an experiment's (`RENDERERS`), or for ``world-model/FILE:PART``
     the `FILE_RENDERERS` entry of PART."""
     if key in RENDERERS:
         return RENDERERS[key]
-    name, _, part = key.partition(":")
-    part = part.split(":", 1)[0]
+    name, part, _ = _file_key(key)
     if name.startswith("world-model/") and part in FILE_RENDERERS:
         return FILE_RENDERERS[part]
     raise JlawError(
@@ -804,10 +810,8 @@ def render(key: str, results: Path) -> str:
         hint = f"run: jlaw experiment {name} -o {results}" if key in RENDERERS else "run: jlaw eval-model ... --json"
         raise JlawError(f"table {key}: no results file {path} ({hint})")
     data = json.loads(path.read_text())
-    pick = key.split(":")[2:]
-    if pick and key not in RENDERERS:
-        data = pick_recordings(data, pick[0].split("+"), key)
-    return draw(data)
+    pick = [] if key in RENDERERS else _file_key(key)[2]
+    return draw(pick_recordings(data, pick, key) if pick else data)
 
 
 def blocks(text: str) -> list[str]:
