@@ -20,7 +20,8 @@ from jlaw_gtsam.training.recipe import PREDICTOR_PRECISIONS, RecipeConfig, Segme
 
 @dataclass(frozen=True)
 class Phase1bSpec:
-    """The recipe's phase 1b by default: 3 x 256 raw-step predictor, batch 128, 20 raw steps from the first frame."""
+    """The recipe's phase 1b as docs/benchmarks.md timed it: 3 x 256 raw-step predictor, batch 128, 20 raw steps from
+    the first frame (the recipe's default horizon is 40 now: ``--rollout 40``)."""
 
     steps: int = 40
     latent_dim: int = 64

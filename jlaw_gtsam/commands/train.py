@@ -34,7 +34,7 @@ KEYPOINT_DEFAULTS = {
     "predictor_steps": None,  # instead of --predictor-minutes
     "predictor_batch": 128,
     "predictor_lr": 1e-3,
-    "predictor_rollout": None,  # --rollout (x --frameskip raw steps with --predictor-substeps)
+    "predictor_rollout": None,  # --rollout (2 x --rollout x --frameskip raw steps with --predictor-substeps)
     "predictor_long_weight": 1.0,
     "predictor_starts": "first",
     "predictor_substeps": None,  # whenever phase 1b runs
@@ -65,7 +65,7 @@ def register(sub) -> None:
         "rollouts + --sigreg x SIGReg (per latent part, pooled and per step), AdamW lr --lr (warm-up 100 steps, "
         "cosine to 5 %), for --minutes of CPU time (torch on --threads threads; or --steps); phase 1b then trains "
         "a fresh raw-step predictor alone for --predictor-minutes on the frozen encoder's latents of every "
-        "training and --predictor-data frame (batches of --predictor-batch segments rolled out --rollout x "
+        "training and --predictor-data frame (batches of --predictor-batch segments rolled out 2 x --rollout x "
         "--frameskip raw steps from their first frame), and the checkpoint composes it over the model step's "
         "raw actions. The encoder's "
         "latent also carries 16 colour mass maps (--mass-maps), whose moments give the block's angle. Every "
@@ -213,7 +213,8 @@ def register(sub) -> None:
         type=int,
         default=K["predictor_rollout"],
         help="keypoint: phase 1b's loss rolls the predictor out 1..this many steps open-loop, on segments of this "
-        "+ 1 frames (default: --rollout, in raw steps with --predictor-substeps; docs/world_model.md, 'Phase 1b')",
+        "+ 1 frames (default: --rollout; with --predictor-substeps 2 x --rollout x --frameskip raw steps, twice phase "
+        "1's time span; docs/world_model.md, 'Phase 1b')",
     )
     q.add_argument(
         "--predictor-long-weight",
@@ -235,7 +236,7 @@ def register(sub) -> None:
         action=argparse.BooleanOptionalAction,
         default=K["predictor_substeps"],
         help="keypoint: phase 1b fits a fresh raw-step predictor (its head at zero) on frames one raw step apart, "
-        "--predictor-rollout counted in raw steps (default --rollout x --frameskip), and the checkpoint keeps it "
+        "--predictor-rollout counted in raw steps (default 2 x --rollout x --frameskip), and the checkpoint keeps it "
         "composed over a model step's raw actions instead of the phase-1 predictor (docs/world_model.md, "
         "'Substeps'; the default whenever phase 1b runs). --no-predictor-substeps: phase 1b refines the phase-1 "
         "predictor itself (the checkpoint shipped before)",

@@ -28,9 +28,9 @@ the frozen encoder's latents of every training frame, in batches of ``predictor_
 1..``predictor_rollout``-step loss (the horizons beyond ``rollout`` weighed ``predictor_long_weight`` each against
 1, default 1): a joint step pays the encoder for each of its 80 frames, so phase 1 shows the predictor few
 transitions, and on cached latents a longer horizon costs predictor steps only. By default (``predictor_substeps``)
-phase 1b fits a fresh raw-step predictor on frames one raw step apart, rolled out ``rollout`` x ``frameskip`` raw
-steps from the first frame of each segment, and the checkpoint composes it over a model step's raw actions
-(`SubstepPredictor`).
+phase 1b fits a fresh raw-step predictor on frames one raw step apart, rolled out 2 x ``rollout`` x ``frameskip``
+raw steps (twice phase 1's time span) from the first frame of each segment, and the checkpoint composes it over a
+model step's raw actions (`SubstepPredictor`).
 
 Defaults are the recipe of docs/pusht.md ("World model"), which reproduces the research runs step for step
 (same random streams: ``numpy.random.default_rng(seed)`` for the batches, torch's global generator for the
@@ -97,8 +97,9 @@ class RecipeConfig:
     predictor_minutes: float | None = None
     predictor_segments: int = 128
     predictor_lr: float = 1e-3
-    # phase 1b's open-loop horizon (None: ``rollout``, x ``frameskip`` raw steps with ``predictor_substeps``); its
-    # segments are ``predictor_rollout`` + 1 frames long
+    # phase 1b's open-loop horizon (None: ``rollout``; with ``predictor_substeps`` 2 x ``rollout`` x ``frameskip``
+    # raw steps, twice phase 1's time span, docs/world_model.md "Batch, width, learning rate and horizon in
+    # bfloat16"); its segments are ``predictor_rollout`` + 1 frames long
     predictor_rollout: int | None = None
     # the weight of each horizon beyond ``rollout`` in phase 1b's loss, against 1 for h = 1..``rollout``: 1 weighs
     # every horizon the same; below 1 the long horizons shape the rollout without outweighing the short ones
@@ -109,8 +110,8 @@ class RecipeConfig:
     predictor_starts: str = "first"
     # phase 1b fits a fresh raw-step predictor (the phase-1 predictor's kind, width ``substep_hidden``,
     # depth ``substep_depth`` (None: the phase-1 predictor's), its residual head at zero) on segments one raw
-    # step apart, rolled out ``predictor_rollout`` RAW steps (default: ``rollout`` x ``frameskip``, the same
-    # time span), and the checkpoint keeps it composed over the model step's raw actions (`SubstepPredictor`)
+    # step apart, rolled out ``predictor_rollout`` RAW steps (default: 2 x ``rollout`` x ``frameskip``, twice
+    # phase 1's time span), and the checkpoint keeps it composed over the model step's raw actions (`SubstepPredictor`)
     # in place of the phase-1 predictor (docs/world_model.md "Substeps"). None (the default): whenever phase 1b
     # runs; False: phase 1b refines the phase-1 predictor itself
     predictor_substeps: bool | None = None
@@ -197,7 +198,7 @@ class RecipeConfig:
         if resolved.predictor_substeps and not (resolved.predictor_minutes or n):
             raise JlawError("predictor_substeps is a phase-1b predictor: give predictor_minutes > 0 or predictor_steps")
         if resolved.predictor_rollout is None:
-            horizon = self.rollout * (self.frameskip if resolved.predictor_substeps else 1)
+            horizon = 2 * self.rollout * self.frameskip if resolved.predictor_substeps else self.rollout
             resolved = replace(resolved, predictor_rollout=horizon)
         if not (isinstance(resolved.predictor_rollout, int) and resolved.predictor_rollout >= 1):
             raise JlawError(f"predictor_rollout must be an integer >= 1, got {resolved.predictor_rollout!r}")
@@ -515,7 +516,11 @@ def phase_1b_segments(segments: Segments, config: RecipeConfig) -> Segments:
     """The segments phase 1b draws: ``segments`` themselves, or longer ones when ``predictor_rollout`` + 1
     exceeds their length, one raw step apart with ``predictor_substeps`` (``config`` resolved by ``validate``)."""
     frameskip = 1 if config.predictor_substeps else None
-    return segments.with_length(max(segments.L, config.predictor_rollout + 1), frameskip=frameskip)
+    try:
+        return segments.with_length(max(segments.L, config.predictor_rollout + 1), frameskip=frameskip)
+    except JlawError as e:  # short episodes: say which setting sets the length
+        horizon = config.predictor_rollout
+        raise JlawError(f"{e}: phase 1b's horizon is predictor_rollout = {horizon} (--predictor-rollout)") from None
 
 
 def raw_step_predictor(predictor: torch.nn.Module, actions: np.ndarray, config: RecipeConfig) -> torch.nn.Module:

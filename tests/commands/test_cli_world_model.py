@@ -68,14 +68,18 @@ def test_train_keypoint_recipe_with_plot_then_eval_model(rec, tmp_path):
 
 def test_train_with_substeps_ships_a_raw_step_predictor_composed_over_the_model_step(rec, tmp_path):
     """--predictor-substeps: phase 1b replaces the phase-1 predictor by a fresh raw-step one (one raw action wide,
-    width --substep-hidden) trained on frames one raw step apart, its horizon in raw steps (default --rollout x
-    --frameskip), and the checkpoint's P(z, a) still takes a model step's 5 raw actions."""
+    width --substep-hidden) trained on frames one raw step apart, its horizon in raw steps (default 2 x --rollout x
+    --frameskip, 40: longer than this recording's episodes, which is a named error), and the checkpoint's P(z, a)
+    still takes a model step's 5 raw actions."""
     from jlaw_gtsam.models import load_world_model
     from jlaw_gtsam.models.predictor import SubstepPredictor
 
     ck = tmp_path / "sub"
     args = ["train", "pusht", rec, "-o", ck, "--quiet", *TINY, "--predictor-minutes", "0.02"]
-    rc, _, err = cli([*args, "--predictor-substeps", "--substep-hidden", "16", "--predictor-starts", "first"])
+    sub = [*args, "--predictor-substeps", "--substep-hidden", "16", "--predictor-starts", "first"]
+    rc, _, err = cli(sub)
+    one_line_error(rc, err, "segment of 41 frames", "the longest has 33", "= 40 (--predictor-rollout)", command="train")
+    rc, _, err = cli([*sub, "--predictor-rollout", "20"])
     assert rc == 0, err
     wm = load_world_model(ck)
     pred = wm.transition()
@@ -93,7 +97,8 @@ def test_train_with_substeps_ships_a_raw_step_predictor_composed_over_the_model_
             hand = wm.predictor.step(hand, a[:, 2 * i : 2 * i + 2])
         assert torch.allclose(pred(z, a), hand, atol=1e-6)
     # a step budget for phase 1b instead of CPU minutes: exactly that many steps, whatever the machine's load
-    stepped = ["train", "pusht", rec, "-o", tmp_path / "stepped", "--quiet", *TINY, "--predictor-steps", "7"]
+    stepped = ["train", "pusht", rec, "-o", tmp_path / "stepped", "--quiet", *TINY, "--predictor-rollout", "20"]
+    stepped += ["--predictor-steps", "7"]
     rc, _, err = cli([*stepped, "--substep-hidden", "16", "--device", "cpu"])
     assert rc == 0, err
     meta = load_checkpoint(tmp_path / "stepped").meta
@@ -122,6 +127,7 @@ def test_predictor_data_trains_phase_1b_on_more_frames_than_phase_1(rec, tmp_pat
     with Recording.open(more) as r:
         n_more, pixels = r.num_steps, r.column("pixels")
     args = ["train", "pusht", rec, "-o", tmp_path / "ck", "--quiet", *TINY, "--mass-maps", "2", "--mass-keep", "1"]
+    args += ["--predictor-rollout", "20"]  # the default 40 is longer than these episodes
     args += ["--predictor-steps", "4", "--substep-hidden", "16"]
     rc, _, err = cli([*args, "--predictor-data", more])
     assert rc == 0, err
@@ -154,7 +160,7 @@ def test_encode_threads_run_the_passes_that_train_nothing_and_change_no_weight(r
     train = tmp_path / "train.h5"  # a copy: a --predictor-data recording may not also be a training one
     train.write_bytes(rec.read_bytes())
     args = ["train", "pusht", train, "--quiet", *TINY, "--mass-maps", "2", "--mass-keep", "1", "--seed", "5"]
-    args += ["--predictor-steps", "3", "--substep-hidden", "16", "--predictor-data", rec]
+    args += ["--predictor-rollout", "20", "--predictor-steps", "3", "--substep-hidden", "16", "--predictor-data", rec]
     rc, _, err = cli([*args, "-o", tmp_path / "one"])
     assert rc == 0, err
     seen: list[tuple[str, int]] = []
@@ -289,7 +295,7 @@ def test_train_defaults_are_the_recipe_that_made_the_shipped_checkpoint():
     assert asdict(replace(cli_cfg, device="cpu")) == asdict(lib_cfg)
     assert lib_cfg.minutes == 10.0 and lib_cfg.predictor_minutes == 49.5  # phase 1b: 4.95 x the phase-1 budget
     assert lib_cfg.predictor_substeps is True  # phase 1b runs: a raw-step predictor...
-    assert lib_cfg.predictor_rollout == lib_cfg.rollout * lib_cfg.frameskip == 20  # ...over phase 1's time span
+    assert lib_cfg.predictor_rollout == 2 * lib_cfg.rollout * lib_cfg.frameskip == 40  # ...over twice phase 1's span
     assert RecipeConfig(minutes=2.0).validate().predictor_minutes == pytest.approx(9.9)
     stepped = RecipeConfig(minutes=None, steps=5).validate()  # a step budget: no phase 1b, so no substeps
     assert (stepped.predictor_minutes, stepped.predictor_substeps, stepped.predictor_rollout) == (0.0, False, 4)

@@ -303,7 +303,7 @@ def test_phase_1b_horizon_is_its_own_and_its_loss_matches_a_hand_rollout():
     with pytest.raises(JlawError, match="predictor_starts"):
         RecipeConfig(predictor_starts="every").validate()
     assert RecipeConfig(predictor_substeps=False).validate().predictor_rollout == 4  # None: phase 1's rollout
-    assert RecipeConfig().validate().predictor_rollout == 20  # ... in raw steps with the default substeps
+    assert RecipeConfig().validate().predictor_rollout == 40  # ... 2 x 4 x 5 raw steps with the default substeps
     for bad in (-0.5, float("nan"), float("inf")):
         with pytest.raises(JlawError, match="predictor_long_weight"):
             RecipeConfig(predictor_long_weight=bad).validate()
@@ -314,8 +314,8 @@ def test_phase_1b_horizon_is_its_own_and_its_loss_matches_a_hand_rollout():
 def test_phase_1b_substeps_fit_a_raw_step_predictor_and_compose_it_over_the_model_step():
     """``predictor_substeps``: phase 1b builds a fresh raw-step predictor (head at zero, so its first batch's
     loss is the hold-first MSE of segments one raw step apart, computed here by hand), rolls it out
-    ``rollout`` x ``frameskip`` raw steps, must learn the raw step (beat the identity on the next raw frame) and
-    leaves the model's P(z, a) as that step composed over the model step's raw actions."""
+    2 x ``rollout`` x ``frameskip`` raw steps (the default horizon), must learn the raw step (beat the identity on
+    the next raw frame) and leaves the model's P(z, a) as that step composed over the model step's raw actions."""
     from jlaw_gtsam.models.predictor import SubstepPredictor
     from jlaw_gtsam.training.recipe import fit_predictor, phase_1b_segments, raw_step_predictor
 
@@ -343,17 +343,18 @@ def test_phase_1b_substeps_fit_a_raw_step_predictor_and_compose_it_over_the_mode
         warmup=5,
         predictor_lr=3e-3,
     ).validate()
-    assert cfg.predictor_rollout == R * k  # the same time span, in raw steps
+    H = 2 * R * k  # the default horizon: twice phase 1's time span, in raw steps
+    assert cfg.predictor_rollout == H
     raw_seg = phase_1b_segments(seg, cfg)
-    assert (raw_seg.k, raw_seg.L) == (1, R * k + 1)
+    assert (raw_seg.k, raw_seg.L) == (1, H + 1)
     step0 = raw_step_predictor(model.predictor, d["action"], cfg)
     with torch.no_grad():  # head at zero: the identity
         zt = torch.from_numpy(z[:5])
         assert torch.equal(step0(zt, torch.from_numpy(d["action"][:5])), zt)
     starts = raw_seg.draw(S, np.random.default_rng([cfg.seed, 1]))  # phase 1b's first batch
-    hold = [float(np.mean((z[starts + h] - z[starts]) ** 2)) for h in range(1, R * k + 1)]
+    hold = [float(np.mean((z[starts + h] - z[starts]) ** 2)) for h in range(1, H + 1)]
     info = fit_predictor(model, seg, z, cfg, progress=False)
-    assert (info["rollout"], info["seg_len"], info["substeps"]) == (R * k, R * k + 1, k)
+    assert (info["rollout"], info["seg_len"], info["substeps"]) == (H, H + 1, k)
     assert math.isclose(info["curve"][0]["pred"], sum(hold) / len(hold), rel_tol=1e-5)
     pred = model.predictor
     assert isinstance(pred, SubstepPredictor) and pred.substeps == k and pred.action_dim == 2 * k
@@ -511,7 +512,7 @@ def test_phase_1b_in_bf16_runs_under_autocast_learns_and_leaves_a_float32_predic
     assert seen == {"fp32": torch.float32, "bf16": torch.bfloat16}
     first = [runs[p]["curve"][0]["pred"] for p in PRECISIONS]
     assert first[1] == pytest.approx(first[0], rel=0.02) and first[1] != first[0]  # the same batches, rounded
-    assert any("(6 raw-step rollouts, bf16)" in m for m in said)  # the run's summary names it
+    assert any("(12 raw-step rollouts, bf16)" in m for m in said)  # the run's summary names it (2 x 3 x 2)
     if recipe.native_bf16(torch.device("cpu")):
         assert not any("no native bfloat16" in m for m in said)
     monkeypatch.setattr(recipe, "native_bf16", lambda device: False)
