@@ -21,7 +21,8 @@ from jlaw_gtsam.training.recipe import PREDICTOR_PRECISIONS, RecipeConfig, Segme
 @dataclass(frozen=True)
 class Phase1bSpec:
     """The recipe's phase 1b as docs/benchmarks.md timed it: 3 x 256 raw-step predictor, batch 128, 20 raw steps from
-    the first frame (the recipe's default horizon is 40 now: ``--rollout 40``)."""
+    the first frame (the recipe's default is 40 now;
+    ``benchmarks/phase1b_precision.py --rollout 40`` times that)."""
 
     steps: int = 40
     latent_dim: int = 64

@@ -62,6 +62,9 @@ PREDICTOR_STARTS = ("all", "first")
 #: phase 1b's default CPU budget as a share of phase 1's: 49.5 of the default 10 minutes (the shipped checkpoint;
 #: its probes were final at phase 1's first validation, and phase 1b throws phase 1's predictor away)
 PHASE_1B_SHARE = 4.95
+#: phase 1b's default time span with substeps, in units of phase 1's (``rollout`` x ``frameskip`` raw steps): the
+#: shipped checkpoint's 40 raw steps passed every target cell where 20 failed one (docs/world_model.md)
+PHASE_1B_SPAN = 2
 #: phase 1b's arithmetic: "fp32", or "bf16" (torch autocast: matrix products in bfloat16, weights, optimiser and
 #: the latents' residual sums in float32); on a CPU with native bfloat16 (AVX512-BF16 or AMX) a phase-1b step
 #: costs about half the CPU time (benchmarks/phase1b_precision.py), so the same minutes give twice the steps
@@ -198,7 +201,8 @@ class RecipeConfig:
         if resolved.predictor_substeps and not (resolved.predictor_minutes or n):
             raise JlawError("predictor_substeps is a phase-1b predictor: give predictor_minutes > 0 or predictor_steps")
         if resolved.predictor_rollout is None:
-            horizon = 2 * self.rollout * self.frameskip if resolved.predictor_substeps else self.rollout
+            substep_span = PHASE_1B_SPAN * self.rollout * self.frameskip
+            horizon = substep_span if resolved.predictor_substeps else self.rollout
             resolved = replace(resolved, predictor_rollout=horizon)
         if not (isinstance(resolved.predictor_rollout, int) and resolved.predictor_rollout >= 1):
             raise JlawError(f"predictor_rollout must be an integer >= 1, got {resolved.predictor_rollout!r}")
