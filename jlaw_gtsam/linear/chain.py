@@ -22,6 +22,7 @@ the system solved by a block Cholesky recursion in torch (float64).
 
 from __future__ import annotations
 
+import time
 from collections import defaultdict, deque
 from dataclasses import dataclass
 
@@ -36,6 +37,15 @@ from jlaw_gtsam.linear.linearizer import BatchLinearizer, NoiseBatch, as_tensor,
 
 #: at most this many border dimensions (its Schur complement is dense)
 MAX_BORDER_DIMS = 512
+
+
+class OverDeadline(Exception):
+    """A chain assembly or solve given a deadline ran past it (``linear_solver="auto"``'s trial gives up)."""
+
+
+def _check_deadline(deadline: float | None) -> None:
+    if deadline is not None and time.perf_counter() > deadline:
+        raise OverDeadline
 
 
 @dataclass
@@ -616,7 +626,12 @@ class _Work:
 
 
 def solve_block_tridiagonal(
-    Hd: np.ndarray, Ho: np.ndarray, g: np.ndarray, lam: float = 0.0, work: _Work | None = None
+    Hd: np.ndarray,
+    Ho: np.ndarray,
+    g: np.ndarray,
+    lam: float = 0.0,
+    work: _Work | None = None,
+    deadline: float | None = None,
 ) -> np.ndarray:
     """Solve ``(H + lam I) X = G`` for a symmetric positive-definite block-tridiagonal H.
 
@@ -630,7 +645,8 @@ def solve_block_tridiagonal(
     the CPU, three small BLAS/LAPACK calls per stage on preallocated views
     (``work`` keeps them between calls). ``Hd`` is damped in place and
     restored exactly. Raises ``numpy.linalg.LinAlgError`` when a pivot block
-    is not positive definite.
+    is not positive definite, and `OverDeadline` past ``deadline`` (a
+    ``time.perf_counter()`` value, checked every 16 stages).
     """
     single = g.ndim == 2
     S, n = g.shape[:2]
@@ -654,6 +670,8 @@ def solve_block_tridiagonal(
         if lam:
             diag.add_(lam)
         for s in range(S):
+            if deadline is not None and not s % 16:
+                _check_deadline(deadline)
             if s:
                 Wp = Wn[s - 1]
                 M = addmm(Dl[s], Wp.mT, Wp, alpha=-1.0)
@@ -732,17 +750,21 @@ class ChainSystem:
                 out.extend(_native_rows(self.native.linearize(values), self.dims))
         return out
 
-    def assemble(self, values: gtsam.Values) -> NormalEquations:
+    def assemble(self, values: gtsam.Values, deadline: float | None = None) -> NormalEquations:
         """The normal equations at ``values``. Their arrays are reused by the assemble after next (LM needs
-        only the current one; copy them to keep more)."""
+        only the current one; copy them to keep more). Past ``deadline`` (checked between chunks of rows):
+        `OverDeadline`."""
         reuse = self._buffers.pop(0) if len(self._buffers) == 2 else None
         acc = _Accumulator(self.layout, reuse)
         self._buffers.append(acc.buffers)
         for group in self.lin.groups:
             for records, noise, res, jac in jacobian_chunks(group, values):
+                _check_deadline(deadline)
                 acc.add_rows(_learned_rows(records, noise, res, jac))
         for vg in self.vector_groups:
+            _check_deadline(deadline)
             acc.add_rows(vg.rows(values))
+        _check_deadline(deadline)
         if self.native.size():
             gfg = self.native.linearize(values)
             parts = _native_sparse(gfg, self.layout)
@@ -753,15 +775,19 @@ class ChainSystem:
                 acc.add_sparse(parts)
         return acc.result()
 
-    def solve(self, eq: NormalEquations, lam: float) -> tuple[np.ndarray, np.ndarray | None]:
-        """(x of the chain (S, n), x of the border (m,) or None) for ``(H + lam I) x = g``."""
+    def solve(
+        self, eq: NormalEquations, lam: float, deadline: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(x of the chain (S, n), x of the border (m,) or None) for ``(H + lam I) x = g``; `OverDeadline`
+        past ``deadline``."""
         lay = self.layout
         if not self.m:
-            x = solve_block_tridiagonal(eq.Hd, eq.Ho, eq.g, lam, self._work)
+            x = solve_block_tridiagonal(eq.Hd, eq.Ho, eq.g, lam, self._work, deadline)
             xb = None
         else:
             R = np.concatenate([eq.g[:, :, None], eq.E], axis=2)  # [g | E]: C^-1 of both in one recursion
-            Y = solve_block_tridiagonal(eq.Hd, eq.Ho, R, lam, self._work)
+            Y = solve_block_tridiagonal(eq.Hd, eq.Ho, R, lam, self._work, deadline)
+            _check_deadline(deadline)
             Et = torch.from_numpy(eq.E)
             EtY = torch.einsum("snm,snr->mr", Et, torch.from_numpy(Y)).numpy()  # E^T [y | Y]
             schur = eq.F - EtY[:, 1:]

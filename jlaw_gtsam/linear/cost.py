@@ -89,6 +89,8 @@ class SolverChoice:
     layout: ChainLayout | None
     gtsam_s: float
     chain_s: float | None
+    #: the solver measured faster on an earlier solve of the same structure (`jlaw_gtsam.solvers.lm`), if any
+    measured: str | None = None
 
     def describe(self) -> str:
         if self.chain_s is None:

@@ -11,7 +11,14 @@ Cholesky of `jlaw_gtsam.linear.chain` (stages by key index with a border for
 loop closures and landmarks, or by breadth-first levels), which sums the
 normal equations in batch and keeps identity blocks diagonal. The default,
 ``linear_solver="auto"``, picks the cheaper by a cost model measured on the
-benchmark machine (`jlaw_gtsam.linear.cost`); the report says which and why.
+benchmark machine (`jlaw_gtsam.linear.cost`) where both are cheap by that
+model; elsewhere its first iteration times both (the chain path under a
+deadline of GTSAM's time, so a wrong guess costs at most one GTSAM
+iteration) and keeps the faster, remembered per graph structure for the
+rest of the process (alternating rounds, windows of one shape). The model
+alone was 14x off on the SE(3) trajectories of `jlaw smooth SEQ`, whose
+breadth-first levels are hundreds of dimensions wide. The report says which
+and why.
 """
 
 from __future__ import annotations
@@ -24,8 +31,8 @@ import gtsam
 import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.linear.chain import ChainSystem
-from jlaw_gtsam.linear.cost import chain_seconds, choose_solver
+from jlaw_gtsam.linear.chain import ChainSystem, OverDeadline
+from jlaw_gtsam.linear.cost import SolverChoice, chain_seconds, choose_solver
 from jlaw_gtsam.linear.linearizer import BatchLinearizer
 from jlaw_gtsam.solvers.checks import check_constrained, check_unused
 from jlaw_gtsam.solvers.report import SolveReport
@@ -117,22 +124,99 @@ class _ChainSteps:
     def __init__(self, system: ChainSystem):
         self.system = system
 
-    def linearize(self, values):
-        self.eq = self.system.assemble(values)
+    def linearize(self, values, deadline: float | None = None):
+        self.eq = self.system.assemble(values, deadline)
         self.old_linear_error = self.eq.half_bb
 
-    def step(self, lam):
+    def step(self, lam, deadline: float | None = None):
         try:
-            x = self.system.solve(self.eq, lam)
+            x = self.system.solve(self.eq, lam, deadline)
         except np.linalg.LinAlgError:
             return None, -np.inf  # not positive definite at this damping: rejected, lambda grows (as in GTSAM)
         return self.system.vector_values(x), self.eq.decrease_from_solution(x, lam)
 
 
+#: below this modelled time per iteration for both solvers, ``"auto"`` takes the model's pick untimed (small
+#: graphs such as PushT windows, where the model was fitted and a wrong pick costs milliseconds)
+TRIAL_ABOVE_S = 0.02
+#: ``"auto"``'s measured pick per graph structure (see `structure_key`), kept for the process
+_MEASURED: dict[tuple, str] = {}
+
+
+def structure_key(lin: BatchLinearizer, keys_dims) -> tuple:
+    """What the cost of either solver depends on: variables, and each factor's kind and keys."""
+    learned = tuple((type(g.records[0]).__name__, tuple(tuple(r.keys) for r in g.records)) for g in lin.groups)
+    native = tuple(
+        (type(f).__name__, tuple(f.keys())) for f in (lin.native.at(i) for i in range(lin.native.size())) if f
+    )
+    return (tuple(keys_dims), learned, native)
+
+
+class _TrialSteps:
+    """``"auto"`` where a wrong pick would cost: the first step runs GTSAM's solver, then the chain path with a
+    deadline of GTSAM's time (linearization and solve), and keeps the faster for the rest of the solve (and for
+    every later solve of the same structure in this process). Both give the same step to rounding."""
+
+    def __init__(self, gtsam_steps: _GtsamSteps, chain_steps: _ChainSteps, key: tuple):
+        self.g, self.c, self.key = gtsam_steps, chain_steps, key
+        self.active = None
+        self.name = "gtsam"
+        self.measured: tuple[float, float | None] | None = None
+
+    def linearize(self, values):
+        if self.active is not None:
+            self.active.linearize(values)
+            self.old_linear_error = self.active.old_linear_error
+            return
+        self._values = values
+        t0 = time.perf_counter()
+        self.g.linearize(values)
+        self._g_lin = time.perf_counter() - t0
+        self.old_linear_error = self.g.old_linear_error
+
+    def step(self, lam):
+        if self.active is not None:
+            return self.active.step(lam)
+        t0 = time.perf_counter()
+        out_g = self.g.step(lam)
+        t_g = self._g_lin + time.perf_counter() - t0
+        t0 = time.perf_counter()
+        try:
+            self.c.linearize(self._values, deadline=t0 + t_g)
+            out_c = self.c.step(lam, deadline=t0 + t_g)
+            t_c = time.perf_counter() - t0
+        except OverDeadline:
+            out_c, t_c = None, None
+        use_chain = t_c is not None and t_c < t_g and out_c[0] is not None
+        self.active = self.c if use_chain else self.g
+        self.name = self.active.name
+        self.measured = (t_g, t_c)
+        _MEASURED[self.key] = self.name
+        del self._values
+        if use_chain:
+            self.old_linear_error = self.c.old_linear_error
+            return out_c
+        return out_g
+
+    def describe(self, choice) -> str:
+        if self.measured is None:
+            return choice.describe() + "; not timed (no iteration ran)"
+        t_g, t_c = self.measured
+        chain = f"> {t_g * 1e3:.1f} (stopped)" if t_c is None else f"{t_c * 1e3:.1f}"
+        return (
+            f"{self.name} (measured ms in the first iteration: gtsam {t_g * 1e3:.1f}, chain {chain}; "
+            f"modelled: chain {choice.chain_s * 1e3:.1f}, gtsam {choice.gtsam_s * 1e3:.1f})"
+        )
+
+
 def _stepper(lin, values, keys_dims, solver):
-    """The linear solver: GTSAM's, or the chain solve (forced, or chosen by the cost model for "auto")."""
+    """The linear solver: GTSAM's, or the chain solve (forced, or for "auto" chosen by the cost model where it
+    is cheap either way, else by timing both once per graph structure)."""
     if solver == "gtsam":
         return _GtsamSteps(lin, keys_dims), None
+    key = structure_key(lin, keys_dims) if solver == "auto" else None
+    if _MEASURED.get(key) == "gtsam":  # measured on an earlier solve of this structure: no layout search
+        return _GtsamSteps(lin, keys_dims), SolverChoice(None, float("nan"), float("nan"), measured="gtsam")
     layouts, reason = ChainSystem.candidates(lin, values)
     if solver == "chain":
         if not layouts:
@@ -140,6 +224,14 @@ def _stepper(lin, values, keys_dims, solver):
         best = min(layouts, key=lambda lay: chain_seconds(lin, lay))
         return _ChainSteps(ChainSystem(lin, best)), None
     choice = choose_solver(lin, layouts)
+    if choice.chain_s is None:
+        return _GtsamSteps(lin, keys_dims), choice
+    best = choice.layout or min(layouts, key=lambda lay: chain_seconds(lin, lay))
+    if max(choice.gtsam_s, choice.chain_s) >= TRIAL_ABOVE_S:
+        if _MEASURED.get(key) is None:
+            return _TrialSteps(_GtsamSteps(lin, keys_dims), _ChainSteps(ChainSystem(lin, best)), key), choice
+        choice.measured = "chain"
+        return _ChainSteps(ChainSystem(lin, best)), choice
     if choice.layout is None:
         return _GtsamSteps(lin, keys_dims), choice
     return _ChainSteps(ChainSystem(lin, choice.layout)), choice
@@ -238,6 +330,14 @@ def optimize(
         terms=lin.term_errors(values),
         history=history,
         details={"lambda": lam, "linear_solver": steps.name}
-        | ({} if choice is None else {"solver_choice": choice.describe()}),
+        | ({} if choice is None else {"solver_choice": _describe(steps, choice)}),
     )
     return values, report
+
+
+def _describe(steps, choice) -> str:
+    if isinstance(steps, _TrialSteps):
+        return steps.describe(choice)
+    if choice.measured:
+        return f"{choice.measured} (measured faster on an earlier solve of the same graph structure)"
+    return choice.describe()

@@ -174,3 +174,64 @@ def test_constrained_native_vector_factors_stay_with_gtsam():
     g.add(gtsam.PriorFactorVector(Z(1), np.ones(2), gtsam.noiseModel.Isotropic.Sigma(2, 0.5)))
     groups, rest = NativeVectorGroup.split(g)
     assert [len(grp.keys) for grp in groups] == [1] and rest.size() == 1
+
+
+def test_auto_trial_times_both_solvers_matches_gtsam_and_remembers_the_structure(monkeypatch):
+    # where the model says a solve is not cheap, "auto" times both on the first iteration; forcing that here
+    monkeypatch.setattr("jlaw_gtsam.solvers.lm.TRIAL_ABOVE_S", 0.0)
+    monkeypatch.setattr("jlaw_gtsam.solvers.lm._MEASURED", {})
+    graph, values, _ = nets.mixed_graph(seed=6, T=8)  # poses, latents, landmarks, pose and latent loops
+    e1, r1 = jl.optimize(graph, values, jl.LMParams(linear_solver="gtsam"))
+    e2, r2 = jl.optimize(graph, values)
+    assert "measured ms in the first iteration" in r2.details["solver_choice"]
+    assert r2.details["linear_solver"] in ("gtsam", "chain")
+    assert r2.final_error == pytest.approx(r1.final_error, rel=1e-9)
+    assert _max_diff(e1, e2, list(values.keys())) < 1e-7
+    e3, r3 = jl.optimize(graph, values)  # the same structure again: the measured pick, untimed
+    assert "earlier solve" in r3.details["solver_choice"]
+    assert r3.details["linear_solver"] == r2.details["linear_solver"]
+    assert r3.final_error == pytest.approx(r1.final_error, rel=1e-9)
+
+
+def test_auto_trial_stops_a_chain_path_slower_than_gtsam_at_its_deadline(monkeypatch):
+    import time
+
+    from jlaw_gtsam.linear import chain
+
+    monkeypatch.setattr("jlaw_gtsam.solvers.lm.TRIAL_ABOVE_S", 0.0)
+    monkeypatch.setattr("jlaw_gtsam.solvers.lm._MEASURED", {})
+    original = chain.ChainSystem.assemble
+    calls = []
+
+    def slow_assemble(self, values, deadline=None):
+        calls.append(deadline)
+        time.sleep(0.3)  # far beyond GTSAM's iteration on this small graph: the deadline must stop it
+        return original(self, values, deadline)
+
+    monkeypatch.setattr(chain.ChainSystem, "assemble", slow_assemble)
+    graph, values, _ = nets.mixed_graph(seed=7, T=6)
+    e1, r1 = jl.optimize(graph, values, jl.LMParams(linear_solver="gtsam"))
+    e2, r2 = jl.optimize(graph, values)
+    assert calls and calls[0] is not None  # the trial ran the chain path under a deadline, once
+    assert len(calls) == 1
+    assert r2.details["linear_solver"] == "gtsam" and "(stopped)" in r2.details["solver_choice"]
+    assert r2.final_error == pytest.approx(r1.final_error, rel=1e-12)
+
+
+def test_block_tridiagonal_solve_raises_past_its_deadline():
+    from jlaw_gtsam.linear.chain import OverDeadline, solve_block_tridiagonal
+
+    S, n = 40, 3
+    Hd = np.tile(np.eye(n) * 4.0, (S, 1, 1))
+    Ho = np.tile(np.eye(n) * -1.0, (S - 1, 1, 1))
+    g = np.ones((S, n))
+    x = solve_block_tridiagonal(Hd.copy(), Ho, g, deadline=None)
+    H = np.zeros((S * n, S * n))
+    for s in range(S):
+        H[s * n : (s + 1) * n, s * n : (s + 1) * n] = Hd[s]
+        if s + 1 < S:
+            H[s * n : (s + 1) * n, (s + 1) * n : (s + 2) * n] = Ho[s]
+            H[(s + 1) * n : (s + 2) * n, s * n : (s + 1) * n] = Ho[s].T
+    np.testing.assert_allclose(x.ravel(), np.linalg.solve(H, g.ravel()), rtol=1e-12)
+    with pytest.raises(OverDeadline):
+        solve_block_tridiagonal(Hd.copy(), Ho, g, deadline=0.0)
