@@ -183,9 +183,9 @@ def run(args: argparse.Namespace) -> int:
         out.flush()
         bar = None
         if not args.quiet:
-            from tqdm import tqdm
+            from jlaw_gtsam.core.progress import progress_bar
 
-            bar = tqdm(total=pg.num_poses, unit="pose", desc="iSAM2", file=sys.stderr, mininterval=0.2)
+            bar = progress_bar(total=pg.num_poses, unit="pose", desc="iSAM2", file=sys.stderr)
 
         def progress(done: int, total: int) -> None:
             if bar is not None:

@@ -63,9 +63,9 @@ def _progress_fn(progress, total: int) -> Progress | None:
     if progress is None or progress is False:
         return None
     if progress is True:
-        from tqdm import tqdm
+        from jlaw_gtsam.core.progress import progress_bar
 
-        bar = tqdm(total=total, file=sys.stderr, unit="window")
+        bar = progress_bar(total=total, file=sys.stderr, unit="window", leave=True)
 
         def tick(done, _total):
             bar.update(done - bar.n)

@@ -285,8 +285,9 @@ def record_pusht(
 
     ``seed`` fixes the initial states (environment reset seeds) and the
     policy's randomness. ``obs_type="state"`` records no pixels (about 7x
-    faster). ``progress``: True for a tqdm bar on stderr, False for none, or a
-    callable receiving the number of steps just recorded. ``policy_factory``:
+    faster). ``progress``: True for progress on stderr (a bar on a terminal,
+    a line every few seconds in a log), False for none, or a callable
+    receiving the number of steps just recorded. ``policy_factory``:
     episode seed -> policy (default ``ScriptedPusher``). ``compression``: as
     ``write_recording`` (gzip: about 0.6 MB per 1000 steps of 96 x 96 frames).
     ``relative_actions``: store ``(target - agent_xy) / 100`` (stable-worldmodel's PushT convention) instead
@@ -371,9 +372,9 @@ def record_pusht(
     require = ("action", "proprio", "state") + (("pixels",) if obs_type != "state" else ())
     bar = None
     if progress is True:
-        from tqdm import tqdm
+        from jlaw_gtsam.core.progress import progress_bar
 
-        bar = tqdm(total=sum(ep_steps), unit="step", desc=f"PushT -> {Path(path).name}", dynamic_ncols=True)
+        bar = progress_bar(total=sum(ep_steps), unit="step", desc=f"PushT -> {Path(path).name}", leave=True)
     t0 = time.perf_counter()
     try:
         with RecordingWriter(path, compression=compression, attrs=attrs, require=require) as writer:

@@ -863,9 +863,9 @@ def generate_scenes(
         todo.append(i)
     bar = None
     if progress and todo:
-        from tqdm import tqdm
+        from jlaw_gtsam.core.progress import progress_bar
 
-        bar = tqdm(total=frames * len(todo), unit="frame", desc="rendering", dynamic_ncols=True)
+        bar = progress_bar(total=frames * len(todo), unit="frame", desc="rendering", leave=True)
     try:
         for i in todo:
             d = root / scene_name(i)

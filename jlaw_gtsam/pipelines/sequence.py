@@ -517,9 +517,9 @@ def solve_online(
             say(f"resuming the online pass at frame {start} of {n}")
     bar = None
     if progress:
-        from tqdm import tqdm
+        from jlaw_gtsam.core.progress import progress_bar
 
-        bar = tqdm(total=n, initial=start, unit="frame", desc="online", dynamic_ncols=True, leave=False)
+        bar = progress_bar(total=n, initial=start, unit="frame", desc="online")
     last_pose = online_pose[start - 1] if start else None
     window: set[int] = set()
     try:

@@ -113,9 +113,9 @@ def resolve_device(device) -> torch.device:
 def progress_bar(iterable, enabled: bool, desc: str, total: int | None = None) -> Iterable:
     if not enabled:
         return iterable
-    from tqdm.auto import tqdm
+    from jlaw_gtsam.core.progress import progress_bar as bar
 
-    return tqdm(iterable, desc=desc, total=total, leave=False, dynamic_ncols=True)
+    return bar(iterable, desc=desc, total=total)
 
 
 # ---------------------------------------------------------------------------

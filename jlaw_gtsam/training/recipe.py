@@ -432,11 +432,11 @@ def train_world_model(
     res = RecipeResult(model, config=asdict(cfg))
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from jlaw_gtsam.core.progress import progress_bar
 
         total = cfg.steps if budget is None else int(math.ceil(budget))
         unit = "step" if budget is None else "cpu-s"
-        bar = tqdm(total=total, unit=unit, desc="world model", leave=False, dynamic_ncols=True)
+        bar = progress_bar(total=total, unit=unit, desc="world model")
     cpu, wall, step = 0.0, 0.0, 0
     next_eval = cfg.eval_every
     acc: list[list[float]] = []
@@ -625,10 +625,10 @@ def fit_predictor(
     budget = None if n_steps is not None else cfg.predictor_minutes * 60.0
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from jlaw_gtsam.core.progress import progress_bar
 
         total, unit = (n_steps, "step") if budget is None else (int(math.ceil(budget)), "cpu-s")
-        bar = tqdm(total=total, unit=unit, desc="predictor", leave=False, dynamic_ncols=True)
+        bar = progress_bar(total=total, unit=unit, desc="predictor")
     cpu, wall, step, curve, acc = 0.0, 0.0, 0, [], []
 
     def more() -> bool:
