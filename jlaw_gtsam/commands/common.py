@@ -11,7 +11,7 @@ if TYPE_CHECKING:
 import sys
 
 
-def add_settings_arguments(p, scenes: bool = False) -> None:
+def add_settings_arguments(p, scenes: bool = False, workers_default: str = "1") -> None:
     """--cache-dir and --workers (and --scenes) options, resolved by `settings_from`."""
     p.add_argument(
         "--cache-dir",
@@ -22,7 +22,8 @@ def add_settings_arguments(p, scenes: bool = False) -> None:
         "--workers",
         type=int,
         metavar="N",
-        help="worker processes for window-parallel work (default $JLAW_WORKERS or 1; 0 = one per core)",
+        help=f"worker processes for window-parallel work (default $JLAW_WORKERS or {workers_default}; "
+        "0 = one per core)",
     )
     if scenes:
         p.add_argument(
@@ -33,8 +34,9 @@ def add_settings_arguments(p, scenes: bool = False) -> None:
         )
 
 
-def settings_from(args) -> Settings:
-    """The run's `Settings`: these flags, then the environment, then the defaults."""
+def settings_from(args, **defaults) -> Settings:
+    """The run's `Settings`: these flags, then the environment, then the command's ``defaults``, then the
+    package's."""
     from jlaw_gtsam.core.errors import JlawError
     from jlaw_gtsam.core.settings import Settings
 
@@ -42,7 +44,10 @@ def settings_from(args) -> Settings:
     if workers is not None and workers < 0:
         raise JlawError(f"--workers must be >= 0, got {workers}")
     return Settings.resolve(
-        cache_dir=getattr(args, "cache_dir", None), workers=workers, scene_dir=getattr(args, "scenes", None)
+        defaults=defaults,
+        cache_dir=getattr(args, "cache_dir", None),
+        workers=workers,
+        scene_dir=getattr(args, "scenes", None),
     )
 
 

@@ -17,7 +17,7 @@ def register(sub) -> None:
         "training) and the shipped checkpoint: frozen-encoder targets, windows of 16 frames, latent "
         "factor graphs, and the quick versions of the paper's Table I (open-loop vs factor graph vs "
         "revisit loops) and Table III (masked: learned loops and landmarks; outage: proprio "
-        "coupling), in about 20 CPU minutes on one core. --synthetic: fits a small predictor and pose "
+        "coupling), one worker process per core (--workers). --synthetic: fits a small predictor and pose "
         "decoder on random walks of a synthetic world (seconds), then solves a held-out SE(3) "
         "circuit with revisits by open-loop rollout, the latent-only factor graph, pose-only "
         "decoding and alternating J-LAW, and prints latent RMSE, endpoint error and pose RMSE. "
@@ -37,7 +37,7 @@ def register(sub) -> None:
     p.add_argument("--plot", metavar="FILE.png", help="synthetic: also draw trajectories and latent error over time")
     p.add_argument("--json", metavar="FILE.json", help="also write the table(s) as JSON")
     p.add_argument("--quiet", action="store_true", help="print only the table")
-    add_settings_arguments(p)
+    add_settings_arguments(p, workers_default="one per core")
     p.set_defaults(handler=run)
 
 
@@ -111,7 +111,7 @@ def run_pusht(args) -> int:
     from jlaw_gtsam.pipelines.pusht import prepare
 
     torch.set_num_threads(1)
-    settings = settings_from(args)
+    settings = settings_from(args, workers=0)  # every core unless --workers / JLAW_WORKERS say otherwise
     say = logger(args.quiet)
     t0 = time.perf_counter()
     data = prepare(True, args.seed, say=say, max_test=args.max_windows, max_val=min(8, args.max_windows))

@@ -19,11 +19,13 @@ arithmetic is the same as in a single-threaded serial run).
 
 from __future__ import annotations
 
+import atexit
 import os
 import pickle
 import sys
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from jlaw_gtsam.core.errors import JlawError
@@ -111,7 +113,8 @@ def map_windows(
     - ``workers=1`` (and no ``ray_address``): serial, in this process.
     - ``workers=None``: one process per available core (at most one per item),
       a ``ProcessPoolExecutor`` with the *spawn* start method (safe with torch
-      and GTSAM, whose state a fork would share).
+      and GTSAM, whose state a fork would share), kept for the next call with
+      the same number of workers (`close_pool` stops it; so does exit).
     - ``ray_address``: run on Ray instead -- ``"local"`` starts a local instance
       with 2 CPUs, anything else (``"auto"``, ``"ray://host:10001"``) is passed
       to ``ray.init(address=...)``. A Ray instance started here is shut down
@@ -151,36 +154,64 @@ def map_windows(
                 tick(i + 1, total)
         return out
     _check_picklable(fn)
+    results: list = [None] * total
+    pool = _pool(n, torch_threads)
+    futures = {}
+    try:
+        for i, item in enumerate(items):
+            futures[pool.submit(fn, item)] = i
+        pending, done_count = set(futures), 0
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in sorted(done, key=futures.__getitem__):
+                i = futures[fut]
+                exc = fut.exception()
+                if exc is not None:
+                    raise (exc if isinstance(exc, JlawError) else _failed(i, exc)) from exc
+                results[i] = fut.result()
+                done_count += 1
+                if tick:
+                    tick(done_count, total)
+    except BaseException as exc:
+        for fut in futures:
+            fut.cancel()
+        if not isinstance(exc, JlawError) or isinstance(exc.__cause__, BrokenProcessPool):
+            close_pool()  # interrupted, or a worker died: the next call starts fresh workers
+        raise
+    return results
+
+
+#: the worker pool kept between `map_windows` calls: (workers, torch threads, sys.path) -> executor. Spawned
+#: workers import torch and GTSAM and load their models once (seconds each); an experiment that maps a dozen
+#: grids over its windows would otherwise pay that per grid.
+_POOL: dict[tuple, ProcessPoolExecutor] = {}
+
+
+def _pool(n: int, torch_threads: int | None) -> ProcessPoolExecutor:
     import multiprocessing
 
-    results: list = [None] * total
-    with ProcessPoolExecutor(
+    key = (n, torch_threads, tuple(sys.path))
+    if key in _POOL:
+        return _POOL[key]
+    close_pool()
+    pool = ProcessPoolExecutor(
         max_workers=n,
         mp_context=multiprocessing.get_context("spawn"),
         initializer=init_worker,
         initargs=(torch_threads, list(sys.path)),
-    ) as pool:
-        futures = {}
-        for i, item in enumerate(items):
-            futures[pool.submit(fn, item)] = i
-        pending, done_count = set(futures), 0
-        try:
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in sorted(done, key=futures.__getitem__):
-                    i = futures[fut]
-                    exc = fut.exception()
-                    if exc is not None:
-                        raise (exc if isinstance(exc, JlawError) else _failed(i, exc)) from exc
-                    results[i] = fut.result()
-                    done_count += 1
-                    if tick:
-                        tick(done_count, total)
-        except BaseException:
-            for fut in pending:
-                fut.cancel()
-            raise
-    return results
+    )
+    _POOL[key] = pool
+    return pool
+
+
+def close_pool() -> None:
+    """Stop the kept workers (at exit, after an interrupt or a dead worker; harmless when there are none)."""
+    while _POOL:
+        _, pool = _POOL.popitem()
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+atexit.register(close_pool)
 
 
 def _map_ray(fn, items: Sequence, address: str, tick, torch_threads) -> list:

@@ -57,8 +57,11 @@ class Settings:
         return replace(self, **{k: v for k, v in changes.items() if v is not None})
 
     @classmethod
-    def resolve(cls, environ: Mapping[str, str] | None = None, **flags) -> Settings:
-        """Flags (None = not given), then the environment, then the defaults."""
+    def resolve(
+        cls, environ: Mapping[str, str] | None = None, defaults: Mapping[str, object] | None = None, **flags
+    ) -> Settings:
+        """Flags (None = not given), then the environment, then ``defaults`` (a command's own, e.g. the demo's
+        ``workers=0``: every core), then the class defaults."""
         env = os.environ if environ is None else environ
         values: dict = {}
         for name, var in ENV.items():
@@ -66,6 +69,8 @@ class Settings:
                 values[name] = flags[name]
             elif env.get(var):
                 values[name] = env[var]
+            elif defaults and defaults.get(name) is not None:
+                values[name] = defaults[name]
         if "workers" in values:
             try:
                 values["workers"] = int(values["workers"])

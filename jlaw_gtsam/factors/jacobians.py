@@ -147,15 +147,23 @@ class _Scaled:
     __slots__ = ("d", "base")
 
     def __init__(self, d: torch.Tensor, base: torch.Tensor):
-        self.d, self.base = d, base
+        self.d, self.base = _cast(d, base), base
 
     def materialize(self) -> torch.Tensor:
         return self.d.unsqueeze(1) * self.base
 
     def linear(self, weight: torch.Tensor) -> torch.Tensor:
         K, H = self.base.shape[1], self.base.shape[2]
-        Q = self.base[0][:, None, :] * weight[None, :, :]  # (K, out, H)
+        Q = self.base[0][:, None, :] * _cast(weight, self.base)[None, :, :]  # (K, out, H)
         return (self.d @ Q.reshape(K * weight.shape[0], H).T).reshape(self.d.shape[0], K, weight.shape[0])
+
+
+def _cast(f, t):
+    """``f`` (a value-side factor) in the dtype of the tangent ``t``: tangents may run in a lower precision
+    than the values (`TANGENT_DTYPE_ATTR`); a plain product would promote them back."""
+    if isinstance(f, torch.Tensor) and isinstance(t, torch.Tensor) and f.is_floating_point() and f.dtype != t.dtype:
+        return f.to(t.dtype)
+    return f
 
 
 def _scale(t, d):
@@ -164,6 +172,7 @@ def _scale(t, d):
         return None
     if isinstance(t, _Scaled):
         t = t.materialize()
+    d = _cast(d, t)
     if t.shape[0] == 1 and d.ndim == 2 and d.shape[0] > 1 and t.ndim == 3:
         return _Scaled(d, t)
     return d.unsqueeze(1) * t
@@ -210,12 +219,12 @@ def _binary(fn, x, tx, y, ty, batch):
     if name == "sub":
         return out, _add(tx, None if ty is None else -ty)
     if name == "mul":
-        a = None if tx is None else tx * _unsqueeze_like(y, x)
-        b = None if ty is None else ty * _unsqueeze_like(x, y)
+        a = None if tx is None else tx * _cast(_unsqueeze_like(y, x), tx)
+        b = None if ty is None else ty * _cast(_unsqueeze_like(x, y), ty)
         return out, _add(a, b)
     # d(x / y) = dx / y - x dy / y^2
-    a = None if tx is None else tx / _unsqueeze_like(y, x)
-    b = None if ty is None else -ty * _unsqueeze_like(x / (y * y), y)
+    a = None if tx is None else tx / _cast(_unsqueeze_like(y, x), tx)
+    b = None if ty is None else -ty * _cast(_unsqueeze_like(x / (y * y), y), ty)
     return out, _add(a, b)
 
 
@@ -226,10 +235,11 @@ def _cat_tangent(vs, ts, dim, y):
         raise Unsupported("cat along the batch dimension")
     K = next(t.shape[1] for t in ts if t is not None)
     Bt = max(t.shape[0] for t in ts if t is not None)
+    dtype = next(t.dtype for t in ts if t is not None)
     parts = []
     for v, t in zip(vs, ts):
         if t is None:
-            parts.append(torch.zeros((Bt, K, *v.shape[1:]), dtype=y.dtype, device=y.device))
+            parts.append(torch.zeros((Bt, K, *v.shape[1:]), dtype=dtype, device=y.device))
         else:
             parts.append(t.expand(Bt, *t.shape[1:]))
     return torch.cat(parts, dim + 1)
@@ -497,11 +507,11 @@ def _layer_norm(m: nn.LayerNorm, x: torch.Tensor, tx):
     tx = _mat(tx)
     mean = x.mean(-1, keepdim=True)
     r = torch.rsqrt(x.var(-1, unbiased=False, keepdim=True) + m.eps)
-    xh = ((x - mean) * r).unsqueeze(1)  # (B, 1, H)
+    xh = _cast(((x - mean) * r).unsqueeze(1), tx)  # (B, 1, H)
     tc = tx - tx.mean(-1, keepdim=True)
-    t = (tc - xh * (xh * tc).mean(-1, keepdim=True)) * r.unsqueeze(1)
+    t = (tc - xh * (xh * tc).mean(-1, keepdim=True)) * _cast(r.unsqueeze(1), tx)
     if m.weight is not None:
-        t = t * m.weight
+        t = t * _cast(m.weight, tx)
     return y, t
 
 
@@ -512,7 +522,7 @@ def _linear_tangent(tx, weight: torch.Tensor):
         if tx.d.shape[0] >= weight.shape[0]:  # Q (K, out, H) is no larger than the (B, K, H) it replaces
             return tx.linear(weight)
         tx = tx.materialize()
-    return torch.matmul(tx, weight.mT)
+    return torch.matmul(tx, _cast(weight, tx).mT)
 
 
 def _same(out, ref) -> bool:
@@ -527,6 +537,12 @@ def _same(out, ref) -> bool:
 
 # ---------------------------------------------------------------------------
 # The cache and the two entry points the batched evaluation calls
+
+#: a network with this attribute set to a torch dtype (``torch.float32``) gets its traced tangents in that dtype
+#: while its values stay in the network's own: the Jacobian GEMMs of a float64 network at float32 speed (about
+#: 2x on one core), for a relative Jacobian error of ~1e-6, which moves LM's steps, not its residuals or its
+#: stopping test. Unset (the default) keeps the tangents in the network's dtype.
+TANGENT_DTYPE_ATTR = "jlaw_tangent_dtype"
 
 #: network -> (input signature, tracer or None when unsupported)
 _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -561,6 +577,9 @@ def forward_jacobian(
     Returns (B, *out.shape[1:], K)-ordered columns as a (B, D, K) view, or None when the network is not
     supported (the caller uses its exact path).
     """
+    low = getattr(network, TANGENT_DTYPE_ATTR, None)
+    if isinstance(low, torch.dtype) and tangent.is_floating_point() and low.itemsize < tangent.dtype.itemsize:
+        tangent = tangent.to(low)
     tracer = _tracer(network, args)
     for attempt in range(2):
         if tracer is None:
@@ -587,9 +606,15 @@ def forward_jacobian(
     return t.expand(batch, *t.shape[1:]).transpose(1, 2)  # (B, K, D) -> (B, D, K)
 
 
+def fast_tangents(network: nn.Module, dtype: torch.dtype = torch.float32) -> nn.Module:
+    """Mark ``network`` for tangents in ``dtype`` (`TANGENT_DTYPE_ATTR`); returns it."""
+    setattr(network, TANGENT_DTYPE_ATTR, dtype)
+    return network
+
+
 def forget(network) -> None:
     """Drop the cached trace of ``network`` (the guard does this by itself when the forward changes)."""
     _CACHE.pop(network, None)
 
 
-__all__ = ["TangentTracer", "Unsupported", "forward_jacobian", "forget", "STATS"]
+__all__ = ["TangentTracer", "Unsupported", "forward_jacobian", "forget", "fast_tangents", "STATS", "TANGENT_DTYPE_ATTR"]

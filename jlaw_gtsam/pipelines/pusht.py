@@ -53,6 +53,7 @@ from jlaw_gtsam.data.windows import Episode, Window, cut_window, random_mask, sp
 from jlaw_gtsam.eval.metrics import latent_rmse
 from jlaw_gtsam.factors.build import TermWeights, build_graph
 from jlaw_gtsam.factors.evaluation import decode_measurements, predict_latents
+from jlaw_gtsam.factors.jacobians import fast_tangents
 from jlaw_gtsam.factors.noise import gaussian
 from jlaw_gtsam.factors.proprio import proprio_coupling_factors
 from jlaw_gtsam.models.checkpoint import load_checkpoint
@@ -146,9 +147,10 @@ def load_model(path=None, action_stats=None) -> PushTModel:
             ck.predictor.set_action_stats(*action_stats)
         enc, pred_mod, dec, frameskip = ck.encoder, ck.predictor, ck.components.get("decoder"), ck.frameskip
         kind, meta = "jlaw", ck.meta
-    pred = transition_network(pred_mod).to(torch.float64).eval()
+    # values in float64, Jacobians through float32 GEMMs (factors/jacobians.py: 1.7x on the shipped predictor)
+    pred = fast_tangents(transition_network(pred_mod).to(torch.float64).eval())
     if dec is not None:
-        dec = dec.to(torch.float64).eval()
+        dec = fast_tangents(dec.to(torch.float64).eval())
     enc = enc.eval()
     mean, std = model_action_stats(pred_mod)
     model = PushTModel(

@@ -69,6 +69,7 @@ from jlaw_gtsam.eval.metrics import ate_rmse
 from jlaw_gtsam.eval.rpe import rpe
 from jlaw_gtsam.factors.coupling import CouplingFactor
 from jlaw_gtsam.factors.graph import Graph
+from jlaw_gtsam.factors.jacobians import fast_tangents
 from jlaw_gtsam.factors.latent import landmark_factor, latent_loop_factor, observation_factor
 from jlaw_gtsam.factors.noise import gaussian, maybe_robust
 from jlaw_gtsam.factors.pose import motion_factor, pose_loop_factor, pose_prior
@@ -186,8 +187,8 @@ def load_sequence_model(path) -> SequenceModel:
     return SequenceModel(
         Path(path),
         enc,
-        ck.predictor.double().eval(),
-        PoseFeatureDecoder(ck.decoder.double().eval()).eval(),
+        fast_tangents(ck.predictor.double().eval()),  # float64 values, float32 Jacobian GEMMs
+        fast_tangents(PoseFeatureDecoder(ck.decoder.double().eval()).eval()),
         places,
         verify,
         sigmas,
@@ -420,6 +421,13 @@ class Solution:
 
 def solve_batch(fg: FrameGraph, say: Say | None = None) -> Solution:
     graph, initial = fg.whole()
+    est, report = solve_whole(fg, graph, initial, say)
+    return _solution(fg, est, report, graph)
+
+
+def solve_whole(fg: FrameGraph, graph, initial: gtsam.Values, say: Say | None = None) -> tuple[gtsam.Values, dict]:
+    """The whole graph by the options' solver from ``initial``: the batch solve, and the online finish (from
+    iSAM2's estimate), so both end on the same kind of optimum and the finish costs at most one batch solve."""
     opts = fg.opts
     params = LMParams(max_iterations=opts.max_iterations)
     t0 = time.perf_counter()
@@ -446,7 +454,7 @@ def solve_batch(fg: FrameGraph, say: Say | None = None) -> Solution:
         "factors": int(graph.size()),
         "terms": {k: float(v) for k, v in rep.terms.items()},
     }
-    return _solution(fg, est, report, graph)
+    return est, report
 
 
 def _solution(fg: FrameGraph, est: gtsam.Values, report: dict, graph) -> Solution:
@@ -485,8 +493,8 @@ def solve_online(
     """Feed the frames one at a time; returns the final solution and the per-frame online arrays
     (``online_pose``, ``online_latent``, ``online_step_seconds``).
 
-    Without a lag the final solution is batch LM on the whole graph started from the smoother's last estimate
-    (the joint optimum, reached in a few iterations from there). With a lag, each frame's final estimate is its
+    Without a lag the final solution is the batch solve of the options' solver (`solve_whole`) on the whole
+    graph started from the smoother's last estimate. With a lag, each frame's final estimate is its
     last one before the fixed-lag smoother marginalised it, and factors that reach further back than the lag
     (old loops and landmark members) cannot be added: they are dropped and counted."""
     n, lat, lag = fg.n, fg.opts.with_latents, fg.opts.lag
@@ -568,9 +576,8 @@ def solve_online(
     t0 = time.perf_counter()
     if lag is None:
         graph, _ = fg.whole()
-        params = LMParams(max_iterations=fg.opts.max_iterations)
-        est, rep = optimize(graph, sm.estimate(), params)
-        report.update(finish_iterations=int(rep.iterations), final_error=float(rep.final_error))
+        est, fin = solve_whole(fg, graph, sm.estimate(), say)
+        report.update(finish_method=fin["method"], finish_iterations=fin["iterations"], final_error=fin["final_error"])
         sol = _solution(fg, est, report, graph)
     else:
         sol = Solution(last_pose_est, last_lat_est, None, report)

@@ -51,7 +51,8 @@ class LMParams:
     lambda_upper_bound: float = 1e5
     lambda_lower_bound: float = 0.0
     min_model_fidelity: float = 1e-3
-    #: "auto" (default: the cheaper of the two by the measured cost model of `jlaw_gtsam.linear.cost`),
+    #: "auto" (default: the cheaper of the two, by the cost model of `jlaw_gtsam.linear.cost` where both are
+    #: cheap, else by timing both in the first iteration; see the module docstring),
     #: "gtsam" (GTSAM's multifrontal solve) or "chain" (block-tridiagonal Cholesky with a border, in the
     #: cheapest chain layout of the graph)
     linear_solver: str = "auto"
@@ -141,6 +142,11 @@ class _ChainSteps:
 TRIAL_ABOVE_S = 0.02
 #: ``"auto"``'s measured pick per graph structure (see `structure_key`), kept for the process
 _MEASURED: dict[tuple, str] = {}
+
+
+def forget_measured_choices() -> None:
+    """Empty the per-structure cache of timed choices (benchmarks: time auto as in a fresh process)."""
+    _MEASURED.clear()
 
 
 def structure_key(lin: BatchLinearizer, keys_dims) -> tuple:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 import time
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 
 import jlaw_gtsam as jl
 from jlaw_gtsam.bench.windows import solve_window, window_specs
-from jlaw_gtsam.core.parallel import map_windows
+from jlaw_gtsam.core.parallel import close_pool, map_windows
 
 
 def slow_square(x):
@@ -22,6 +23,17 @@ def slow_square(x):
 def fail_on_three(x):
     if x == 3:
         raise ValueError("bad window")
+    return x
+
+
+def pid_of(x):
+    time.sleep(0.05)
+    return os.getpid()
+
+
+def die_on_two(x):
+    if x == 2:
+        os._exit(3)  # a worker killed outright (as the OOM killer would)
     return x
 
 
@@ -82,3 +94,22 @@ def test_local_ray_equals_serial(windows):
     specs, serial = windows
     out = map_windows(solve_window, specs, ray_address="local")
     _same(out, serial)
+
+
+def test_workers_are_kept_between_calls_and_replaced_after_a_death_or_a_failure():
+    """The pool outlives one call (each spawned worker imports torch and GTSAM once, not once per grid); a
+    failed item leaves it usable, a dead worker gets a fresh one, and close_pool stops them."""
+    close_pool()
+    first = set(map_windows(pid_of, range(6), workers=2))
+    second = set(map_windows(pid_of, range(6), workers=2))
+    assert len(first) == 2 and first == second and os.getpid() not in first
+    with pytest.raises(jl.JlawError, match="window 3 failed"):
+        map_windows(fail_on_three, range(6), workers=2)
+    assert map_windows(slow_square, range(5), workers=2) == [0, 1, 4, 9, 16]
+    with pytest.raises(jl.JlawError, match="window 2 failed"):
+        map_windows(die_on_two, range(4), workers=2)
+    after = set(map_windows(pid_of, range(6), workers=2))
+    assert len(after) == 2 and not (after & first)  # fresh workers
+    close_pool()
+    assert not (set(map_windows(pid_of, range(4), workers=2)) & after)
+    close_pool()

@@ -338,3 +338,42 @@ def test_a_record_type_with_the_old_group_key_signature_still_groups():
     recs = [OldStyle(jl.gaussian(D, 0.3), D, net, Z(t), Z(t + 1), np.zeros(A)) for t in range(3)]
     groups = batching.group_records(recs)
     assert len(groups) == 1 and len(next(iter(groups.values()))) == 3
+
+
+@pytest.mark.parametrize("kind", ["substep", "decoder"])
+def test_fast_tangents_run_in_float32_and_keep_the_values_exact(kind, monkeypatch):
+    """`fast_tangents`: values bit-identical to the float64 network's, Jacobians within float32 rounding of
+    jvp's, and the GEMMs really in float32 (a pass that promoted back to float64 would be exact to 1e-12)."""
+    from jlaw_gtsam.models.networks import PoseDecoder, ResidualMLPPredictor
+    from jlaw_gtsam.models.predictor import SubstepPredictor
+
+    torch.manual_seed(3)
+    if kind == "substep":
+        step = ResidualMLPPredictor(D, A, hidden=12, depth=3).double()
+        with torch.no_grad():
+            for p in step.parameters():
+                p.add_(0.1 * torch.randn_like(p))
+        net = SubstepPredictor(step, 5).eval()
+        z, a5 = _inputs(7)[0], np.random.default_rng(8).normal(size=(B, 5 * A))
+        exact_v, exact_j = predict_latents(net, z, a5, True)
+        ref = reference_predict(net, z, a5)
+    else:
+        net = PoseDecoder(D, hidden=10).double().eval()
+        T = np.stack([gtsam.Pose3.Expmap(np.random.default_rng(s).normal(size=6)).matrix() for s in range(B)])
+        exact_v, exact_j = decode_poses(net, T, D, True)
+        ref = reference_decode(net, T)
+    seen = []
+    real = torch.matmul
+    monkeypatch.setattr(jacobians.torch, "matmul", lambda x, y: seen.append(x.dtype) or real(x, y))
+    jacobians.fast_tangents(net)
+    jacobians.forget(net)
+    if kind == "substep":
+        fast_v, fast_j = predict_latents(net, z, a5, True)
+    else:
+        fast_v, fast_j = decode_poses(net, T, D, True)
+    assert np.array_equal(fast_v, exact_v)
+    assert seen and set(seen) == {torch.float32}, seen
+    scale = np.abs(ref).max()
+    assert np.abs(fast_j - ref).max() <= 1e-5 * scale
+    assert np.abs(fast_j - ref).max() > 1e-12 * scale  # float32 rounding is there: the fast path ran
+    np.testing.assert_allclose(exact_j, ref, rtol=0, atol=1e-12)
