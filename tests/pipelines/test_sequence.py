@@ -79,6 +79,22 @@ def test_online_ends_within_a_centimetre_of_batch(data):
     assert 0 < sol.report["step_seconds_median"] <= sol.report["step_seconds_p95"]
 
 
+def test_online_final_is_the_batch_optimum_of_the_default_solver(data):
+    """The online finish solves the whole graph with the options' solver (alternating + IRLS by default) from
+    iSAM2's estimate: it ends on batch's optimum (within 1 mm), not on another solver's."""
+    root, _ = data
+    seq, model, opts, prep = _prepared(root, online=True)
+    assert opts.solver == "alternating"
+    sol, _ = sq.solve_online(sq.FrameGraph(prep, model, opts))
+    batch = sq.solve_batch(sq.FrameGraph(prep, model, sq.SequenceOptions()))
+    joint = sq.solve_batch(sq.FrameGraph(prep, model, sq.SequenceOptions(solver="joint")))
+    d = np.linalg.norm(sol.poses[:, :3, 3] - batch.poses[:, :3, 3], axis=1)
+    dj = np.linalg.norm(joint.poses[:, :3, 3] - batch.poses[:, :3, 3], axis=1)
+    assert sol.report["finish_method"] == batch.report["method"] == "alternating+irls"
+    assert d.max() < 1e-3, d.max()
+    assert dj.max() > 10 * d.max()  # the two solvers' optima do differ: the check can tell them apart
+
+
 def test_marginals_match_gtsam_marginals(data):
     root, _ = data
     seq, model, opts, prep = _prepared(root, solver="joint")
