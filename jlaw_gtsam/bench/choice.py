@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, field
 
 import gtsam
+import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.solvers.lm import LMParams, forget_measured_choices, optimize
@@ -88,3 +89,34 @@ def format_cases(cases: list[ChoiceCase]) -> str:
             f"{'-' if ch is None else f'{ch:.3f}'} | {c.picked} | {c.ratio:.2f}x |"
         )
     return "\n".join(lines)
+
+
+def synthetic_graphs(
+    T: int = 200, D: int = 16, seed: int = 0
+) -> list[tuple[str, gtsam.NonlinearFactorGraph, gtsam.Values]]:
+    """Graphs of the pipelines' three shapes from the benchmark problem generator (no model to train): a
+    latent chain (a PushT window or episode), and a pose + latent trajectory with pose loops every 10
+    frames back to the first lap and latent landmarks shared by every 8th frame (`jlaw smooth SEQ`: a
+    border that is not small)."""
+    from jlaw_gtsam.bench.problems import ChainSpec, make_problem
+    from jlaw_gtsam.core.keys import M, X, Z
+    from jlaw_gtsam.factors.latent import landmark_factor
+    from jlaw_gtsam.factors.pose import pose_loop_factor
+
+    out = []
+    lat = make_problem(ChainSpec(T=T, D=D, seed=seed))
+    out.append((f"latent chain T={T} D={D} (PushT episode shape)", lat.learned_graph(), lat.initial))
+    p = make_problem(ChainSpec(T=T, D=D, seed=seed, poses=True))
+    g, v = p.learned_graph(), gtsam.Values(p.initial)
+    for t in range(20, T, 10):
+        i = t % 20  # back to frame 0 or 10 of the first lap
+        g.add(pose_loop_factor(X(i), X(t), p.truth_poses[i].between(p.truth_poses[t]), sigmas=0.05))
+    marks = 0
+    for t in range(0, T, 8):
+        k = (t // 8) % 12
+        g.add(landmark_factor(Z(t), M(k), D, sigma=1.0))
+        if not v.exists(M(k)):
+            v.insert(M(k), np.asarray(p.truth_z[t], float))
+            marks += 1
+    out.append((f"pose + latent T={T} D={D}, pose loops, {marks} landmarks (SE(3) trajectory shape)", g, v))
+    return out

@@ -21,6 +21,7 @@ import gtsam
 import numpy as np
 import torch
 
+from jlaw_gtsam.bench.choice import synthetic_graphs, time_choice
 from jlaw_gtsam.bench.linsolve import study
 from jlaw_gtsam.bench.problems import ChainSpec, make_problem
 from jlaw_gtsam.bench.profile import lm_profile
@@ -89,6 +90,7 @@ class SuitePlan:
     smoother_D: int = 64
     linsolve_budget_s: float = 30.0  # a way of solving slower than this on its first run is not repeated
     solve_budget_s: float = 30.0  # an LM method slower than this on its first run is not repeated
+    choice: tuple[int, int] | None = (200, 16)  # (T, D) of the solver-choice graphs, None to skip
 
     @classmethod
     def quick(cls, repeats: int = 3) -> SuitePlan:
@@ -245,7 +247,15 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
     say = say or (lambda _msg: None)
     t_start = time.perf_counter()
     res = SuiteResult(machine=machine_info(command))
-    res.data = {"solve": [], "smoother": [], "linsolve": [], "windows": None, "startup": {}, "profile": []}
+    res.data = {
+        "solve": [],
+        "smoother": [],
+        "linsolve": [],
+        "windows": None,
+        "startup": {},
+        "profile": [],
+        "choice": [],
+    }
 
     # start-up, each in a fresh interpreter (first, while this process is still small)
     say("start-up: jlaw --help, import + first solve (fresh processes)")
@@ -313,6 +323,14 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
             }
         )
 
+    # linear_solver="auto" on the pipelines' graph shapes (benchmarks/solver_choice.py: the real ones)
+    if plan.choice is not None:
+        say("solver choice: each solver's LM iteration and auto's pick")
+        for kind, graph, values in synthetic_graphs(*plan.choice):
+            c = time_choice(kind, graph, values, repeats=plan.repeats)
+            res.rows.append(choice_row(c))
+            res.data["choice"].append(asdict(c) | {"ratio": c.ratio})
+
     # dense latent blocks
     for T, D in plan.linsolve:
         say(f"linear solve study: T={T}, D={D}")
@@ -338,6 +356,20 @@ def run_suite(plan: SuitePlan, say: Say | None = None, command: str = "") -> Sui
     except OSError:  # pragma: no cover
         pass
     return res
+
+
+def choice_row(c) -> Row:
+    times = ", ".join(f"{k} {v:.3f} s" for k, v in sorted(c.seconds.items()))
+    return Row(
+        "solver choice",
+        c.kind,
+        f"auto picked {c.picked}",
+        _x(c.ratio),
+        "",
+        f"CPU per LM iteration: {times}",
+        "pick / fastest",
+        c.note,
+    )
 
 
 def startup_rows(help_s: float, heavy: bool, first, repeats: int) -> list[Row]:
