@@ -49,6 +49,14 @@ def run(args) -> int:
         raise JlawError("--scale and --no-align exclude each other")
     seq = Path(args.sequence)
     gt_file = seq / "groundtruth.txt" if seq.is_dir() else seq
+    if args.json:  # before any work: never an input (the ground truth, a trajectory, a file of the sequence)
+        from jlaw_gtsam.core.io import check_outputs
+
+        check_outputs(
+            {"--json": args.json},
+            input_files=[gt_file, *args.trajectories],
+            input_dirs=[seq] if seq.is_dir() else [],
+        )
     gt_t, gt_p = read_trajectory(gt_file)
     rows = []
     estimates = [(str(t), *read_trajectory(t)) for t in args.trajectories]
@@ -73,10 +81,13 @@ def run(args) -> int:
             "ate_mean": float(err.mean()),
             "ate_max": float(err.max()),
         }
-        if len(pairs) > args.delta:
-            te, re = relative_errors(E, R, args.delta)
-            row["rpe_trans_rmse"] = float(np.sqrt(np.mean(te**2)))
-            row["rpe_rot_rmse_deg"] = float(np.sqrt(np.mean(re**2)))
+        if len(pairs) <= args.delta:
+            raise JlawError(
+                f"{name}: --delta {args.delta} needs more than {args.delta} matched poses, found {len(pairs)}"
+            )
+        te, re = relative_errors(E, R, args.delta)
+        row["rpe_trans_rmse"] = float(np.sqrt(np.mean(te**2)))
+        row["rpe_rot_rmse_deg"] = float(np.sqrt(np.mean(re**2)))
         rows.append(row)
     width = max(10, *(len(r["trajectory"]) for r in rows))
     align = "none" if args.no_align else ("Sim(3)" if args.scale else "SE(3)")
@@ -95,8 +106,6 @@ def run(args) -> int:
         from jlaw_gtsam.core.io import write_json_atomic
 
         out = Path(args.json)
-        if not out.resolve().parent.is_dir():
-            raise JlawError(f"output directory {out.resolve().parent} does not exist")
         write_json_atomic(
             out,
             {

@@ -47,12 +47,15 @@ def run(args) -> int:
     for rec in args.recordings:
         if not Path(rec).is_file():
             raise JlawError(f"no recording {rec}")
-    if args.json:
-        from jlaw_gtsam.commands.demo import check_output_file
-
-        check_output_file(args.json)
     if args.checkpoint is not None and not Path(args.checkpoint).is_dir():
         raise JlawError(f"no checkpoint directory {args.checkpoint}")
+    if args.json:  # before any work: never a recording nor a file of the checkpoint
+        from jlaw_gtsam.core.io import check_outputs
+        from jlaw_gtsam.pipelines.pusht import resolve_checkpoint
+
+        check_outputs(
+            {"--json": args.json}, input_files=args.recordings, input_dirs=[resolve_checkpoint(args.checkpoint)]
+        )
     from jlaw_gtsam.commands.common import logger
     from jlaw_gtsam.eval.world_model import format_table
     from jlaw_gtsam.pipelines.model_eval import evaluate_checkpoint

@@ -8,6 +8,7 @@ processes, or ``--ray ADDRESS``), recordings one after another with their window
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -88,7 +89,7 @@ def is_sequence(path) -> bool:
 
 def wants_dispatch(args) -> bool:
     """Whether `commands.smooth` hands this call over: a sequence, several inputs, or Ray."""
-    return len(args.inputs) > 1 or is_sequence(args.inputs[0]) or bool(args.ray)
+    return len(args.inputs) > 1 or Path(args.inputs[0]).is_dir() or bool(args.ray)
 
 
 def sequence_options(args) -> SequenceOptions:
@@ -126,7 +127,11 @@ def _check_inputs(inputs: list[Path]) -> str:
         if is_sequence(p):
             kinds.add("sequence")
         elif p.is_dir():
-            raise JlawError(f"{p}: a directory without rgb.txt is not a sequence")
+            what = "is empty" if not any(p.iterdir()) else "has no rgb.txt"
+            raise JlawError(
+                f"{p} {what}: a sequence directory needs rgb.txt (timestamp path per frame) and odometry.txt "
+                "(see docs/sequences.md)"
+            )
         elif p.is_file():
             kinds.add("recording")
         else:
@@ -144,6 +149,17 @@ def run(args, pusht_options, workers) -> int:
     """Smooth ``args.inputs`` (see the module docstring); ``pusht_options`` are the recording options."""
     inputs = [Path(p) for p in args.inputs]
     kind = _check_inputs(inputs)
+    made: list[Path] = []
+    try:
+        return _run(args, inputs, kind, pusht_options, workers, made)
+    except BaseException:
+        for d in made:  # a failure leaves no empty output directory behind
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+        raise
+
+
+def _run(args, inputs, kind, pusht_options, workers, made: list) -> int:
     say = _say(args.quiet)
     many = len(inputs) > 1
     out = Path(args.output)
@@ -153,7 +169,15 @@ def run(args, pusht_options, workers) -> int:
         if not out.exists():
             if not out.resolve().parent.is_dir():
                 raise JlawError(f"output directory {out.resolve().parent} does not exist")
-            out.mkdir()
+            for p in inputs:
+                r, rp = os.path.realpath(out), os.path.realpath(p)
+                if r.startswith(rp.rstrip(os.sep) + os.sep):
+                    raise JlawError(f"-o {out} lies inside the input {p}: outputs are never written into an input")
+            try:
+                out.mkdir()
+            except OSError as exc:
+                raise JlawError(f"cannot create {out}: {exc.strerror}") from None
+            made.append(out)
         if args.trajectory:
             raise JlawError("--trajectory names one file: with several inputs NAME.txt is written in the -o directory")
     if kind == "recording":
@@ -204,6 +228,7 @@ def run(args, pusht_options, workers) -> int:
             args.force,
             args.resume,
             inputs,
+            Path(args.checkpoint),
         )
     from jlaw_gtsam.core.parallel import map_windows
 

@@ -8,9 +8,11 @@ the output ends up with the permissions the user expects.
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import math
 import os
+import re
 import secrets
 import shutil
 from collections.abc import Iterator
@@ -37,21 +39,115 @@ def create_temp_beside(path: str | os.PathLike, suffix: str = ".tmp") -> tuple[i
     raise JlawError(f"cannot create a temporary file beside {target}")  # pragma: no cover
 
 
+def write_error(exc: BaseException, target: str | os.PathLike) -> JlawError | None:
+    """A one-line `JlawError` naming ``target`` (never the temporary file) for an IO failure while writing it:
+    an `OSError` (disk full, file too large, read-only medium, permission) or the `RuntimeError` / `OSError`
+    h5py raises for a failed HDF5 write (its message carries ``errno = N``). None for anything else."""
+    if isinstance(exc, JlawError):
+        return None
+    if isinstance(exc, OSError) and exc.errno is not None:
+        return JlawError(f"cannot write {target}: {os.strerror(exc.errno)}")
+    if isinstance(exc, (OSError, RuntimeError)):
+        m = re.search(r"errno = (\d+)", str(exc))
+        if m:
+            return JlawError(f"cannot write {target}: {os.strerror(int(m.group(1)))}")
+        if isinstance(exc, OSError) or re.search(
+            r"write failed|can't write|unable to (write|flush|close)", str(exc), re.I
+        ):
+            return JlawError(f"cannot write {target}: {str(exc).splitlines()[0][:200]}")
+    return None
+
+
+def _unlink_quietly(path: str | os.PathLike) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+    except OSError:  # pragma: no cover - nothing better to do while another error propagates
+        pass
+
+
+def _temp_for(target: Path) -> str:
+    if str(target.parent) and not target.parent.exists():
+        raise JlawError(f"output directory {target.parent} does not exist")
+    try:
+        fd, tmp = create_temp_beside(target)
+    except OSError as exc:
+        raise write_error(exc, target) from None
+    os.close(fd)
+    return tmp
+
+
+@contextmanager
+def atomic_outputs(*paths: str | os.PathLike | None) -> Iterator[list[str | None]]:
+    """Temporary paths beside each target (None stays None); on success they are renamed onto their targets in
+    the order given (put the file whose presence means "finished" last), on any failure all are removed and
+    nothing is renamed. IO failures become one `JlawError` naming the target, not the temporary file."""
+    targets = [None if p is None else Path(p) for p in paths]
+    tmps: list[str | None] = []
+    try:
+        for t in targets:
+            tmps.append(None if t is None else _temp_for(t))
+        try:
+            yield tmps
+        except BaseException as exc:
+            err = write_error(exc, _which(exc, targets, tmps))
+            if err is not None:
+                raise err from None
+            raise
+        for t, tmp in zip(targets, tmps):
+            if t is None:
+                continue
+            try:
+                os.replace(tmp, t)
+            except OSError as exc:
+                raise write_error(exc, t) from None
+    finally:
+        for tmp in tmps:
+            if tmp is not None and os.path.exists(tmp):
+                _unlink_quietly(tmp)
+
+
+def _which(exc: BaseException, targets: list, tmps: list) -> Path | str:
+    """The target whose temporary file an error message names (else all targets)."""
+    named = [t for t in targets if t is not None]
+    if len(named) == 1:
+        return named[0]
+    text = f"{exc} {getattr(exc, 'filename', '') or ''}"
+    for t, tmp in zip(targets, tmps):
+        if t is not None and tmp is not None and os.path.basename(tmp) in text:
+            return t
+    return " and ".join(str(t) for t in named)
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[str]:
-    """Yield a temporary path in the target's directory; rename it onto ``path`` only on success."""
-    target = Path(path)
-    if target.parent and not target.parent.exists():
-        raise JlawError(f"output directory {target.parent} does not exist")
-    fd, tmp = create_temp_beside(target)
-    os.close(fd)
-    try:
+    """Yield a temporary path in the target's directory; rename it onto ``path`` only on success (IO failures:
+    one `JlawError` naming ``path``; the temporary file is removed)."""
+    with atomic_outputs(path) as (tmp,):
         yield tmp
-        os.replace(tmp, target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+
+
+def write_hdf5_atomic(path: str | os.PathLike, fill, **file_kwargs) -> None:
+    """Build an HDF5 file in memory (h5py's core driver, no backing store) with ``fill(f)``, then write its bytes
+    atomically to ``path``: a full disk or any other IO failure is then one plain `OSError` of ordinary file
+    IO (-> one `JlawError` naming ``path``), never a failure inside HDF5's own writer (h5py's tracebacks, a
+    half-closed file, a crash at exit)."""
+    import h5py
+
+    with h5py.File(f"{Path(path).name}.in-memory", "w", driver="core", backing_store=False, **file_kwargs) as f:
+        fill(f)
+        f.flush()
+        image = f.id.get_file_image()
+    write_bytes_atomic(path, image)
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
 
 
 def _clean(obj):
@@ -70,6 +166,123 @@ def write_json_atomic(path, payload) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "w") as fh:
             json.dump(_clean(payload), fh, indent=2)
+
+
+# --------------------------------------------------------------------------- resume keys
+
+
+def digest_files(files, root: str | os.PathLike | None = None) -> str:
+    """sha256 (16 hex digits) over the names (relative to ``root``) and bytes of ``files``, in the order given:
+    what a resume key holds for inputs whose content, not their path or modification time, decides a result."""
+    h = hashlib.sha256()
+    for f in files:
+        f = Path(f)
+        name = os.path.relpath(f, root) if root is not None else f.name
+        h.update(name.encode() + b"\0")
+        try:
+            with open(f, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+        except OSError as exc:
+            raise JlawError(f"cannot read {f}: {exc.strerror or exc}") from None
+        h.update(b"\0")
+    return h.hexdigest()[:16]
+
+
+def package_version() -> str:
+    """The running jlaw_gtsam's version (``jlaw_gtsam.__version__``, the source tree's own; a resume key holds it)."""
+    import sys
+
+    return str(getattr(sys.modules.get(__name__.split(".")[0]), "__version__", "unknown"))
+
+
+# --------------------------------------------------------------------------- the output guard
+
+
+def _real(p: str | os.PathLike) -> str:
+    return os.path.realpath(os.fspath(p))
+
+
+def _file_ids(paths) -> dict[tuple[int, int], str]:
+    out = {}
+    for p in paths:
+        try:
+            st = os.stat(p)
+        except OSError:
+            continue
+        out[(st.st_dev, st.st_ino)] = str(p)
+    return out
+
+
+def check_outputs(
+    outputs: dict[str, str | os.PathLike | None],
+    *,
+    input_files=(),
+    input_dirs=(),
+    force: bool | None = None,
+    need_bytes: int = 0,
+) -> None:
+    """Refuse, before any work, every output a command would write that could lose data or fail at the end.
+
+    ``outputs`` maps the option that names each output (``"-o"``, ``"--json"``, ...) to its path (None: not
+    written). Refused: a path that resolves (symlinks, ``..``, hard links) to one of ``input_files`` or to a
+    file of one of ``input_dirs`` (a sequence, a checkpoint), or lies inside one of ``input_dirs``; an existing
+    directory; two outputs naming the same file; a missing or unwritable directory (probed by creating and
+    removing a temporary file there, which also catches read-only media); less than ``need_bytes`` free space;
+    with ``force=False``, an existing file. ``force=None`` leaves existing files to the caller."""
+    files = [Path(p) for p in input_files if p is not None]
+    dirs = [Path(d) for d in input_dirs if d is not None]
+    ids = _file_ids(files)
+    for d in dirs:
+        try:
+            ids.update(_file_ids(e.path for e in os.scandir(d) if e.is_file()))
+        except OSError:
+            pass
+    real_files = {_real(p): p for p in files}
+    real_dirs = [(_real(d), d) for d in dirs]
+    seen: dict[str, str] = {}
+    for opt, path in outputs.items():
+        if path is None:
+            continue
+        path = Path(path)
+        r = _real(path)
+        what = f"{opt} {path}"
+        if os.path.isdir(r):
+            raise JlawError(f"{what} is a directory; give a file name")
+        if r in real_files:
+            raise JlawError(f"{what} is the input {real_files[r]}: inputs are never overwritten")
+        for rd, d in real_dirs:
+            if r == rd or r.startswith(rd.rstrip(os.sep) + os.sep):
+                raise JlawError(f"{what} lies inside the input {d}: outputs are never written into an input")
+        if os.path.exists(r):
+            st = os.stat(r)
+            if (st.st_dev, st.st_ino) in ids:
+                raise JlawError(
+                    f"{what} is the input {ids[(st.st_dev, st.st_ino)]} (the same file): inputs are never overwritten"
+                )
+            if not os.path.isfile(r):
+                raise JlawError(f"{what} exists and is not a regular file")
+            if force is False:
+                raise JlawError(f"{path} exists; pass --force to replace it")
+        if r in seen:
+            raise JlawError(f"{what} and {seen[r]} name the same file")
+        seen[r] = what
+        parent = os.path.dirname(r)
+        if not os.path.isdir(parent):
+            raise JlawError(f"output directory {os.path.dirname(os.path.abspath(path))} does not exist")
+        try:
+            fd, tmp = create_temp_beside(r, suffix=".probe")
+        except OSError as exc:
+            raise JlawError(f"cannot write {path}: {os.strerror(exc.errno or 0)} ({parent})") from None
+        os.close(fd)
+        _unlink_quietly(tmp)
+        if need_bytes:
+            free = shutil.disk_usage(parent).free
+            if free < need_bytes:
+                raise JlawError(
+                    f"cannot write {path}: {free / 2**20:.1f} MiB free in {parent}, "
+                    f"about {need_bytes / 2**20:.1f} MiB needed"
+                )
 
 
 # --------------------------------------------------------------------------- resumable output

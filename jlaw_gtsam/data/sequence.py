@@ -111,14 +111,19 @@ class Sequence:
         return read_depth(self.depth_files[i], self.depth_scale)
 
     def fingerprint(self) -> dict:
-        """Sizes and modification times of the list files (to tell a changed input on --resume)."""
-        out = {}
-        for name in SEQUENCE_FILES:
-            p = self.root / name
-            if p.is_file():
-                st = p.stat()
-                out[name] = [st.st_size, st.st_mtime_ns]
-        return out
+        """What a resume key holds of the input: the sha256 of every list / calibration file of the directory
+        and of every image it lists (RGB and associated depth), by content, so that a replaced image, a copy
+        with preserved mtimes or an edited scene.json is told apart; the cost is one read of every image per
+        run (see docs/sequences.md)."""
+        from jlaw_gtsam.core.io import digest_files
+
+        lists = [self.root / n for n in SEQUENCE_FILES if (self.root / n).is_file()]
+        images = list(self.rgb_files) + [p for p in (self.depth_files or []) if p is not None]
+        return {
+            "lists": digest_files(lists, self.root),
+            "images": digest_files(images, self.root),
+            "frames": len(self),
+        }
 
 
 def is_sequence_dir(path: str | os.PathLike) -> bool:

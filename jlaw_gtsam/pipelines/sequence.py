@@ -59,12 +59,13 @@ import numpy as np
 import torch
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.core.io import Sidecar, atomic_path
+from jlaw_gtsam.core.io import Sidecar, atomic_outputs, atomic_path, package_version
+from jlaw_gtsam.core.io import check_outputs as guard_outputs
 from jlaw_gtsam.core.keys import M, X, Z
 from jlaw_gtsam.core.lie import dead_reckon, se3_log
 from jlaw_gtsam.core.values import stack_poses, stack_vectors
 from jlaw_gtsam.data.sequence import Sequence, load_sequence
-from jlaw_gtsam.data.tum import write_trajectory
+from jlaw_gtsam.data.tum import trajectory_text
 from jlaw_gtsam.eval.metrics import ate_rmse
 from jlaw_gtsam.eval.rpe import rpe
 from jlaw_gtsam.factors.coupling import CouplingFactor
@@ -660,41 +661,74 @@ def trajectory_metrics(est: np.ndarray, seq: Sequence) -> dict | None:
 
 
 def _savez(path: Path, **arrays) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    """A sidecar piece, atomically; a full disk or another IO failure is one error naming the piece."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
 
 
-def _run_key(seq: Sequence, model: SequenceModel, opts: SequenceOptions) -> str:
-    blob = json.dumps(
-        {
-            "input": str(seq.root.resolve()),
-            "files": seq.fingerprint(),
-            "checkpoint": str(model.path.resolve()),
-            "weights": os.path.getmtime(model.path / "weights.safetensors"),
-            "options": asdict(opts),
-        },
-        sort_keys=True,
-        default=str,
-    )
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+KEY_PARTS = {
+    "input": "another input (or its files changed)",
+    "checkpoint": "another checkpoint (or its files changed)",
+    "options": "other options",
+    "version": "another jlaw_gtsam version",
+}
 
 
-def check_outputs(out: Path, trajectory: Path | None, force: bool, resume: bool, inputs: list[Path]) -> None:
+def run_key_parts(seq: Sequence, model: SequenceModel, opts: SequenceOptions) -> dict:
+    """What a run's result depends on, by content: the sequence's list files and every image it lists, every
+    file of the checkpoint directory, every option and the package version (see docs/sequences.md)."""
+    from jlaw_gtsam.pipelines.smooth import checkpoint_digest
+
+    parts = {
+        "input": seq.fingerprint(),
+        "checkpoint": checkpoint_digest(model.path),
+        "options": asdict(opts),
+        "version": package_version(),
+    }
+    return json.loads(json.dumps(parts, sort_keys=True, default=str))
+
+
+def _run_key(parts: dict) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _differs(old: dict | None, parts: dict) -> str:
+    old = old if isinstance(old, dict) else {}
+    diff = [KEY_PARTS[p] for p in KEY_PARTS if old.get(p) != parts[p]]
+    return ", ".join(diff) or "another run"
+
+
+def output_bytes(frames: int, latent_dim: int) -> int:
+    """A generous estimate of the output's and the sidecar's size (checked against the free space up front)."""
+    return int(2**20 + frames * (8 * 16 * 4 + 8 * 12 + 4 * 8 * latent_dim) * 2)
+
+
+def check_outputs(
+    out: Path,
+    trajectory: Path | None,
+    force: bool,
+    resume: bool,
+    inputs: list[Path],
+    checkpoint: Path | None = None,
+    need_bytes: int = 0,
+) -> None:
+    """Every output of a sequence run checked before any work (`jlaw_gtsam.core.io.check_outputs`): never an
+    input's file (the sequence, every file of the checkpoint), never inside them, a writable directory with
+    room, no existing file without --force / --resume."""
     if out.suffix not in (".h5", ".hdf5"):
         raise JlawError(f"-o {out}: the output must end in .h5 or .hdf5")
+    ck = None if checkpoint is None else Path(checkpoint)
+    guard_outputs(
+        {"-o": out, "--trajectory": trajectory},
+        input_files=[ck] if ck is not None and ck.is_file() else [],
+        input_dirs=[*inputs, *([ck] if ck is not None and ck.is_dir() else [])],
+        force=None,
+        need_bytes=need_bytes,
+    )
     for p in [out] + ([trajectory] if trajectory is not None else []):
-        if not p.resolve().parent.is_dir():
-            raise JlawError(f"output directory {p.resolve().parent} does not exist")
-        if p.exists() and p.is_dir():
-            raise JlawError(f"{p} is a directory")
-        for inp in inputs:
-            if p.resolve() == inp.resolve() or inp.resolve() in p.resolve().parents:
-                raise JlawError(f"{p}: outputs must not be written into the input sequence")
         if p.exists() and not force and not resume:
             raise JlawError(f"{p} exists; pass --force to replace it")
-    if trajectory is not None and trajectory.resolve() == out.resolve():
-        raise JlawError("--trajectory must differ from -o")
 
 
 def smooth_sequence(
@@ -716,45 +750,50 @@ def smooth_sequence(
     opts = (options or SequenceOptions()).validate()
     inp, out = Path(input_dir), Path(output_path)
     traj = Path(trajectory) if trajectory is not None else None
-    check_outputs(out, traj, force, resume, [inp])
+    if out.suffix not in (".h5", ".hdf5"):
+        raise JlawError(f"-o {out}: the output must end in .h5 or .hdf5")
     seq = load_sequence(inp)
     model = load_sequence_model(checkpoint)
+    check_outputs(out, traj, force, resume, [inp], Path(checkpoint), output_bytes(len(seq), model.latent_dim))
     t_start = time.perf_counter()
-    key = _run_key(seq, model, opts)
+    parts = run_key_parts(seq, model, opts)
+    key = _run_key(parts)
     if out.exists() and not force:  # --resume keeps a finished output of this very run, nothing else
         done = _finished(out)
         if resume and done is not None and done[0] == key and (traj is None or traj.exists()):
             say(f"{out}: already complete, kept (--resume)")
             return done[1]
-        why = " (made with other options, input or checkpoint)" if resume and done is not None else ""
+        why = f" (made with {_differs(done[2], parts)})" if resume and done is not None else ""
         raise JlawError(f"{out} exists{why}; pass --force to replace it")
     side = Sidecar(out, "jlaw smooth").acquire()
     try:
-        return _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress, say, t_start)
+        return _smooth_locked(seq, model, opts, (key, parts), side, inp, out, traj, resume, progress, say, t_start)
     finally:
         side.release(remove_if_empty="*.npz")
 
 
-def _finished(out: Path) -> tuple[str, dict] | None:
-    """(run key, summary) of a finished output of this pipeline, or None."""
+def _finished(out: Path) -> tuple[str, dict, dict | None] | None:
+    """(run key, summary, key parts) of a finished output of this pipeline, or None."""
     try:
         with h5py.File(out, "r") as f:
             if f.attrs.get("format") != FORMAT:
                 return None
-            return str(f.attrs["run_key"]), json.loads(f.attrs["summary"])
+            parts = json.loads(f.attrs["run_key_parts"]) if "run_key_parts" in f.attrs else None
+            return str(f.attrs["run_key"]), json.loads(f.attrs["summary"]), parts
     except (OSError, KeyError, ValueError):
         return None
 
 
-def _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress, say, t_start) -> dict:
+def _smooth_locked(seq, model, opts, key_parts, side, inp, out, traj, resume, progress, say, t_start) -> dict:
+    key, parts = key_parts
     sidecar = side.path
     old = side.manifest()
     if old is None:
-        side.write_manifest({"key": key, "options": asdict(opts)})
+        side.write_manifest({"key": key, "parts": parts})
     elif not resume:
         raise JlawError(f"{sidecar} holds an unfinished run; pass --resume to continue it or remove it")
     elif old.get("key") != key:
-        raise JlawError(f"{sidecar} was made with other options, input or checkpoint; remove it to restart")
+        raise JlawError(f"{sidecar} was made with {_differs(old.get('parts'), parts)}; remove it to restart")
     if (sidecar / "prepared.npz").is_file():
         with np.load(sidecar / "prepared.npz") as f:
             prep = Prepared.from_npz(f)
@@ -811,53 +850,69 @@ def _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress
         "metrics": metrics,
         "sigmas": fg.terms.sigmas,
     }
-    _write_h5(out, seq, model, opts, prep, sol, extra, pose_sigma, latent_sigma, summary, key)
-    if traj is not None:
-        write_trajectory(
-            traj,
+    text = None
+    if traj is not None:  # every output made in memory first, then written and renamed together
+        text = trajectory_text(
             prep.timestamps,
             sol.poses,
             header=f"jlaw smooth {seq.name}: {sol.report['method']} (checkpoint {model.path.name})",
         )
+    image = _h5_image(out, seq, model, opts, prep, sol, extra, pose_sigma, latent_sigma, summary, key_parts)
+    with atomic_outputs(traj, out) as (traj_tmp, out_tmp):  # OUT.h5 (the "finished" mark) is renamed last
+        if traj_tmp is not None:
+            _write_file(traj_tmp, text.encode())
+        _write_file(out_tmp, image)
     side.remove()
     return summary
 
 
-def _write_h5(out, seq, model, opts, prep: Prepared, sol: Solution, extra, pose_sigma, latent_sigma, summary, key):
-    with atomic_path(out) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.create_dataset("timestamp", data=prep.timestamps)
-            f.create_dataset("pose", data=sol.poses)
-            f.create_dataset("odometry_pose", data=prep.dead_reckoned)
-            if sol.latents is not None:
-                f.create_dataset("latent", data=sol.latents.astype(np.float32))
-            f.create_dataset("target", data=prep.targets.astype(np.float32))
-            if pose_sigma is not None:
-                f.create_dataset("pose_sigma", data=pose_sigma)
-            if latent_sigma is not None:
-                f.create_dataset("latent_sigma", data=latent_sigma)
-            for k, v in extra.items():
-                f.create_dataset(k, data=v)
-            g = f.create_group("loops")
-            g.create_dataset("proposals", data=prep.proposals[:, :2].astype(np.int64))
-            g.create_dataset("probability", data=prep.proposals[:, 2])
-            g.create_dataset("stage", data=prep.stages.astype("S16"))
-            g.create_dataset("pose_loops", data=prep.pose_loops)
-            g.create_dataset("relative", data=prep.loop_relative)
-            lg = f.create_group("landmarks")
-            lg.create_dataset("assignments", data=prep.landmarks)
-            if sol.landmarks is not None:
-                lg.create_dataset("latent", data=sol.landmarks.astype(np.float32))
-            if seq.has_groundtruth:
-                f.create_dataset("groundtruth", data=seq.groundtruth)
-                f.create_dataset("groundtruth_mask", data=seq.gt_mask)
-            f.attrs["format"] = FORMAT
-            f.attrs["run_key"] = key
-            f.attrs["source"] = str(seq.root)
-            f.attrs["checkpoint"] = str(model.path)
-            f.attrs["options"] = json.dumps(asdict(opts), default=str)
-            f.attrs["summary"] = json.dumps(summary, default=_json_default)
-            f.attrs["pose_sigma_units"] = "rad, rad, rad, m, m, m (GTSAM Pose3 tangent [omega, v], body frame)"
+def _write_file(path: str, data: bytes) -> None:
+    with open(path, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _h5_image(out, seq, model, opts, prep: Prepared, sol: Solution, extra, pose_sigma, latent_sigma, summary, kp):
+    """The output file's bytes, built in memory (h5py's core driver): HDF5 itself never writes to disk, so a
+    full disk is one plain OSError of the final write."""
+    key, parts = kp
+    with h5py.File(f"{out.name}.in-memory", "w", driver="core", backing_store=False) as f:
+        f.create_dataset("timestamp", data=prep.timestamps)
+        f.create_dataset("pose", data=sol.poses)
+        f.create_dataset("odometry_pose", data=prep.dead_reckoned)
+        if sol.latents is not None:
+            f.create_dataset("latent", data=sol.latents.astype(np.float32))
+        f.create_dataset("target", data=prep.targets.astype(np.float32))
+        if pose_sigma is not None:
+            f.create_dataset("pose_sigma", data=pose_sigma)
+        if latent_sigma is not None:
+            f.create_dataset("latent_sigma", data=latent_sigma)
+        for k, v in extra.items():
+            f.create_dataset(k, data=v)
+        g = f.create_group("loops")
+        g.create_dataset("proposals", data=prep.proposals[:, :2].astype(np.int64))
+        g.create_dataset("probability", data=prep.proposals[:, 2])
+        g.create_dataset("stage", data=prep.stages.astype("S16"))
+        g.create_dataset("pose_loops", data=prep.pose_loops)
+        g.create_dataset("relative", data=prep.loop_relative)
+        lg = f.create_group("landmarks")
+        lg.create_dataset("assignments", data=prep.landmarks)
+        if sol.landmarks is not None:
+            lg.create_dataset("latent", data=sol.landmarks.astype(np.float32))
+        if seq.has_groundtruth:
+            f.create_dataset("groundtruth", data=seq.groundtruth)
+            f.create_dataset("groundtruth_mask", data=seq.gt_mask)
+        f.attrs["format"] = FORMAT
+        f.attrs["run_key"] = key
+        f.attrs["run_key_parts"] = json.dumps(parts, sort_keys=True)
+        f.attrs["source"] = str(seq.root)
+        f.attrs["checkpoint"] = str(model.path)
+        f.attrs["options"] = json.dumps(asdict(opts), default=str)
+        f.attrs["summary"] = json.dumps(summary, default=_json_default)
+        f.attrs["pose_sigma_units"] = "rad, rad, rad, m, m, m (GTSAM Pose3 tangent [omega, v], body frame)"
+        f.flush()
+        return bytes(f.id.get_file_image())
 
 
 def _json_default(o):

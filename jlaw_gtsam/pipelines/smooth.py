@@ -33,7 +33,6 @@ window is finished, so such a failure leaves nothing behind.
 from __future__ import annotations
 
 import hashlib
-import importlib.metadata
 import json
 import math
 import os
@@ -42,11 +41,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.core.io import Sidecar, atomic_path
+from jlaw_gtsam.core.io import Sidecar, package_version, write_hdf5_atomic
+from jlaw_gtsam.core.io import check_outputs as guard_outputs
 from jlaw_gtsam.core.parallel import map_windows
 from jlaw_gtsam.data.recording import Recording, write_index
 from jlaw_gtsam.data.windows import covering_windows, outage_mask, random_mask
@@ -195,10 +194,7 @@ def input_identity(path: Path, rec: Recording) -> dict:
 def resume_key(opts: SmoothOptions, episodes, checkpoint: Path, source: dict, actions: dict | None = None) -> dict:
     """What a sidecar's windows depend on: the checkpoint's content, the input, the package version and every
     option; a sidecar made with any other value is refused on --resume."""
-    try:
-        version = importlib.metadata.version("jlaw_gtsam")
-    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - run from a source tree
-        version = "unknown"
+    version = package_version()
     key = {
         "checkpoint": {"path": str(checkpoint.resolve()), "sha256": checkpoint_digest(checkpoint)},
         "input": source,
@@ -238,8 +234,12 @@ def smooth_job(item) -> dict:
     }
     path = Path(item["sidecar"]) / f"w{item['index']:06d}.npz"
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **res)
-    os.replace(tmp, path)
+    try:
+        np.savez(tmp, **res)
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise JlawError(f"cannot write {path}: {os.strerror(exc.errno or 0)}") from None
     return {k: v for k, v in res.items() if k != "latent"}
 
 
@@ -284,6 +284,13 @@ def smooth_recording(
     if out.exists() and not force:
         raise JlawError(f"{out} exists; pass --force to replace it")
     ckpt = resolve_checkpoint(checkpoint)
+    guard_outputs(  # never the input, nor any file of the checkpoint; a writable directory
+        {"-o": out},
+        input_files=[inp, *([ckpt, ckpt.with_name("config.json")] if ckpt.is_file() else [])],
+        input_dirs=[ckpt] if ckpt.is_dir() else [],
+        force=None,
+        need_bytes=2**20,
+    )
     sidecar = Sidecar(out, "jlaw smooth").acquire()
     try:
         return _smooth_locked(
@@ -554,19 +561,22 @@ def write_smoothed(out: Path, columns: dict, ep_len, windows: dict, attrs: dict)
     """The smoothed output, atomically, in the layout stable-worldmodel reads and appends to: per-row datasets
     and ``ep_len`` / ``ep_offset`` at the top level, every one chunked and resizable; the per-window table as
     1-D file attributes ``window_<name>`` (a group there would trip swm's reader)."""
-    with atomic_path(out) as tmp:
-        with h5py.File(tmp, "w", libver="latest") as f:  # latest: dense attribute storage for large tables
-            for name, values in columns.items():
-                values = np.asarray(values)
-                row_bytes = max(1, values[:1].nbytes)
-                chunk = (int(np.clip(2**20 // row_bytes, 1, max(1, len(values)))), *values.shape[1:])
-                gz = {"compression": "gzip"} if values.ndim == 2 and values.dtype.kind == "f" else {}
-                f.create_dataset(name, data=values, maxshape=(None, *values.shape[1:]), chunks=chunk, **gz)
-            write_index(f, ep_len)
-            for name, values in windows.items():
-                f.attrs[f"window_{name}"] = np.asarray(values)
-            for name, value in attrs.items():
-                f.attrs[name] = value
+
+    def fill(f):
+        for name, values in columns.items():
+            values = np.asarray(values)
+            row_bytes = max(1, values[:1].nbytes)
+            chunk = (int(np.clip(2**20 // row_bytes, 1, max(1, len(values)))), *values.shape[1:])
+            gz = {"compression": "gzip"} if values.ndim == 2 and values.dtype.kind == "f" else {}
+            f.create_dataset(name, data=values, maxshape=(None, *values.shape[1:]), chunks=chunk, **gz)
+        write_index(f, ep_len)
+        for name, values in windows.items():
+            f.attrs[f"window_{name}"] = np.asarray(values)
+        for name, value in attrs.items():
+            f.attrs[name] = value
+
+    # built in memory, then written as plain bytes: a full disk is one error, not a failure inside HDF5
+    write_hdf5_atomic(out, fill, libver="latest")  # latest: dense attribute storage for large tables
 
 
 def _residual_sigma(model, windows, masks) -> float:

@@ -135,7 +135,7 @@ def test_input_and_output_errors_are_one_line(root, tmp_path, capsys):
         (["smooth", s0, "-o", str(tmp_path / "o.h5")], "needs --checkpoint"),
         (["smooth", s0, "--checkpoint", str(tmp_path), "-o", str(tmp_path / "o.h5")], "config.json"),
         (["smooth", s0, "--checkpoint", ck, "-o", str(tmp_path / "o.txt")], ".h5"),
-        (["smooth", s0, "--checkpoint", ck, "-o", str(root / "s0" / "o.h5")], "input sequence"),
+        (["smooth", s0, "--checkpoint", ck, "-o", str(root / "s0" / "o.h5")], "lies inside the input"),
         (["smooth", s0, s0, "--checkpoint", ck, "-o", str(tmp_path / "d")], "several inputs are named"),
         (["smooth", s0, str(tmp_path / "none"), "--checkpoint", ck, "-o", str(tmp_path / "d")], "no such file"),
         (
