@@ -323,6 +323,12 @@ def run_tum(args) -> int:
             raise JlawError(f"{p}: not a sequence directory (no rgb.txt)")
         if out.resolve() == p.resolve() or p.resolve() in out.resolve().parents:
             raise JlawError(f"{out}: the checkpoint must not be written into a training sequence")
+        if out.resolve() in p.resolve().parents:
+            raise JlawError(f"-o {out} holds the training sequence {p}; give a new checkpoint directory")
+    from jlaw_gtsam.models.checkpoint import is_checkpoint_dir
+
+    if out.exists() and not is_checkpoint_dir(out):  # before training, not after it
+        raise JlawError(f"-o {out} exists and is not a jlaw checkpoint directory; not replacing it")
     from jlaw_gtsam.commands.common import logger
     from jlaw_gtsam.pipelines.sequence_train import TumTrainConfig, train_tum
 

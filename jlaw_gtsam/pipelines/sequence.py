@@ -92,6 +92,9 @@ ANCHORS = ("auto", "groundtruth", "identity")
 FORMAT = "jlaw-smoothed-sequence/1"
 #: online progress is saved to the sidecar every this many frames (for --resume)
 ONLINE_CHUNK = 25
+#: relative and absolute error tolerance of the batch LM that ends an online run (GTSAM's default 1e-5 stops
+#: where a resumed and an uninterrupted run differ by 1e-4 m)
+FINISH_TOLERANCE = 1e-12
 
 
 # ---------------------------------------------------------------- options and model
@@ -569,7 +572,13 @@ def solve_online(
     t0 = time.perf_counter()
     if lag is None:
         graph, _ = fg.whole()
-        params = LMParams(max_iterations=fg.opts.max_iterations)
+        # converged tightly, so that the result does not depend on where iSAM2 left the estimate (a resumed
+        # run's iSAM2 restarts from a saved estimate with another linearization history)
+        params = LMParams(
+            max_iterations=fg.opts.max_iterations,
+            relative_tolerance=FINISH_TOLERANCE,
+            absolute_tolerance=FINISH_TOLERANCE,
+        )
         est, rep = optimize(graph, sm.estimate(), params)
         report.update(finish_iterations=int(rep.iterations), final_error=float(rep.final_error))
         sol = _solution(fg, est, report, graph)
@@ -822,7 +831,7 @@ def _smooth_locked(seq, model, opts, key_parts, side, inp, out, traj, resume, pr
     marg_s = 0.0
     if opts.marginals:
         t0 = time.perf_counter()
-        if opts.online:
+        if opts.online and opts.lag is not None:
             pose_sigma, latent_sigma = online_marginals(sol.smoother, n, opts.with_latents, opts.lag)
         else:
             pose_sigma, latent_sigma = marginal_sigmas(sol.graph, sol.values, n, opts.with_latents)
