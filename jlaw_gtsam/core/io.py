@@ -41,16 +41,18 @@ def create_temp_beside(path: str | os.PathLike, suffix: str = ".tmp") -> tuple[i
 
 def write_error(exc: BaseException, target: str | os.PathLike) -> JlawError | None:
     """A one-line `JlawError` naming ``target`` (never the temporary file) for an IO failure while writing it:
-    an `OSError` (disk full, file too large, read-only medium, permission) or the `RuntimeError` / `OSError`
-    h5py raises for a failed HDF5 write (its message carries ``errno = N``). None for anything else."""
-    if isinstance(exc, JlawError):
+    an `OSError` (disk full, file too large, read-only medium, permission), the `RuntimeError` / `OSError`
+    h5py raises for a failed HDF5 write (its message carries ``errno = N``) or any error whose message carries
+    ``(os error N)`` (safetensors' writer). None for anything else."""
+    if isinstance(exc, JlawError) or not isinstance(exc, Exception):
         return None
     if isinstance(exc, OSError) and exc.errno is not None:
         return JlawError(f"cannot write {target}: {os.strerror(exc.errno)}")
+    # h5py says "errno = 28", a Rust writer (safetensors) "(os error 28)"
+    m = re.search(r"errno = (\d+)|\(os error (\d+)\)", str(exc))
+    if m:
+        return JlawError(f"cannot write {target}: {os.strerror(int(m.group(1) or m.group(2)))}")
     if isinstance(exc, (OSError, RuntimeError)):
-        m = re.search(r"errno = (\d+)", str(exc))
-        if m:
-            return JlawError(f"cannot write {target}: {os.strerror(int(m.group(1)))}")
         if isinstance(exc, OSError) or re.search(
             r"write failed|can't write|unable to (write|flush|close)", str(exc), re.I
         ):
@@ -118,6 +120,23 @@ def _which(exc: BaseException, targets: list, tmps: list) -> Path | str:
         if t is not None and tmp is not None and os.path.basename(tmp) in text:
             return t
     return " and ".join(str(t) for t in named)
+
+
+def write_outputs(items: list[tuple[str | os.PathLike | None, bytes | None]]) -> None:
+    """Write several outputs made in memory, together: each ``(target, data)`` (None: not written) goes to a
+    temporary file beside its target (fsync'd), and only when all are written are they renamed onto their
+    targets, in the order given (put the file whose presence means "finished" last). A failure removes every
+    temporary file, renames nothing and is one `JlawError` naming the target that failed."""
+    items = [(Path(t), d) for t, d in items if t is not None]
+    with atomic_outputs(*(t for t, _ in items)) as tmps:
+        for (target, data), tmp in zip(items, tmps):
+            try:
+                with open(tmp, "wb") as fh:
+                    fh.write(data)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            except OSError as exc:
+                raise write_error(exc, target) from None
 
 
 @contextmanager

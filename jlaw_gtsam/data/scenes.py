@@ -81,7 +81,7 @@ if TYPE_CHECKING:
 import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.core.io import write_json_atomic
+from jlaw_gtsam.core.io import write_error, write_json_atomic
 from jlaw_gtsam.core.lie import relative, se3_exp, se3_log
 from jlaw_gtsam.data.tum import (
     DEFAULT_DEPTH_SCALE,
@@ -785,10 +785,63 @@ def generate_scene(
         }
         write_json_atomic(tmp / "scene.json", meta)
         os.replace(tmp, out)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        err = write_error(exc, out)  # a full disk while writing an image: one line naming the scene
+        if isinstance(exc, JlawError) and str(tmp) in str(exc):  # never the hidden directory's name
+            err = JlawError(str(exc).replace(str(tmp), str(out)))
+        if err is not None:
+            raise err from None
         raise
     return out
+
+
+#: bytes of memory a scene's generation holds per frame (poses, odometry, stamps, lists), generously
+BYTES_PER_FRAME = 4096
+#: bytes per rendered pixel (colour and depth textures, the depth buffer, read-back and supersampling arrays)
+BYTES_PER_RENDER_PIXEL = 96
+#: stored PNG bytes per raw image byte (measured 0.52 on 48 px scenes; the guard uses this as "about")
+PNG_RATIO = 0.6
+
+
+def check_generation_budget(
+    root: Path, *, frames: int, size: int, scenes: int, supersample: int, depth: bool, ctx
+) -> None:
+    """Refuse, before anything is created, sizes this machine cannot hold: a render target over the GL
+    context's limits, more memory than is available, more disk than is free (images at ``PNG_RATIO``)."""
+    px = int(size) * int(supersample)
+    limit = min(int(ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384)), int(ctx.info.get("GL_MAX_TEXTURE_SIZE", 16384)))
+    if px > limit:
+        raise JlawError(
+            f"--size {size} x --supersample {supersample} = {px} px is over this GL context's limit of {limit} px"
+        )
+    need_mem = int(frames) * BYTES_PER_FRAME + px * px * BYTES_PER_RENDER_PIXEL
+    avail = available_memory()
+    if avail is not None and need_mem > avail:
+        raise JlawError(
+            f"--frames {frames} --size {size}: about {need_mem / 2**30:.1f} GiB of memory needed, "
+            f"{avail / 2**30:.1f} GiB available"
+        )
+    need_disk = int(PNG_RATIO * int(frames) * int(scenes) * int(size) ** 2 * (3 + (2 if depth else 0)))
+    where = root if root.exists() else root.parent
+    free = shutil.disk_usage(where).free
+    if need_disk > free:
+        raise JlawError(
+            f"--frames {frames} --size {size} --scenes {scenes}: about {need_disk / 2**20:.0f} MiB of images, "
+            f"{free / 2**20:.0f} MiB free in {where}"
+        )
+
+
+def available_memory() -> int | None:
+    """MemAvailable of /proc/meminfo in bytes (None where there is no such file)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 def generate_scenes(
@@ -825,15 +878,35 @@ def generate_scenes(
         raise JlawError(f"--seed must be non-negative, got {seed}")
     if layout not in LAYOUTS:
         raise JlawError(f"--layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    if supersample < 1:
+        raise JlawError(f"--supersample must be at least 1, got {supersample}")
     if root.exists() and not root.is_dir():
         raise JlawError(f"{root} exists and is not a directory")
-    if not root.exists():
-        if not root.parent.is_dir():
-            raise JlawError(f"output directory {root.parent} does not exist")
-        root.mkdir()
+    if not root.exists() and not root.parent.is_dir():
+        raise JlawError(f"output directory {root.parent} does not exist")
     from jlaw_gtsam.data.render import shared_context
 
     ctx = shared_context()  # fail early, with the reason, if there is no EGL
+    check_generation_budget(
+        root, frames=frames, size=size, scenes=scenes, supersample=supersample, depth=depth, ctx=ctx
+    )
+    created = not root.exists()
+    if created:
+        try:
+            root.mkdir()
+        except OSError as exc:
+            raise JlawError(f"cannot create {root}: {exc.strerror}") from None
+    try:
+        return _generate_into(
+            root, ctx, frames, size, scenes, seed, depth, supersample, overwrite, progress, say, layout
+        )
+    except BaseException:
+        if created and root.is_dir() and not any(root.iterdir()):  # a failure leaves no empty directory
+            root.rmdir()
+        raise
+
+
+def _generate_into(root, ctx, frames, size, scenes, seed, depth, supersample, overwrite, progress, say, layout):
     want = [
         {
             "format": FORMAT,

@@ -48,6 +48,7 @@ import torch
 from torch import nn
 
 from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.io import write_error
 from jlaw_gtsam.models.encoder import ENCODERS, build_encoder
 from jlaw_gtsam.models.predictor import DECODERS, PREDICTORS, SingleStepPredictor, build_decoder, build_predictor
 from jlaw_gtsam.models.world_model import WorldModel
@@ -252,8 +253,11 @@ def save_checkpoint(
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.rename(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        err = write_error(exc, path)  # a full disk: one line naming the checkpoint, not safetensors' error
+        if err is not None:
+            raise err from None
         raise
     return path
 

@@ -47,7 +47,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -59,7 +58,7 @@ import numpy as np
 import torch
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.core.io import Sidecar, atomic_outputs, atomic_path, package_version
+from jlaw_gtsam.core.io import Sidecar, atomic_path, package_version, write_outputs
 from jlaw_gtsam.core.io import check_outputs as guard_outputs
 from jlaw_gtsam.core.keys import M, X, Z
 from jlaw_gtsam.core.lie import dead_reckon, se3_log
@@ -867,19 +866,10 @@ def _smooth_locked(seq, model, opts, key_parts, side, inp, out, traj, resume, pr
             header=f"jlaw smooth {seq.name}: {sol.report['method']} (checkpoint {model.path.name})",
         )
     image = _h5_image(out, seq, model, opts, prep, sol, extra, pose_sigma, latent_sigma, summary, key_parts)
-    with atomic_outputs(traj, out) as (traj_tmp, out_tmp):  # OUT.h5 (the "finished" mark) is renamed last
-        if traj_tmp is not None:
-            _write_file(traj_tmp, text.encode())
-        _write_file(out_tmp, image)
+    # OUT.h5 (the "finished" mark) is renamed last
+    write_outputs([(traj, None if text is None else text.encode()), (out, image)])
     side.remove()
     return summary
-
-
-def _write_file(path: str, data: bytes) -> None:
-    with open(path, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
 
 
 def _h5_image(out, seq, model, opts, prep: Prepared, sol: Solution, extra, pose_sigma, latent_sigma, summary, kp):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -138,10 +139,10 @@ def test_failed_save_keeps_the_old_checkpoint(tmp_path, monkeypatch):
     import safetensors.torch
 
     def boom(*a, **k):
-        raise OSError("disk full")
+        raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(safetensors.torch, "save_file", boom)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(JlawError, match=f"cannot write {p}: No space left on device"):  # the target, one line
         save_checkpoint(p, _model(1), meta={"v": 2})
     assert load_checkpoint(p).meta == {"v": 1}
     assert sorted(os.listdir(tmp_path)) == ["ck"]
