@@ -240,6 +240,7 @@ def check_outputs(
     input_dirs=(),
     force: bool | None = None,
     need_bytes: int = 0,
+    work_dirs=(),
 ) -> None:
     """Refuse, before any work, every output a command would write that could lose data or fail at the end.
 
@@ -248,7 +249,8 @@ def check_outputs(
     file of one of ``input_dirs`` (a sequence, a checkpoint), or lies inside one of ``input_dirs``; an existing
     directory; two outputs naming the same file; a missing or unwritable directory (probed by creating and
     removing a temporary file there, which also catches read-only media); less than ``need_bytes`` free space;
-    with ``force=False``, an existing file. ``force=None`` leaves existing files to the caller."""
+    with ``force=False``, an existing file; a path that is, or lies inside, one of ``work_dirs`` (the command's
+    own working directories, such as ``OUT.h5.partial/``). ``force=None`` leaves existing files to the caller."""
     files = [Path(p) for p in input_files if p is not None]
     dirs = [Path(d) for d in input_dirs if d is not None]
     ids = _file_ids(files)
@@ -273,6 +275,10 @@ def check_outputs(
         for rd, d in real_dirs:
             if r == rd or r.startswith(rd.rstrip(os.sep) + os.sep):
                 raise JlawError(f"{what} lies inside the input {d}: outputs are never written into an input")
+        for wd in work_dirs:
+            rw = _real(wd)
+            if r == rw or r.startswith(rw.rstrip(os.sep) + os.sep):
+                raise JlawError(f"{what} is the run's working directory {wd}; give another file name")
         if os.path.exists(r):
             st = os.stat(r)
             if (st.st_dev, st.st_ino) in ids:

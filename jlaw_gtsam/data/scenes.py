@@ -83,6 +83,7 @@ import numpy as np
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.io import write_error, write_json_atomic
 from jlaw_gtsam.core.lie import relative, se3_exp, se3_log
+from jlaw_gtsam.data.calibration import check_depth_scale, check_intrinsics
 from jlaw_gtsam.data.tum import (
     DEFAULT_DEPTH_SCALE,
     TumSequence,
@@ -1046,11 +1047,15 @@ def load_scene(path: str | os.PathLike, *, size=None, depth: bool | None = None)
     """Read a scene directory written by `generate_scene` (images stay on disk until accessed)."""
     d = Path(path)
     meta = _read_meta(d)
-    try:
-        intr = Intrinsics(**meta["intrinsics"])
-    except TypeError as exc:
-        raise JlawError(f"{d / 'scene.json'}: field 'intrinsics' is malformed ({exc})") from None
-    seq = load_tum(d, depth=depth, size=size, depth_scale=float(meta.get("depth_scale", DEFAULT_DEPTH_SCALE)))
+    where = d / "scene.json"
+    if not isinstance(meta["intrinsics"], dict):
+        raise JlawError(f"{where}: field 'intrinsics' must be an object with width, height, fx, fy, cx, cy")
+    fx, fy, cx, cy, w, h = check_intrinsics(meta["intrinsics"], f"{where}: intrinsics", strict=True)
+    if not w:
+        raise JlawError(f"{where}: intrinsics need width and height")
+    intr = Intrinsics(w, h, fx, fy, cx, cy)
+    scale = check_depth_scale(meta.get("depth_scale", DEFAULT_DEPTH_SCALE), str(where))
+    seq = load_tum(d, depth=depth, size=size, depth_scale=scale)
     odo_path = d / "odometry.txt"
     t_from, t_to, odo = read_relative_poses(odo_path)
     if len(odo) != len(seq) - 1:

@@ -133,7 +133,10 @@ def is_sequence_dir(path: str | os.PathLike) -> bool:
 
 
 def read_camera(root: str | os.PathLike) -> tuple[Camera | None, float]:
-    """(intrinsics or None, depth scale) from ``scene.json`` or ``intrinsics.txt``."""
+    """(intrinsics or None, depth scale) from ``scene.json`` or ``intrinsics.txt``, both through the checks of
+    `jlaw_gtsam.data.calibration`."""
+    from jlaw_gtsam.data.calibration import check_depth_scale, check_intrinsics
+
     root = Path(root)
     scale = DEFAULT_DEPTH_SCALE
     meta_path = root / "scene.json"
@@ -143,35 +146,23 @@ def read_camera(root: str | os.PathLike) -> tuple[Camera | None, float]:
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise JlawError(f"{meta_path}: not valid JSON ({exc})") from None
-        if isinstance(meta, dict):
-            scale = float(meta.get("depth_scale", scale))
-            intr = meta.get("intrinsics")
-            if isinstance(intr, dict):
-                try:
-                    cam = Camera(
-                        float(intr["fx"]),
-                        float(intr["fy"]),
-                        float(intr["cx"]),
-                        float(intr["cy"]),
-                        int(intr.get("width", 0)),
-                        int(intr.get("height", 0)),
-                    )
-                except (KeyError, TypeError, ValueError) as exc:
-                    raise JlawError(f"{meta_path}: field 'intrinsics' is malformed ({exc})") from None
+        if not isinstance(meta, dict):
+            raise JlawError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
+        if "depth_scale" in meta:
+            scale = check_depth_scale(meta["depth_scale"], str(meta_path))
+        intr = meta.get("intrinsics")
+        if intr is not None:
+            if not isinstance(intr, dict):
+                raise JlawError(f"{meta_path}: field 'intrinsics' must be an object with fx, fy, cx, cy")
+            cam = Camera(*check_intrinsics(intr, f"{meta_path}: intrinsics", strict=True))
     txt = root / "intrinsics.txt"
     if txt.is_file():
         rows = [ln.split() for ln in txt.read_text(encoding="utf-8").splitlines() if ln.strip() and ln[0] != "#"]
         if len(rows) != 1 or len(rows[0]) not in (4, 6):
             raise JlawError(f"{txt}: expected one line 'fx fy cx cy [width height]'")
-        try:
-            v = [float(x) for x in rows[0]]
-        except ValueError:
-            raise JlawError(f"{txt}: intrinsics must be numbers, got {' '.join(rows[0])!r}") from None
-        if not all(np.isfinite(v)) or v[0] <= 0 or v[1] <= 0:
-            raise JlawError(f"{txt}: fx and fy must be positive and every value finite")
-        cam = Camera(v[0], v[1], v[2], v[3], *(int(x) for x in v[4:6]))
-    if not np.isfinite(scale) or scale <= 0:
-        raise JlawError(f"{meta_path}: depth_scale must be positive, got {scale}")
+        cam = Camera(
+            *check_intrinsics(dict(zip(("fx", "fy", "cx", "cy", "width", "height"), rows[0])), str(txt), strict=False)
+        )
     return cam, scale
 
 

@@ -39,7 +39,7 @@ from jlaw_gtsam.core.io import atomic_path
 
 DEFAULT_MAX_DIFFERENCE = 0.02
 DEFAULT_DEPTH_SCALE = 5000.0
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")  # TIFF: float depth images in metres
 _SPLIT = re.compile(r"[\s,]+")
 
 
@@ -47,11 +47,17 @@ _SPLIT = re.compile(r"[\s,]+")
 
 
 def quaternion_to_rotation(q: Sequence[float]) -> np.ndarray:
-    """3x3 rotation of the quaternion ``(qx, qy, qz, qw)`` (normalised first; not for a zero quaternion)."""
+    """3x3 rotation of the quaternion ``(qx, qy, qz, qw)``, normalised first without overflow or underflow (scaled
+    by its largest component, so ``1e300 1e300 0 0`` is 180 degrees about (1,1,0)/sqrt(2)); a zero or non-finite
+    quaternion is refused."""
     x, y, z, w = (float(c) for c in q)
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if not n > 1e-12:
+    m = max(abs(x), abs(y), abs(z), abs(w))
+    if not math.isfinite(m):
+        raise JlawError(f"the quaternion {tuple(q)} is not finite")
+    if m == 0.0:
         raise JlawError(f"the zero quaternion {tuple(q)} is no rotation")
+    x, y, z, w = x / m, y / m, z / m, w / m
+    n = math.sqrt(x * x + y * y + z * z + w * w)  # in [1, 2]
     x, y, z, w = x / n, y / n, z / n, w / n
     return np.array(
         [
@@ -164,7 +170,7 @@ def read_image_list(path: str | os.PathLike, *, check_files: bool = True, what: 
     root = lf.path.parent
     for k, (rel,) in enumerate(lf.fields):
         if not rel.lower().endswith(IMAGE_SUFFIXES):
-            raise JlawError(f"{lf.where(k)}: {rel!r} is not a PNG or JPG path")
+            raise JlawError(f"{lf.where(k)}: {rel!r} is not a PNG or JPG path (or TIFF)")
         if check_files and not (root / rel).is_file():
             raise JlawError(f"{lf.where(k)}: image file {rel} does not exist")
     return lf
@@ -177,7 +183,7 @@ def read_trajectory(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     poses = np.empty((len(lf.stamps), 4, 4))
     for k, f in enumerate(lf.fields):
         vals = [_float(tok, lf.path, int(lf.lines[k]), names[i + 1]) for i, tok in enumerate(f)]
-        if math.sqrt(sum(v * v for v in vals[3:])) <= 1e-12:
+        if not any(vals[3:]):
             raise JlawError(f"{lf.where(k)}: zero quaternion (qx qy qz qw all 0) is no rotation")
         poses[k] = pose_from_tum(vals)
     return lf.stamps, poses
@@ -194,7 +200,7 @@ def read_relative_poses(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray
         vals = [_float(tok, lf.path, line, names[i + 1]) for i, tok in enumerate(f)]
         if vals[0] <= lf.stamps[k]:
             raise JlawError(f"{lf.where(k)}: t_to {f[0]} is not after t_from")
-        if math.sqrt(sum(v * v for v in vals[4:])) <= 1e-12:
+        if not any(vals[4:]):
             raise JlawError(f"{lf.where(k)}: zero quaternion (qx qy qz qw all 0) is no rotation")
         to[k] = vals[0]
         rel[k] = pose_from_tum(vals[1:])
@@ -252,7 +258,7 @@ def _open_image(path: Path, size: tuple[int, int] | None, depth: bool):
                 a = np.asarray(img)
                 if a.ndim != 2:
                     raise JlawError(f"{path}: a depth image must have one channel, got shape {a.shape}")
-                return a
+                return a, img.mode
             return np.asarray(img.convert("RGB"), np.uint8)
     except FileNotFoundError:
         raise JlawError(f"{path}: image file does not exist") from None
@@ -268,8 +274,12 @@ def read_rgb(path: str | os.PathLike, size: tuple[int, int] | None = None) -> np
 def read_depth(
     path: str | os.PathLike, depth_scale: float = DEFAULT_DEPTH_SCALE, size: tuple[int, int] | None = None
 ) -> np.ndarray:
-    """(H, W) float32 metres from a 16-bit depth PNG (0 = no measurement); resizing is nearest-neighbour."""
-    return _open_image(Path(path), size, depth=True).astype(np.float32) / np.float32(depth_scale)
+    """(H, W) float32 metres from a 16-bit depth PNG (``depth_scale`` units per metre) or a float image in metres
+    (0 = no measurement); an 8-bit image is refused (`jlaw_gtsam.data.calibration`); resizing is nearest-neighbour."""
+    from jlaw_gtsam.data.calibration import depth_metres
+
+    a, mode = _open_image(Path(path), size, depth=True)
+    return depth_metres(a, mode, depth_scale, path)
 
 
 def _normalise_size(size) -> tuple[int, int] | None:

@@ -63,6 +63,7 @@ from jlaw_gtsam.core.io import check_outputs as guard_outputs
 from jlaw_gtsam.core.keys import M, X, Z
 from jlaw_gtsam.core.lie import dead_reckon, se3_log
 from jlaw_gtsam.core.values import stack_poses, stack_vectors
+from jlaw_gtsam.data.calibration import depth_camera
 from jlaw_gtsam.data.sequence import Sequence, load_sequence
 from jlaw_gtsam.data.tum import trajectory_text
 from jlaw_gtsam.eval.metrics import ate_rmse
@@ -254,7 +255,7 @@ def prepare(seq: Sequence, model: SequenceModel, opts: SequenceOptions, say: Say
     props = model.places.propose(targets, dr)
     stages, loops, rel = [], [], []
     if opts.pose_loops and seq.has_depth:
-        K = seq.camera.for_image(*_image_size(seq)).K
+        K = depth_camera(seq).K
         ver = LoopVerifier(K, seq.depth, dr, model.verify)
         for i, j, _ in props:
             c = ver.check(i, j)
@@ -285,14 +286,6 @@ def prepare(seq: Sequence, model: SequenceModel, opts: SequenceOptions, say: Say
             f"loops{why}, {len({int(k) for _, k in prep.landmarks})} landmarks ({time.perf_counter() - t0:.1f} s)"
         )
     return prep
-
-
-def _image_size(seq: Sequence) -> tuple[int, int]:
-    for k in range(len(seq)):
-        d = seq.depth(k)
-        if d is not None:
-            return d.shape[1], d.shape[0]
-    raise JlawError(f"{seq.root}: no depth image")  # pragma: no cover - has_depth was checked
 
 
 # ---------------------------------------------------------------- the graph, frame by frame
@@ -733,6 +726,7 @@ def check_outputs(
         input_dirs=[*inputs, *([ck] if ck is not None and ck.is_dir() else [])],
         force=None,
         need_bytes=need_bytes,
+        work_dirs=[out.with_name(out.name + ".partial")],
     )
     for p in [out] + ([trajectory] if trajectory is not None else []):
         if p.exists() and not force and not resume:

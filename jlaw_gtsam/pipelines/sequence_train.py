@@ -40,6 +40,7 @@ import torch
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.lie import dead_reckon, relative, se3_log
+from jlaw_gtsam.data.calibration import depth_camera
 from jlaw_gtsam.data.revisits import find_pose_revisits
 from jlaw_gtsam.data.sequence import Sequence, load_sequence
 from jlaw_gtsam.models.checkpoint import save_checkpoint
@@ -276,7 +277,7 @@ def calibrate_loops(data: list[TrainSequence], model: PlaceModel, opts: VerifyOp
         props = model.propose(d.targets, dr)
         rep = proposal_quality(props, d.poses, model)
         if s.has_depth and s.odometry is not None:
-            K = s.camera.for_image(*_depth_size(s)).K
+            K = depth_camera(s).K
             ver = LoopVerifier(K, s.depth, dr, opts)
             acc = []
             for i, j, _ in props:
@@ -309,14 +310,6 @@ def calibrate_loops(data: list[TrainSequence], model: PlaceModel, opts: VerifyOp
             f"loop proposals on the training sequences: {props} ({good} true revisits), {acc} verified; sigmas {source}"
         )
     return sigmas, {"source": source, "per_sequence": report}
-
-
-def _depth_size(s: Sequence) -> tuple[int, int]:
-    for k in range(len(s)):
-        d = s.depth(k)
-        if d is not None:
-            return d.shape[1], d.shape[0]
-    raise JlawError(f"{s.root}: no depth image")  # pragma: no cover - has_depth was checked
 
 
 def motion_sigmas(data: list[TrainSequence]) -> tuple[tuple, str]:
