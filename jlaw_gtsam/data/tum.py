@@ -165,12 +165,20 @@ def read_list_file(path: str | os.PathLike, names: Sequence[str], *, what: str =
 
 
 def read_image_list(path: str | os.PathLike, *, check_files: bool = True, what: str = "image list") -> ListFile:
-    """``timestamp relpath`` lines; relative paths are resolved against the file's directory."""
+    """``timestamp relpath`` lines; relative paths are resolved against the file's directory. A path that leaves
+    that directory (absolute, or ``..`` past it) is refused: a sequence is one self-contained directory (a
+    symlinked ``rgb/`` inside it is fine, the check is on the path as written)."""
     lf = read_list_file(path, ("timestamp", "path"), what=what)
     root = lf.path.parent
     for k, (rel,) in enumerate(lf.fields):
         if not rel.lower().endswith(IMAGE_SUFFIXES):
             raise JlawError(f"{lf.where(k)}: {rel!r} is not a PNG or JPG path (or TIFF)")
+        norm = os.path.normpath(rel)
+        if os.path.isabs(rel) or norm == ".." or norm.startswith(".." + os.sep):
+            raise JlawError(
+                f"{lf.where(k)}: {rel!r} lies outside the sequence directory {root} (list paths are relative to "
+                "it; copy or symlink the images into it)"
+            )
         if check_files and not (root / rel).is_file():
             raise JlawError(f"{lf.where(k)}: image file {rel} does not exist")
     return lf

@@ -85,6 +85,8 @@ def _cases(w: Path) -> list[tuple[list[str], str]]:
         (smooth + ["-o", f"{o}/s.h5", "--trajectory", f"{o}/s.h5"], "name the same file"),
         (smooth + ["-o", f"{o}/s.h5", "--trajectory", o], "is a directory"),
         (smooth + ["-o", f"{o}/s.h5", "--trajectory", f"{o}/../seq/rgb.txt", "--force"], "the input"),
+        (smooth + ["-o", f"{o}/s.h5", "--trajectory", f"{o}/s.h5.partial"], "working directory"),
+        (smooth + ["-o", f"{o}/s.h5", "--trajectory", f"{o}/s.h5.partial/t.txt"], "working directory"),
         # smooth REC.h5 -o
         (["smooth", rec, "-o", rec, "--force", "--quiet"], "the input"),
         (["smooth", rec, "-o", f"{o}/hardlink_rec.h5", "--force", "--quiet"], "is the input"),
