@@ -927,7 +927,10 @@ def _generate_into(root, ctx, frames, size, scenes, seed, depth, supersample, ov
     for i in range(scenes):
         d = root / scene_name(i)
         if d.exists():
-            meta = _read_meta(d) if (d / "scene.json").is_file() else None
+            try:
+                meta = _read_meta(d) if (d / "scene.json").is_file() else None
+            except JlawError:  # a corrupt scene.json: a scene with other parameters (--overwrite replaces it)
+                meta = None
             if meta is not None and _identity(meta) == want[i]:
                 if say:
                     say(f"{d}: exists with the same parameters, kept")
@@ -1040,6 +1043,12 @@ def _read_meta(d: Path) -> dict:
             raise JlawError(f"{p}: missing field {key!r}")
     if meta["format"] != FORMAT:
         raise JlawError(f"{p}: field 'format' is {meta['format']!r}, expected {FORMAT!r}")
+    if meta["split"] not in ("train", "test"):
+        raise JlawError(f"{p}: field 'split' must be 'train' or 'test', got {meta['split']!r}")
+    for key in ("seed", "index"):
+        v = meta[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise JlawError(f"{p}: field {key!r} must be a non-negative integer, got {v!r}")
     return meta
 
 

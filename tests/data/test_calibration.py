@@ -240,3 +240,32 @@ def test_zero_or_non_finite_quaternions_are_refused(tmp_path, q):
         read_relative_poses(p)
     with pytest.raises(JlawError):
         quaternion_to_rotation([float(c) for c in q.split()])
+
+
+@pytest.mark.parametrize(
+    "key, value, needle",
+    [
+        ("split", None, "'split' must be"),
+        ("split", 5, "'split' must be"),
+        ("seed", "x", "'seed' must be a non-negative integer"),
+        ("index", [], "'index' must be a non-negative integer"),
+        ("seed", True, "'seed' must be"),
+        ("depth_scale", "abc", "depth_scale must be a number"),
+        ("depth_scale", None, "depth_scale must be a number"),
+        ("intrinsics", [16, 16, 12.0, 12.0, 7.5, 7.5], "must be an object"),
+        ("intrinsics", {"width": 16, "height": 16, "fx": 0, "fy": 12.0, "cx": 7.5, "cy": 7.5}, "must be positive"),
+        ("intrinsics", {"fx": 12.0, "fy": 12.0, "cx": 7.5, "cy": 7.5}, "need width and height"),
+    ],
+)
+def test_scenes_info_refuses_a_bad_scene_json_in_one_line(tmp_path, key, value, needle):
+    from clitools import cli, one_line_error
+
+    from jlaw_gtsam.data.scenes import generate_scenes
+
+    d = tmp_path / "sc"
+    generate_scenes(d, frames=4, size=16, scenes=1, supersample=1, progress=False)
+    meta = json.loads((d / "scene_00" / "scene.json").read_text())
+    meta[key] = value
+    (d / "scene_00" / "scene.json").write_text(json.dumps(meta))
+    rc, _, err = cli(["scenes", "info", str(d)])
+    one_line_error(rc, err, needle, command="scenes")
