@@ -92,9 +92,6 @@ ANCHORS = ("auto", "groundtruth", "identity")
 FORMAT = "jlaw-smoothed-sequence/1"
 #: online progress is saved to the sidecar every this many frames (for --resume)
 ONLINE_CHUNK = 25
-#: relative and absolute error tolerance of the batch LM that ends an online run (GTSAM's default 1e-5 stops
-#: where a resumed and an uninterrupted run differ by 1e-4 m)
-FINISH_TOLERANCE = 1e-12
 
 
 # ---------------------------------------------------------------- options and model
@@ -492,34 +489,22 @@ def solve_online(
     last_pose_est, last_lat_est = np.zeros((n, 4, 4)), (np.zeros((n, fg.model.latent_dim)) if lat else None)
     secs = np.zeros(n)
     start, dropped = 0, 0
-    if resume is not None and lag is None:  # restart from the saved estimate of frames < k, in one update
+    saved = None
+    if resume is not None and lag is None:  # replay the saved frames' steps: the same smoother state
         start = int(resume["done"])
-        online_pose[:start] = resume["online_pose"][:start]
+        saved = resume["online_pose"][:start]
         secs[:start] = resume["online_step_seconds"][:start]
-        if lat:
-            online_lat[:start] = resume["online_latent"][:start]
-        g, v = Graph(), gtsam.Values()
-        for t in range(start):
-            fg.step(t, g, v)
-        est = gtsam.Values()
-        saved = dict(zip((int(k) for k in resume["vector_keys"]), resume["vector_values"]))
-        for k in v.keys():
-            if gtsam.Symbol(k).chr() == ord("x"):
-                est.insert(k, gtsam.Pose3(resume["estimate_pose"][gtsam.Symbol(k).index()]))
-            else:
-                est.insert(k, np.asarray(saved[int(k)], float))
-        sm.step(g, est, float(start - 1), estimate="none")
         if say:
-            say(f"resuming the online pass at frame {start} of {n}")
+            say(f"resuming the online pass at frame {start} of {n} (replaying its first {start} steps)")
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=n, initial=start, unit="frame", desc="online", dynamic_ncols=True, leave=False)
-    last_pose = online_pose[start - 1] if start else None
+    last_pose = None
     window: set[int] = set()
     try:
-        for t in range(start, n):
+        for t in range(n):
             g, v = Graph(), gtsam.Values()
             guess = None if last_pose is None else last_pose @ fg.prep.odometry[t - 1]
             fg.step(t, g, v, guess)
@@ -528,7 +513,8 @@ def solve_online(
                 dropped += d
             t0 = time.perf_counter()
             out = sm.step(g, v, float(t), estimate="new" if lag is None else "all")
-            secs[t] = time.perf_counter() - t0
+            if t >= start:
+                secs[t] = time.perf_counter() - t0
             online_pose[t] = out.atPose3(X(t)).matrix()
             last_pose = online_pose[t]
             if lat:
@@ -541,7 +527,9 @@ def solve_online(
                         last_pose_est[sym.index()] = out.atPose3(k).matrix()
                     elif sym.chr() == ord("z"):
                         last_lat_est[sym.index()] = out.atVector(k)
-            if bar is not None:
+            if saved is not None and t + 1 == start and say and not np.allclose(online_pose[:start], saved, atol=1e-9):
+                say(f"the replayed first {start} online steps differ from the saved ones (another GTSAM build?)")
+            if bar is not None and t >= start:
                 bar.update(1)
             if lag is None and sidecar is not None and ((t + 1) % ONLINE_CHUNK == 0) and t + 1 < n:
                 _save_online(sidecar, sm, t + 1, online_pose, online_lat, secs)
@@ -564,13 +552,7 @@ def solve_online(
     t0 = time.perf_counter()
     if lag is None:
         graph, _ = fg.whole()
-        # converged tightly, so that the result does not depend on where iSAM2 left the estimate (a resumed
-        # run's iSAM2 restarts from a saved estimate with another linearization history)
-        params = LMParams(
-            max_iterations=fg.opts.max_iterations,
-            relative_tolerance=FINISH_TOLERANCE,
-            absolute_tolerance=FINISH_TOLERANCE,
-        )
+        params = LMParams(max_iterations=fg.opts.max_iterations)
         est, rep = optimize(graph, sm.estimate(), params)
         report.update(finish_iterations=int(rep.iterations), final_error=float(rep.final_error))
         sol = _solution(fg, est, report, graph)

@@ -3,7 +3,7 @@
 A run is interrupted (KeyboardInterrupt inside the online loop, after the first saved chunk); then each part of
 the run key is changed in turn (a checkpoint file's bytes, an RGB image replaced with its size and mtime kept, a
 list file, an option, the package version) and ``--resume`` must refuse, naming that part; with everything back
-as it was, the resumed run must end where an uninterrupted run ends (poses within 1e-8 m and 1e-8 rad).
+as it was, the resumed run must end where an uninterrupted run ends (poses within 1e-9 m and 1e-9 rad).
 """
 
 from __future__ import annotations
@@ -138,9 +138,12 @@ def test_resume_refuses_every_changed_part_of_the_key_then_ends_where_an_uninter
     s = _resume(world, out)  # everything as it was: the interrupted run goes on
     assert s["solve"]["resumed_at"] == sq.ONLINE_CHUNK
     trans, rot = _pose_gap(out, world / "whole.h5")
-    # the issue asks for 1e-6 m; measured here 5e-11 m, and 2e-7 m with GTSAM's default LM tolerance (1e-5)
-    # for the final solve, so 1e-8 tells the two apart
-    assert trans < 1e-8 and rot < 1e-8, (trans, rot)
+    # the issue asks for 1e-6 m; a resumed run replays the saved frames' iSAM2 steps, so it ends where an
+    # uninterrupted run ends up to rounding (the earlier restart from the saved estimate in one update ended
+    # 2e-7 m away on this sequence, so 1e-9 tells the two apart)
+    assert trans < 1e-9 and rot < 1e-9, (trans, rot)
+    with h5py.File(out) as a, h5py.File(world / "whole.h5") as b:
+        assert np.allclose(a["online_pose"][()], b["online_pose"][()], rtol=0, atol=1e-9)
 
 
 def test_a_finished_output_is_kept_only_for_the_same_content(world, tmp_path):
