@@ -49,7 +49,9 @@ def run(args) -> int:
         raise JlawError("--scale and --no-align exclude each other")
     seq = Path(args.sequence)
     gt_file = seq / "groundtruth.txt" if seq.is_dir() else seq
-    if args.json:  # before any work: never an input (the ground truth, a trajectory, a file of the sequence)
+    if (
+        args.json is not None
+    ):  # before any work: never an input (the ground truth, a trajectory, a file of the sequence)
         from jlaw_gtsam.core.io import check_outputs
 
         check_outputs(

@@ -49,7 +49,7 @@ def run(args) -> int:
             raise JlawError(f"no recording {rec}")
     if args.checkpoint is not None and not Path(args.checkpoint).is_dir():
         raise JlawError(f"no checkpoint directory {args.checkpoint}")
-    if args.json:  # before any work: never a recording nor a file of the checkpoint
+    if args.json is not None:  # before any work: never a recording nor a file of the checkpoint
         from jlaw_gtsam.core.io import check_outputs
         from jlaw_gtsam.pipelines.pusht import resolve_checkpoint
 

@@ -251,14 +251,15 @@ def check_outputs(
     removing a temporary file there, which also catches read-only media); less than ``need_bytes`` free space;
     with ``force=False``, an existing file; a path that is, or lies inside, one of ``work_dirs`` (the command's
     own working directories, such as ``OUT.h5.partial/``). ``force=None`` leaves existing files to the caller."""
+    for opt, path in outputs.items():
+        if path is not None and not os.fspath(path):
+            raise JlawError(f"{opt} needs a file name, got an empty one")
     files = [Path(p) for p in input_files if p is not None]
     dirs = [Path(d) for d in input_dirs if d is not None]
     ids = _file_ids(files)
-    for d in dirs:
-        try:
-            ids.update(_file_ids(e.path for e in os.scandir(d) if e.is_file()))
-        except OSError:
-            pass
+    for d in dirs:  # every file of the input tree (images in rgb/, depth/ too), for hard links to them
+        for top, _, names in os.walk(d):
+            ids.update(_file_ids(os.path.join(top, n) for n in names))
     real_files = {_real(p): p for p in files}
     real_dirs = [(_real(d), d) for d in dirs]
     seen: dict[str, str] = {}

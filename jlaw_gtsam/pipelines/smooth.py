@@ -169,11 +169,15 @@ def parse_mask(spec: str, length: int, seed: int) -> np.ndarray:
 
 
 def checkpoint_digest(path: Path) -> str:
-    """sha256 of a checkpoint's content: every regular file of its directory (name and bytes), or the file."""
+    """sha256 of a checkpoint's content: every regular file of its directory (name and bytes), or the file and
+    the ``config.json`` beside it (a LeWM ``weights.pt`` reads it)."""
     h = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    if path.is_file():
+        files = [path] + ([path.with_name("config.json")] if path.with_name("config.json").is_file() else [])
+    else:
+        files = sorted(p for p in path.rglob("*") if p.is_file())
     for f in files:
-        h.update(str(f.relative_to(path) if f != path else f.name).encode() + b"\0")
+        h.update(str(f.relative_to(path) if path.is_dir() else f.name).encode() + b"\0")
         with open(f, "rb") as fh:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 h.update(block)

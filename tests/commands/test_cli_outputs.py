@@ -39,6 +39,9 @@ def world(tmp_path_factory):
     os.link(w / "traj.txt", w / "out" / "hardlink_traj.txt")
     os.link(w / "rec.h5", w / "out" / "hardlink_rec.h5")
     os.link(w / "ck" / "config.json", w / "out" / "hardlink_config.txt")
+    image = sorted((w / "seq" / "rgb").iterdir())[0]  # a file deep in the input tree
+    os.link(image, w / "out" / "hardlink_image.h5")
+    os.link(image, w / "out" / "hardlink_image.json")
     return w
 
 
@@ -67,6 +70,11 @@ def _cases(w: Path) -> list[tuple[list[str], str]]:
         (ev + ["--json", o], "is a directory"),
         (["eval", f"{seq}/groundtruth.txt", traj, "--json", f"{seq}/groundtruth.txt"], "the input"),
         (ev + ["--json", f"{o}/missing/x.json"], "does not exist"),
+        (ev + ["--json", f"{o}/hardlink_image.json"], "the same file"),
+        (ev + ["--json", ""], "needs a file name"),
+        (evm + ["--json", ""], "needs a file name"),
+        (smooth + ["-o", f"{o}/hardlink_image.h5", "--force"], "the same file"),
+        (smooth + ["-o", f"{o}/s.h5", "--trajectory", f"{o}/hardlink_image.json", "--force"], "the same file"),
         # eval-model --json
         (evm + ["--json", rec], "the input"),
         (evm + ["--json", f"{o}/hardlink_rec.h5"], "the same file"),
