@@ -329,6 +329,9 @@ def run_tum(args) -> int:
 
     if out.exists() and not is_checkpoint_dir(out):  # before training, not after it
         raise JlawError(f"-o {out} exists and is not a jlaw checkpoint directory; not replacing it")
+    from jlaw_gtsam.core.io import check_writable_dir
+
+    check_writable_dir(out.resolve().parent, f"-o {out}")  # read-only media, permissions: before training
     from jlaw_gtsam.commands.common import logger
     from jlaw_gtsam.pipelines.sequence_train import TumTrainConfig, train_tum
 

@@ -306,9 +306,32 @@ def check_outputs(
             free = shutil.disk_usage(parent).free
             if free < need_bytes:
                 raise JlawError(
-                    f"cannot write {path}: {free / 2**20:.1f} MiB free in {parent}, "
-                    f"about {need_bytes / 2**20:.1f} MiB needed"
+                    f"cannot write {path}: {size_text(free)} free in {parent}, about {size_text(need_bytes)} needed"
                 )
+
+
+def check_writable_dir(directory: str | os.PathLike, what: str, need_bytes: int = 0) -> None:
+    """Refuse, before any work, a directory an output cannot be created in (probed by creating and removing a
+    temporary file, which also catches read-only media) or with less than ``need_bytes`` free."""
+    d = os.fspath(directory)
+    try:
+        fd, tmp = create_temp_beside(os.path.join(d, "probe"), suffix=".probe")
+    except OSError as exc:
+        raise JlawError(f"cannot write {what}: {os.strerror(exc.errno or 0)} ({d})") from None
+    os.close(fd)
+    _unlink_quietly(tmp)
+    if need_bytes:
+        free = shutil.disk_usage(d).free
+        if free < need_bytes:
+            raise JlawError(f"cannot write {what}: {size_text(free)} free in {d}, about {size_text(need_bytes)} needed")
+
+
+def size_text(n: float) -> str:
+    """A byte count for messages: ``812 B``, ``41.7 kB``, ``3.2 MiB``, ``1.5 GiB``."""
+    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("kB", 2**10)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{int(n)} B"
 
 
 # --------------------------------------------------------------------------- resumable output

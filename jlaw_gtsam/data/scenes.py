@@ -81,7 +81,7 @@ if TYPE_CHECKING:
 import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.core.io import write_error, write_json_atomic
+from jlaw_gtsam.core.io import size_text, write_error, write_json_atomic
 from jlaw_gtsam.core.lie import relative, se3_exp, se3_log
 from jlaw_gtsam.data.calibration import check_depth_scale, check_intrinsics
 from jlaw_gtsam.data.tum import (
@@ -820,16 +820,16 @@ def check_generation_budget(
     avail = available_memory()
     if avail is not None and need_mem > avail:
         raise JlawError(
-            f"--frames {frames} --size {size}: about {need_mem / 2**30:.1f} GiB of memory needed, "
-            f"{avail / 2**30:.1f} GiB available"
+            f"--frames {frames} --size {size}: about {size_text(need_mem)} of memory needed, "
+            f"{size_text(avail)} available"
         )
     need_disk = int(PNG_RATIO * int(frames) * int(scenes) * int(size) ** 2 * (3 + (2 if depth else 0)))
     where = root if root.exists() else root.parent
     free = shutil.disk_usage(where).free
     if need_disk > free:
         raise JlawError(
-            f"--frames {frames} --size {size} --scenes {scenes}: about {need_disk / 2**20:.0f} MiB of images, "
-            f"{free / 2**20:.0f} MiB free in {where}"
+            f"--frames {frames} --size {size} --scenes {scenes}: about {size_text(need_disk)} of images, "
+            f"{size_text(free)} free in {where}"
         )
 
 

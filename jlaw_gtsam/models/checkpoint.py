@@ -237,8 +237,8 @@ def save_checkpoint(
             raise JlawError(f"{path} exists and is not a jlaw checkpoint directory; not replacing it")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
     try:
+        tmp.mkdir()
         save_file(tensors, str(tmp / WEIGHTS_NAME), metadata={"format": FORMAT})
         with open(tmp / CONFIG_NAME, "w") as f:
             f.write(text)

@@ -684,7 +684,7 @@ def _differs(old: dict | None, parts: dict) -> str:
 
 def output_bytes(frames: int, latent_dim: int) -> int:
     """A generous estimate of the output's and the sidecar's size (checked against the free space up front)."""
-    return int(2**20 + frames * (8 * 16 * 4 + 8 * 12 + 4 * 8 * latent_dim) * 2)
+    return int(2**18 + frames * (8 * 16 * 4 + 8 * 12 + 4 * 8 * latent_dim) * 2)
 
 
 def check_outputs(

@@ -6,10 +6,13 @@ sequence run keeps its resumable sidecar and `--resume` then finishes it to the 
 
 from __future__ import annotations
 
+import errno
+import os
 import resource
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -121,3 +124,79 @@ def test_scenes_generate_under_a_file_size_limit(tmp_path, limit):
     line = one_line_error(p.returncode, p.stderr, "cannot write o/scene_00", "File too large", command="scenes")
     assert ".partial" not in line, line
     assert sorted(tmp_path.iterdir()) == []  # the directory it created is gone again
+
+
+@pytest.fixture
+def small_tmpfs(tmp_path):
+    """A 1 MiB tmpfs (a real full disk: ENOSPC), where this process may mount one (root); else skipped."""
+    d = tmp_path / "tmpfs"
+    d.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(d)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", str(d)], check=True)
+
+
+def _fill(path: Path) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT)
+    try:
+        for block in (4096, 256, 1):
+            try:
+                while True:
+                    os.write(fd, b"\0" * block)
+            except OSError as exc:
+                assert exc.errno == errno.ENOSPC
+    finally:
+        os.close(fd)
+
+
+@pytest.mark.parametrize("online, piece", [(False, "prepared.npz"), (True, "online.npz")])
+def test_a_disk_that_fills_during_smooth_is_one_line_and_resumable(world, small_tmpfs, online, piece):
+    """The disk fills (another process) after the guard's free-space check, once the run has saved a piece: the
+    final write fails with ENOSPC, one line naming the output, nothing finished-looking; --resume then ends it."""
+    d = small_tmpfs
+    argv = ["smooth", world / "seq", "--checkpoint", world / "ck", "-o", d / "x.h5", "--trajectory", d / "x.txt"]
+    argv += ["--quiet", *(["--online"] if online else [])]
+    p = subprocess.Popen(
+        [sys.executable, "-m", "jlaw_gtsam.cli", *map(str, argv)], stderr=subprocess.PIPE, text=True, env=SUB_ENV
+    )
+    t0 = time.monotonic()
+    while not (d / "x.h5.partial" / piece).is_file() and p.poll() is None and time.monotonic() - t0 < 120:
+        time.sleep(0.002)
+    _fill(d / "fill")
+    err = p.communicate(timeout=300)[1]
+    if p.returncode == 0:
+        pytest.skip("the run finished before the disk was full (a fast machine)")
+    one_line_error(p.returncode, err, "cannot write", "No space left on device", command="smooth")
+    assert not (d / "x.h5").exists() and not (d / "x.txt").exists() and hidden(d) == []
+    (d / "fill").unlink()
+    assert cli_subprocess([*argv, "--resume"]).returncode == 0
+    assert (d / "x.h5").is_file() and (d / "x.txt").is_file() and not (d / "x.h5.partial").exists()
+
+
+def test_read_only_media_are_refused_before_any_work(world, tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    src = tmp_path / "src"
+    src.mkdir()
+    if subprocess.run(["mount", "--bind", str(src), str(ro)], capture_output=True).returncode:
+        pytest.skip("cannot bind-mount here")
+    try:
+        if subprocess.run(["mount", "-o", "remount,ro,bind", str(ro)], capture_output=True).returncode:
+            pytest.skip("cannot remount read-only here")
+        seq, ck = world / "seq", world / "ck"
+        for argv, name in (
+            (["smooth", seq, "--checkpoint", ck, "-o", ro / "x.h5", "--quiet"], ro / "x.h5"),
+            (["smooth", seq, "--checkpoint", ck, "-o", tmp_path / "x.h5", "--trajectory", ro / "x.txt"], ro / "x.txt"),
+            (["eval", seq, seq / "groundtruth.txt", "--json", ro / "x.json"], ro / "x.json"),
+            (["train", "tum", seq, "-o", ro / "ck", "--min-gap", "10", "--quiet"], ro / "ck"),
+        ):
+            t0 = time.monotonic()
+            p = cli_subprocess(argv)
+            one_line_error(p.returncode, p.stderr.decode(), "cannot write", str(name), "Read-only file system")
+            assert time.monotonic() - t0 < 60  # before the work (training alone takes minutes)
+        assert not (tmp_path / "x.h5").exists() and not (tmp_path / "x.h5.partial").exists()
+    finally:
+        subprocess.run(["umount", str(ro)], check=True)
