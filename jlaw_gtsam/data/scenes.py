@@ -883,6 +883,10 @@ def generate_scenes(
         raise JlawError(f"--supersample must be at least 1, got {supersample}")
     if root.exists() and not root.is_dir():
         raise JlawError(f"{root} exists and is not a directory")
+    if (root / "index.json").exists() and not _ours(root / "index.json"):
+        raise JlawError(f"{root / 'index.json'} exists and was not written by jlaw scenes generate; not replacing it")
+    if root.is_dir() and (root / "rgb.txt").exists():
+        raise JlawError(f"-o {root} is a sequence directory; give a new directory for the scenes")
     if not root.exists() and not root.parent.is_dir():
         raise JlawError(f"output directory {root.parent} does not exist")
     from jlaw_gtsam.data.render import shared_context
@@ -905,6 +909,14 @@ def generate_scenes(
         if created and root.is_dir() and not any(root.iterdir()):  # a failure leaves no empty directory
             root.rmdir()
         raise
+
+
+def _ours(index: Path) -> bool:
+    try:
+        obj = json.loads(index.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(obj, dict) and obj.get("format") == FORMAT
 
 
 def _generate_into(root, ctx, frames, size, scenes, seed, depth, supersample, overwrite, progress, say, layout):

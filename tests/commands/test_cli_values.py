@@ -67,3 +67,19 @@ def test_paths_that_stay_inside_and_symlinked_image_dirs_are_read(root, tmp_path
     (seq / "rgb.txt").write_text(text.replace(" rgb/", " ../seq/rgb/", 1))  # back in through the parent: refused
     with pytest.raises(JlawError, match="outside"):
         load_sequence(seq)
+
+
+def test_scenes_generate_never_writes_over_a_foreign_index_or_into_a_sequence(root, tmp_path):
+    d = tmp_path / "mine"
+    d.mkdir()
+    (d / "index.json").write_text('{"mine": 1}\n')
+    small = ["--frames", "4", "--size", "16", "--scenes", "1", "--quiet"]
+    rc, _, err = cli(["scenes", "generate", "-o", str(d), *small])
+    one_line_error(rc, err, "not written by jlaw scenes generate", command="scenes")
+    assert sorted(p.name for p in d.iterdir()) == ["index.json"] and (d / "index.json").read_text() == '{"mine": 1}\n'
+    seq = tmp_path / "seq"
+    shutil.copytree(root / "s0", seq)
+    before = sorted(p.name for p in seq.iterdir())
+    rc, _, err = cli(["scenes", "generate", "-o", str(seq), *small])
+    one_line_error(rc, err, "is a sequence directory", command="scenes")
+    assert sorted(p.name for p in seq.iterdir()) == before
