@@ -81,8 +81,9 @@ if TYPE_CHECKING:
 import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.core.io import write_json_atomic
+from jlaw_gtsam.core.io import size_text, write_error, write_json_atomic
 from jlaw_gtsam.core.lie import relative, se3_exp, se3_log
+from jlaw_gtsam.data.calibration import check_depth_scale, check_intrinsics
 from jlaw_gtsam.data.tum import (
     DEFAULT_DEPTH_SCALE,
     TumSequence,
@@ -785,10 +786,63 @@ def generate_scene(
         }
         write_json_atomic(tmp / "scene.json", meta)
         os.replace(tmp, out)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        err = write_error(exc, out)  # a full disk while writing an image: one line naming the scene
+        if isinstance(exc, JlawError) and str(tmp) in str(exc):  # never the hidden directory's name
+            err = JlawError(str(exc).replace(str(tmp), str(out)))
+        if err is not None:
+            raise err from None
         raise
     return out
+
+
+#: bytes of memory a scene's generation holds per frame (poses, odometry, stamps, lists), generously
+BYTES_PER_FRAME = 4096
+#: bytes per rendered pixel (colour and depth textures, the depth buffer, read-back and supersampling arrays)
+BYTES_PER_RENDER_PIXEL = 96
+#: stored PNG bytes per raw image byte (measured 0.52 on 48 px scenes; the guard uses this as "about")
+PNG_RATIO = 0.6
+
+
+def check_generation_budget(
+    root: Path, *, frames: int, size: int, scenes: int, supersample: int, depth: bool, ctx
+) -> None:
+    """Refuse, before anything is created, sizes this machine cannot hold: a render target over the GL
+    context's limits, more memory than is available, more disk than is free (images at ``PNG_RATIO``)."""
+    px = int(size) * int(supersample)
+    limit = min(int(ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384)), int(ctx.info.get("GL_MAX_TEXTURE_SIZE", 16384)))
+    if px > limit:
+        raise JlawError(
+            f"--size {size} x --supersample {supersample} = {px} px is over this GL context's limit of {limit} px"
+        )
+    need_mem = int(frames) * BYTES_PER_FRAME + px * px * BYTES_PER_RENDER_PIXEL
+    avail = available_memory()
+    if avail is not None and need_mem > avail:
+        raise JlawError(
+            f"--frames {frames} --size {size}: about {size_text(need_mem)} of memory needed, "
+            f"{size_text(avail)} available"
+        )
+    need_disk = int(PNG_RATIO * int(frames) * int(scenes) * int(size) ** 2 * (3 + (2 if depth else 0)))
+    where = root if root.exists() else root.parent
+    free = shutil.disk_usage(where).free
+    if need_disk > free:
+        raise JlawError(
+            f"--frames {frames} --size {size} --scenes {scenes}: about {size_text(need_disk)} of images, "
+            f"{size_text(free)} free in {where}"
+        )
+
+
+def available_memory() -> int | None:
+    """MemAvailable of /proc/meminfo in bytes (None where there is no such file)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 def generate_scenes(
@@ -825,15 +879,47 @@ def generate_scenes(
         raise JlawError(f"--seed must be non-negative, got {seed}")
     if layout not in LAYOUTS:
         raise JlawError(f"--layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    if supersample < 1:
+        raise JlawError(f"--supersample must be at least 1, got {supersample}")
     if root.exists() and not root.is_dir():
         raise JlawError(f"{root} exists and is not a directory")
-    if not root.exists():
-        if not root.parent.is_dir():
-            raise JlawError(f"output directory {root.parent} does not exist")
-        root.mkdir()
+    if (root / "index.json").exists() and not _ours(root / "index.json"):
+        raise JlawError(f"{root / 'index.json'} exists and was not written by jlaw scenes generate; not replacing it")
+    if root.is_dir() and (root / "rgb.txt").exists():
+        raise JlawError(f"-o {root} is a sequence directory; give a new directory for the scenes")
+    if not root.exists() and not root.parent.is_dir():
+        raise JlawError(f"output directory {root.parent} does not exist")
     from jlaw_gtsam.data.render import shared_context
 
     ctx = shared_context()  # fail early, with the reason, if there is no EGL
+    check_generation_budget(
+        root, frames=frames, size=size, scenes=scenes, supersample=supersample, depth=depth, ctx=ctx
+    )
+    created = not root.exists()
+    if created:
+        try:
+            root.mkdir()
+        except OSError as exc:
+            raise JlawError(f"cannot create {root}: {exc.strerror}") from None
+    try:
+        return _generate_into(
+            root, ctx, frames, size, scenes, seed, depth, supersample, overwrite, progress, say, layout
+        )
+    except BaseException:
+        if created and root.is_dir() and not any(root.iterdir()):  # a failure leaves no empty directory
+            root.rmdir()
+        raise
+
+
+def _ours(index: Path) -> bool:
+    try:
+        obj = json.loads(index.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(obj, dict) and obj.get("format") == FORMAT
+
+
+def _generate_into(root, ctx, frames, size, scenes, seed, depth, supersample, overwrite, progress, say, layout):
     want = [
         {
             "format": FORMAT,
@@ -853,7 +939,10 @@ def generate_scenes(
     for i in range(scenes):
         d = root / scene_name(i)
         if d.exists():
-            meta = _read_meta(d) if (d / "scene.json").is_file() else None
+            try:
+                meta = _read_meta(d) if (d / "scene.json").is_file() else None
+            except JlawError:  # a corrupt scene.json: a scene with other parameters (--overwrite replaces it)
+                meta = None
             if meta is not None and _identity(meta) == want[i]:
                 if say:
                     say(f"{d}: exists with the same parameters, kept")
@@ -966,6 +1055,12 @@ def _read_meta(d: Path) -> dict:
             raise JlawError(f"{p}: missing field {key!r}")
     if meta["format"] != FORMAT:
         raise JlawError(f"{p}: field 'format' is {meta['format']!r}, expected {FORMAT!r}")
+    if meta["split"] not in ("train", "test"):
+        raise JlawError(f"{p}: field 'split' must be 'train' or 'test', got {meta['split']!r}")
+    for key in ("seed", "index"):
+        v = meta[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise JlawError(f"{p}: field {key!r} must be a non-negative integer, got {v!r}")
     return meta
 
 
@@ -973,11 +1068,15 @@ def load_scene(path: str | os.PathLike, *, size=None, depth: bool | None = None)
     """Read a scene directory written by `generate_scene` (images stay on disk until accessed)."""
     d = Path(path)
     meta = _read_meta(d)
-    try:
-        intr = Intrinsics(**meta["intrinsics"])
-    except TypeError as exc:
-        raise JlawError(f"{d / 'scene.json'}: field 'intrinsics' is malformed ({exc})") from None
-    seq = load_tum(d, depth=depth, size=size, depth_scale=float(meta.get("depth_scale", DEFAULT_DEPTH_SCALE)))
+    where = d / "scene.json"
+    if not isinstance(meta["intrinsics"], dict):
+        raise JlawError(f"{where}: field 'intrinsics' must be an object with width, height, fx, fy, cx, cy")
+    fx, fy, cx, cy, w, h = check_intrinsics(meta["intrinsics"], f"{where}: intrinsics", strict=True)
+    if not w:
+        raise JlawError(f"{where}: intrinsics need width and height")
+    intr = Intrinsics(w, h, fx, fy, cx, cy)
+    scale = check_depth_scale(meta.get("depth_scale", DEFAULT_DEPTH_SCALE), str(where))
+    seq = load_tum(d, depth=depth, size=size, depth_scale=scale)
     odo_path = d / "odometry.txt"
     t_from, t_to, odo = read_relative_poses(odo_path)
     if len(odo) != len(seq) - 1:

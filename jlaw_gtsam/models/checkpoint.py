@@ -48,6 +48,7 @@ import torch
 from torch import nn
 
 from jlaw_gtsam.core.errors import JlawError
+from jlaw_gtsam.core.io import write_error
 from jlaw_gtsam.models.encoder import ENCODERS, build_encoder
 from jlaw_gtsam.models.predictor import DECODERS, PREDICTORS, SingleStepPredictor, build_decoder, build_predictor
 from jlaw_gtsam.models.world_model import WorldModel
@@ -236,8 +237,8 @@ def save_checkpoint(
             raise JlawError(f"{path} exists and is not a jlaw checkpoint directory; not replacing it")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
     try:
+        tmp.mkdir()
         save_file(tensors, str(tmp / WEIGHTS_NAME), metadata={"format": FORMAT})
         with open(tmp / CONFIG_NAME, "w") as f:
             f.write(text)
@@ -252,8 +253,11 @@ def save_checkpoint(
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.rename(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        err = write_error(exc, path)  # a full disk: one line naming the checkpoint, not safetensors' error
+        if err is not None:
+            raise err from None
         raise
     return path
 

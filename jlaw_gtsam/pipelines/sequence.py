@@ -47,7 +47,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -59,12 +58,14 @@ import numpy as np
 import torch
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.core.io import Sidecar, atomic_path
+from jlaw_gtsam.core.io import Sidecar, atomic_path, package_version, write_outputs
+from jlaw_gtsam.core.io import check_outputs as guard_outputs
 from jlaw_gtsam.core.keys import M, X, Z
 from jlaw_gtsam.core.lie import dead_reckon, se3_log
 from jlaw_gtsam.core.values import stack_poses, stack_vectors
+from jlaw_gtsam.data.calibration import depth_camera
 from jlaw_gtsam.data.sequence import Sequence, load_sequence
-from jlaw_gtsam.data.tum import write_trajectory
+from jlaw_gtsam.data.tum import trajectory_text
 from jlaw_gtsam.eval.metrics import ate_rmse
 from jlaw_gtsam.eval.rpe import rpe
 from jlaw_gtsam.factors.coupling import CouplingFactor
@@ -252,7 +253,7 @@ def prepare(seq: Sequence, model: SequenceModel, opts: SequenceOptions, say: Say
     props = model.places.propose(targets, dr)
     stages, loops, rel = [], [], []
     if opts.pose_loops and seq.has_depth:
-        K = seq.camera.for_image(*_image_size(seq)).K
+        K = depth_camera(seq).K
         ver = LoopVerifier(K, seq.depth, dr, model.verify)
         for i, j, _ in props:
             c = ver.check(i, j)
@@ -283,14 +284,6 @@ def prepare(seq: Sequence, model: SequenceModel, opts: SequenceOptions, say: Say
             f"loops{why}, {len({int(k) for _, k in prep.landmarks})} landmarks ({time.perf_counter() - t0:.1f} s)"
         )
     return prep
-
-
-def _image_size(seq: Sequence) -> tuple[int, int]:
-    for k in range(len(seq)):
-        d = seq.depth(k)
-        if d is not None:
-            return d.shape[1], d.shape[0]
-    raise JlawError(f"{seq.root}: no depth image")  # pragma: no cover - has_depth was checked
 
 
 # ---------------------------------------------------------------- the graph, frame by frame
@@ -504,34 +497,22 @@ def solve_online(
     last_pose_est, last_lat_est = np.zeros((n, 4, 4)), (np.zeros((n, fg.model.latent_dim)) if lat else None)
     secs = np.zeros(n)
     start, dropped = 0, 0
-    if resume is not None and lag is None:  # restart from the saved estimate of frames < k, in one update
+    saved = None
+    if resume is not None and lag is None:  # replay the saved frames' steps: the same smoother state
         start = int(resume["done"])
-        online_pose[:start] = resume["online_pose"][:start]
+        saved = resume["online_pose"][:start]
         secs[:start] = resume["online_step_seconds"][:start]
-        if lat:
-            online_lat[:start] = resume["online_latent"][:start]
-        g, v = Graph(), gtsam.Values()
-        for t in range(start):
-            fg.step(t, g, v)
-        est = gtsam.Values()
-        saved = dict(zip((int(k) for k in resume["vector_keys"]), resume["vector_values"]))
-        for k in v.keys():
-            if gtsam.Symbol(k).chr() == ord("x"):
-                est.insert(k, gtsam.Pose3(resume["estimate_pose"][gtsam.Symbol(k).index()]))
-            else:
-                est.insert(k, np.asarray(saved[int(k)], float))
-        sm.step(g, est, float(start - 1), estimate="none")
         if say:
-            say(f"resuming the online pass at frame {start} of {n}")
+            say(f"resuming the online pass at frame {start} of {n} (replaying its first {start} steps)")
     bar = None
     if progress:
         from jlaw_gtsam.core.progress import progress_bar
 
         bar = progress_bar(total=n, initial=start, unit="frame", desc="online")
-    last_pose = online_pose[start - 1] if start else None
+    last_pose = None
     window: set[int] = set()
     try:
-        for t in range(start, n):
+        for t in range(n):
             g, v = Graph(), gtsam.Values()
             guess = None if last_pose is None else last_pose @ fg.prep.odometry[t - 1]
             fg.step(t, g, v, guess)
@@ -540,7 +521,8 @@ def solve_online(
                 dropped += d
             t0 = time.perf_counter()
             out = sm.step(g, v, float(t), estimate="new" if lag is None else "all")
-            secs[t] = time.perf_counter() - t0
+            if t >= start:
+                secs[t] = time.perf_counter() - t0
             online_pose[t] = out.atPose3(X(t)).matrix()
             last_pose = online_pose[t]
             if lat:
@@ -553,7 +535,9 @@ def solve_online(
                         last_pose_est[sym.index()] = out.atPose3(k).matrix()
                     elif sym.chr() == ord("z"):
                         last_lat_est[sym.index()] = out.atVector(k)
-            if bar is not None:
+            if saved is not None and t + 1 == start and say and not np.allclose(online_pose[:start], saved, atol=1e-9):
+                say(f"the replayed first {start} online steps differ from the saved ones (another GTSAM build?)")
+            if bar is not None and t >= start:
                 bar.update(1)
             if lag is None and sidecar is not None and ((t + 1) % ONLINE_CHUNK == 0) and t + 1 < n:
                 _save_online(sidecar, sm, t + 1, online_pose, online_lat, secs)
@@ -667,41 +651,75 @@ def trajectory_metrics(est: np.ndarray, seq: Sequence) -> dict | None:
 
 
 def _savez(path: Path, **arrays) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    """A sidecar piece, atomically; a full disk or another IO failure is one error naming the piece."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
 
 
-def _run_key(seq: Sequence, model: SequenceModel, opts: SequenceOptions) -> str:
-    blob = json.dumps(
-        {
-            "input": str(seq.root.resolve()),
-            "files": seq.fingerprint(),
-            "checkpoint": str(model.path.resolve()),
-            "weights": os.path.getmtime(model.path / "weights.safetensors"),
-            "options": asdict(opts),
-        },
-        sort_keys=True,
-        default=str,
-    )
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+KEY_PARTS = {
+    "input": "another input (or its files changed)",
+    "checkpoint": "another checkpoint (or its files changed)",
+    "options": "other options",
+    "version": "another jlaw_gtsam version",
+}
 
 
-def check_outputs(out: Path, trajectory: Path | None, force: bool, resume: bool, inputs: list[Path]) -> None:
+def run_key_parts(seq: Sequence, model: SequenceModel, opts: SequenceOptions) -> dict:
+    """What a run's result depends on, by content: the sequence's list files and every image it lists, every
+    file of the checkpoint directory, every option and the package version (see docs/sequences.md)."""
+    from jlaw_gtsam.pipelines.smooth import checkpoint_digest
+
+    parts = {
+        "input": seq.fingerprint(),
+        "checkpoint": checkpoint_digest(model.path),
+        "options": asdict(opts),
+        "version": package_version(),
+    }
+    return json.loads(json.dumps(parts, sort_keys=True, default=str))
+
+
+def _run_key(parts: dict) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _differs(old: dict | None, parts: dict) -> str:
+    old = old if isinstance(old, dict) else {}
+    diff = [KEY_PARTS[p] for p in KEY_PARTS if old.get(p) != parts[p]]
+    return ", ".join(diff) or "another run"
+
+
+def output_bytes(frames: int, latent_dim: int) -> int:
+    """A generous estimate of the output's and the sidecar's size (checked against the free space up front)."""
+    return int(2**18 + frames * (8 * 16 * 4 + 8 * 12 + 4 * 8 * latent_dim) * 2)
+
+
+def check_outputs(
+    out: Path,
+    trajectory: Path | None,
+    force: bool,
+    resume: bool,
+    inputs: list[Path],
+    checkpoint: Path | None = None,
+    need_bytes: int = 0,
+) -> None:
+    """Every output of a sequence run checked before any work (`jlaw_gtsam.core.io.check_outputs`): never an
+    input's file (the sequence, every file of the checkpoint), never inside them, a writable directory with
+    room, no existing file without --force / --resume."""
     if out.suffix not in (".h5", ".hdf5"):
         raise JlawError(f"-o {out}: the output must end in .h5 or .hdf5")
+    ck = None if checkpoint is None else Path(checkpoint)
+    guard_outputs(
+        {"-o": out, "--trajectory": trajectory},
+        input_files=[ck] if ck is not None and ck.is_file() else [],
+        input_dirs=[*inputs, *([ck] if ck is not None and ck.is_dir() else [])],
+        force=None,
+        need_bytes=need_bytes,
+        work_dirs=[out.with_name(out.name + ".partial")],
+    )
     for p in [out] + ([trajectory] if trajectory is not None else []):
-        if not p.resolve().parent.is_dir():
-            raise JlawError(f"output directory {p.resolve().parent} does not exist")
-        if p.exists() and p.is_dir():
-            raise JlawError(f"{p} is a directory")
-        for inp in inputs:
-            if p.resolve() == inp.resolve() or inp.resolve() in p.resolve().parents:
-                raise JlawError(f"{p}: outputs must not be written into the input sequence")
         if p.exists() and not force and not resume:
             raise JlawError(f"{p} exists; pass --force to replace it")
-    if trajectory is not None and trajectory.resolve() == out.resolve():
-        raise JlawError("--trajectory must differ from -o")
 
 
 def smooth_sequence(
@@ -723,45 +741,50 @@ def smooth_sequence(
     opts = (options or SequenceOptions()).validate()
     inp, out = Path(input_dir), Path(output_path)
     traj = Path(trajectory) if trajectory is not None else None
-    check_outputs(out, traj, force, resume, [inp])
+    if out.suffix not in (".h5", ".hdf5"):
+        raise JlawError(f"-o {out}: the output must end in .h5 or .hdf5")
     seq = load_sequence(inp)
     model = load_sequence_model(checkpoint)
+    check_outputs(out, traj, force, resume, [inp], Path(checkpoint), output_bytes(len(seq), model.latent_dim))
     t_start = time.perf_counter()
-    key = _run_key(seq, model, opts)
+    parts = run_key_parts(seq, model, opts)
+    key = _run_key(parts)
     if out.exists() and not force:  # --resume keeps a finished output of this very run, nothing else
         done = _finished(out)
         if resume and done is not None and done[0] == key and (traj is None or traj.exists()):
             say(f"{out}: already complete, kept (--resume)")
             return done[1]
-        why = " (made with other options, input or checkpoint)" if resume and done is not None else ""
+        why = f" (made with {_differs(done[2], parts)})" if resume and done is not None else ""
         raise JlawError(f"{out} exists{why}; pass --force to replace it")
     side = Sidecar(out, "jlaw smooth").acquire()
     try:
-        return _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress, say, t_start)
+        return _smooth_locked(seq, model, opts, (key, parts), side, inp, out, traj, resume, progress, say, t_start)
     finally:
         side.release(remove_if_empty="*.npz")
 
 
-def _finished(out: Path) -> tuple[str, dict] | None:
-    """(run key, summary) of a finished output of this pipeline, or None."""
+def _finished(out: Path) -> tuple[str, dict, dict | None] | None:
+    """(run key, summary, key parts) of a finished output of this pipeline, or None."""
     try:
         with h5py.File(out, "r") as f:
             if f.attrs.get("format") != FORMAT:
                 return None
-            return str(f.attrs["run_key"]), json.loads(f.attrs["summary"])
+            parts = json.loads(f.attrs["run_key_parts"]) if "run_key_parts" in f.attrs else None
+            return str(f.attrs["run_key"]), json.loads(f.attrs["summary"]), parts
     except (OSError, KeyError, ValueError):
         return None
 
 
-def _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress, say, t_start) -> dict:
+def _smooth_locked(seq, model, opts, key_parts, side, inp, out, traj, resume, progress, say, t_start) -> dict:
+    key, parts = key_parts
     sidecar = side.path
     old = side.manifest()
     if old is None:
-        side.write_manifest({"key": key, "options": asdict(opts)})
+        side.write_manifest({"key": key, "parts": parts})
     elif not resume:
         raise JlawError(f"{sidecar} holds an unfinished run; pass --resume to continue it or remove it")
     elif old.get("key") != key:
-        raise JlawError(f"{sidecar} was made with other options, input or checkpoint; remove it to restart")
+        raise JlawError(f"{sidecar} was made with {_differs(old.get('parts'), parts)}; remove it to restart")
     if (sidecar / "prepared.npz").is_file():
         with np.load(sidecar / "prepared.npz") as f:
             prep = Prepared.from_npz(f)
@@ -790,7 +813,7 @@ def _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress
     marg_s = 0.0
     if opts.marginals:
         t0 = time.perf_counter()
-        if opts.online:
+        if opts.online and opts.lag is not None:
             pose_sigma, latent_sigma = online_marginals(sol.smoother, n, opts.with_latents, opts.lag)
         else:
             pose_sigma, latent_sigma = marginal_sigmas(sol.graph, sol.values, n, opts.with_latents)
@@ -818,53 +841,60 @@ def _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress
         "metrics": metrics,
         "sigmas": fg.terms.sigmas,
     }
-    _write_h5(out, seq, model, opts, prep, sol, extra, pose_sigma, latent_sigma, summary, key)
-    if traj is not None:
-        write_trajectory(
-            traj,
+    text = None
+    if traj is not None:  # every output made in memory first, then written and renamed together
+        text = trajectory_text(
             prep.timestamps,
             sol.poses,
             header=f"jlaw smooth {seq.name}: {sol.report['method']} (checkpoint {model.path.name})",
         )
+    image = _h5_image(out, seq, model, opts, prep, sol, extra, pose_sigma, latent_sigma, summary, key_parts)
+    # OUT.h5 (the "finished" mark) is renamed last
+    write_outputs([(traj, None if text is None else text.encode()), (out, image)])
     side.remove()
     return summary
 
 
-def _write_h5(out, seq, model, opts, prep: Prepared, sol: Solution, extra, pose_sigma, latent_sigma, summary, key):
-    with atomic_path(out) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.create_dataset("timestamp", data=prep.timestamps)
-            f.create_dataset("pose", data=sol.poses)
-            f.create_dataset("odometry_pose", data=prep.dead_reckoned)
-            if sol.latents is not None:
-                f.create_dataset("latent", data=sol.latents.astype(np.float32))
-            f.create_dataset("target", data=prep.targets.astype(np.float32))
-            if pose_sigma is not None:
-                f.create_dataset("pose_sigma", data=pose_sigma)
-            if latent_sigma is not None:
-                f.create_dataset("latent_sigma", data=latent_sigma)
-            for k, v in extra.items():
-                f.create_dataset(k, data=v)
-            g = f.create_group("loops")
-            g.create_dataset("proposals", data=prep.proposals[:, :2].astype(np.int64))
-            g.create_dataset("probability", data=prep.proposals[:, 2])
-            g.create_dataset("stage", data=prep.stages.astype("S16"))
-            g.create_dataset("pose_loops", data=prep.pose_loops)
-            g.create_dataset("relative", data=prep.loop_relative)
-            lg = f.create_group("landmarks")
-            lg.create_dataset("assignments", data=prep.landmarks)
-            if sol.landmarks is not None:
-                lg.create_dataset("latent", data=sol.landmarks.astype(np.float32))
-            if seq.has_groundtruth:
-                f.create_dataset("groundtruth", data=seq.groundtruth)
-                f.create_dataset("groundtruth_mask", data=seq.gt_mask)
-            f.attrs["format"] = FORMAT
-            f.attrs["run_key"] = key
-            f.attrs["source"] = str(seq.root)
-            f.attrs["checkpoint"] = str(model.path)
-            f.attrs["options"] = json.dumps(asdict(opts), default=str)
-            f.attrs["summary"] = json.dumps(summary, default=_json_default)
-            f.attrs["pose_sigma_units"] = "rad, rad, rad, m, m, m (GTSAM Pose3 tangent [omega, v], body frame)"
+def _h5_image(out, seq, model, opts, prep: Prepared, sol: Solution, extra, pose_sigma, latent_sigma, summary, kp):
+    """The output file's bytes, built in memory (h5py's core driver): HDF5 itself never writes to disk, so a
+    full disk is one plain OSError of the final write."""
+    key, parts = kp
+    with h5py.File(f"{out.name}.in-memory", "w", driver="core", backing_store=False) as f:
+        f.create_dataset("timestamp", data=prep.timestamps)
+        f.create_dataset("pose", data=sol.poses)
+        f.create_dataset("odometry_pose", data=prep.dead_reckoned)
+        if sol.latents is not None:
+            f.create_dataset("latent", data=sol.latents.astype(np.float32))
+        f.create_dataset("target", data=prep.targets.astype(np.float32))
+        if pose_sigma is not None:
+            f.create_dataset("pose_sigma", data=pose_sigma)
+        if latent_sigma is not None:
+            f.create_dataset("latent_sigma", data=latent_sigma)
+        for k, v in extra.items():
+            f.create_dataset(k, data=v)
+        g = f.create_group("loops")
+        g.create_dataset("proposals", data=prep.proposals[:, :2].astype(np.int64))
+        g.create_dataset("probability", data=prep.proposals[:, 2])
+        g.create_dataset("stage", data=prep.stages.astype("S16"))
+        g.create_dataset("pose_loops", data=prep.pose_loops)
+        g.create_dataset("relative", data=prep.loop_relative)
+        lg = f.create_group("landmarks")
+        lg.create_dataset("assignments", data=prep.landmarks)
+        if sol.landmarks is not None:
+            lg.create_dataset("latent", data=sol.landmarks.astype(np.float32))
+        if seq.has_groundtruth:
+            f.create_dataset("groundtruth", data=seq.groundtruth)
+            f.create_dataset("groundtruth_mask", data=seq.gt_mask)
+        f.attrs["format"] = FORMAT
+        f.attrs["run_key"] = key
+        f.attrs["run_key_parts"] = json.dumps(parts, sort_keys=True)
+        f.attrs["source"] = str(seq.root)
+        f.attrs["checkpoint"] = str(model.path)
+        f.attrs["options"] = json.dumps(asdict(opts), default=str)
+        f.attrs["summary"] = json.dumps(summary, default=_json_default)
+        f.attrs["pose_sigma_units"] = "rad, rad, rad, m, m, m (GTSAM Pose3 tangent [omega, v], body frame)"
+        f.flush()
+        return bytes(f.id.get_file_image())
 
 
 def _json_default(o):
