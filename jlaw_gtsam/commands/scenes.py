@@ -1,4 +1,4 @@
-"""`jlaw scenes generate|info`: the rendered stand-in SE(3) scenes in the TUM layout."""
+"""`jlaw scenes generate|info|export-tum`: the rendered stand-in SE(3) scenes in the TUM layout."""
 
 from __future__ import annotations
 
@@ -59,6 +59,32 @@ def register(sub) -> None:
     )
     i.add_argument("directory", metavar="DIR")
     i.set_defaults(handler=run_info)
+    e = ssub.add_parser(
+        "export-tum",
+        help="render one scene as a TUM RGB-D download (no odometry, no intrinsics file)",
+        description="Writes DIR/rgbd_dataset_freiburgN_NAME laid out exactly as a TUM RGB-D download: rgb/, "
+        "depth/, rgb.txt, depth.txt, groundtruth.txt, accelerometer.txt with TUM's three header lines; 640 x 480 "
+        "with the published calibration of --camera; 16-bit depth at 5000 units per metre with Kinect-like "
+        "noise, quantisation and holes; rgb and depth on their own 30 Hz clocks (depth 10-30 ms off), ground "
+        "truth at 100 Hz on its own stamps; a few frames dropped. No odometry.txt and no scene.json: "
+        "'jlaw smooth' computes the odometry from the depth stream (see docs/sequences.md).",
+    )
+    e.add_argument("-o", "--output", required=True, metavar="DIR", help="existing parent directory")
+    e.add_argument("--name", help="sequence name (default jlaw<seed>_<scene>)")
+    e.add_argument("--frames", type=int, default=600, help="frames at 30 fps (default 600)")
+    e.add_argument("--seed", type=int, default=0, help="seed of the room (default 0)")
+    e.add_argument("--scene", type=int, default=1, help="which camera path / distractors of the room (default 1)")
+    e.add_argument("--camera", default="fr1", help="fr1 (default), fr2 or fr3: calibration and directory name")
+    e.add_argument("--width", type=int, default=640, help="image width (default 640; the height follows 4:3)")
+    e.add_argument(
+        "--layout",
+        choices=("shared-room", "per-room"),
+        default="shared-room",
+        help="as 'generate' (default shared-room)",
+    )
+    e.add_argument("--clean", action="store_true", help="exact depth: no noise, quantisation, holes or drops")
+    e.add_argument("--quiet", action="store_true", help="no progress messages")
+    e.set_defaults(handler=run_export_tum)
 
 
 def run_generate(args) -> int:
@@ -84,6 +110,42 @@ def run_generate(args) -> int:
     )
     if say:
         say(f"{len(paths)} scenes in {args.output} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def run_export_tum(args) -> int:
+    from jlaw_gtsam.data.tum_download import ExportOptions, export_tum
+
+    if args.width < 16 or args.width % 4:
+        raise JlawError(f"--width must be a multiple of 4 and at least 16, got {args.width}")
+    opts = ExportOptions(
+        frames=args.frames,
+        width=args.width,
+        height=args.width * 3 // 4,
+        camera=args.camera,
+        noise=not args.clean,
+        quantize=not args.clean,
+        drops=not args.clean,
+    )
+    say = None if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+    t0 = time.perf_counter()
+
+    def progress(k):
+        if say and (k % 100 == 0 or k == args.frames):
+            say(f"  {k}/{args.frames} frames ({time.perf_counter() - t0:.0f} s)")
+
+    out = export_tum(
+        args.output,
+        name=args.name,
+        seed=args.seed,
+        index=args.scene,
+        options=opts,
+        layout=args.layout,
+        progress=progress,
+    )
+    if say:
+        say(f"wrote {out} ({args.frames} frames, {time.perf_counter() - t0:.1f} s)")
+    print(out)
     return 0
 
 

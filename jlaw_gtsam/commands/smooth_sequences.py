@@ -17,6 +17,14 @@ from jlaw_gtsam.core.errors import JlawError
 if TYPE_CHECKING:
     from jlaw_gtsam.pipelines.sequence import SequenceOptions
 
+#: --camera of 'jlaw smooth' and 'jlaw train tum' (parsed by jlaw_gtsam.data.camera)
+CAMERA_HELP = (
+    "camera intrinsics when the sequence has no scene.json / intrinsics.txt: fr1, fr2, fr3 (TUM's published "
+    "calibrations), FILE (one line fx fy cx cy [depth_scale]) or fx,fy,cx,cy[,depth_scale]; default: detected from "
+    "a directory named rgbd_dataset_freiburgN_*. Needed when the odometry is computed from depth.txt (no "
+    "odometry.txt), see docs/sequences.md"
+)
+
 
 def add_sequence_arguments(p) -> None:
     g = p.add_argument_group("sequence directories (TUM layout; see 'jlaw train tum')")
@@ -33,6 +41,7 @@ def add_sequence_arguments(p) -> None:
         "latents), pose-only (pose factors, then z = h(x)) or pose-graph (odometry + verified pose loops only: "
         "the classical baseline)",
     )
+    g.add_argument("--camera", metavar="SPEC", help=CAMERA_HELP)
     g.add_argument("--rounds", type=int, default=6, help="alternating rounds (default 6)")
     g.add_argument("--no-irls", action="store_true", help="alternating without IRLS reweighting of the coupling")
     g.add_argument(
@@ -176,6 +185,7 @@ def run(args, pusht_options, workers) -> int:
             force=args.force,
             progress=not args.quiet,
             say=say,
+            camera=args.camera,
         )
         _print_summary(s, args.quiet)
         return 0
@@ -193,6 +203,7 @@ def run(args, pusht_options, workers) -> int:
                 "options": asdict(opts),
                 "resume": args.resume,
                 "force": args.force,
+                "camera": args.camera,
             }
         )
     from jlaw_gtsam.pipelines.sequence import check_outputs

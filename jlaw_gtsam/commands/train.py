@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+from jlaw_gtsam.commands.smooth_sequences import CAMERA_HELP
 from jlaw_gtsam.core.errors import JlawError
 
 #: the options only the keypoint recipe has, with their defaults (`--encoder cnn` refuses any other value); the
@@ -304,6 +305,7 @@ def register_tum(envs) -> None:
     t.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     t.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     t.add_argument("--device", default="auto", help="auto (cuda when available), cpu or cuda (default auto)")
+    t.add_argument("--camera", metavar="SPEC", help=CAMERA_HELP)
     t.add_argument("--force", action="store_true", help="replace CKPT_DIR if it is a checkpoint")
     t.add_argument("--quiet", action="store_true", help="no progress bars and messages")
     t.set_defaults(handler=run_tum)
@@ -336,7 +338,15 @@ def run_tum(args) -> int:
         seed=args.seed,
         device=args.device,
     ).validate()
-    meta = train_tum(args.sequences, out, cfg, progress=not args.quiet, say=logger(args.quiet), threads=args.threads)
+    meta = train_tum(
+        args.sequences,
+        out,
+        cfg,
+        progress=not args.quiet,
+        say=logger(args.quiet),
+        threads=args.threads,
+        camera=args.camera,
+    )
     m, s, tr = meta["metrics"], meta["sigmas"], meta["train"]
     print(
         f"wrote {out}: phase 1 {tr['phase1_seconds']:.0f} s (pred RMS {m['pred_rms']:.4f} vs identity "

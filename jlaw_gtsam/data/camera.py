@@ -83,9 +83,7 @@ def parse_camera(spec: str) -> tuple[Camera, float]:
         return _numbers(rows[0], f"--camera {spec}")
     if re.fullmatch(r"[\d.eE+\-,\s]+", spec):
         return _numbers(spec, f"--camera {spec!r}")
-    raise JlawError(
-        f"--camera {spec!r}: not fr1/fr2/fr3, an existing file, or fx,fy,cx,cy[,depth_scale]"
-    )
+    raise JlawError(f"--camera {spec!r}: not fr1/fr2/fr3, an existing file, or fx,fy,cx,cy[,depth_scale]")
 
 
 def resolve_camera(

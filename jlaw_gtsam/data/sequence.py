@@ -81,6 +81,9 @@ class Sequence:
     depth_files: list[Path | None] | None  # per frame (None where no depth image matched), or None
     camera: Camera | None
     depth_scale: float = DEFAULT_DEPTH_SCALE
+    #: set by jlaw_gtsam.pipelines.recording_odometry when the odometry was computed from the depth stream
+    odometry_covariance: np.ndarray | None = None  # (N-1, 6, 6) per step, GTSAM's [omega, v] tangent
+    odometry_info: dict | None = None
 
     def __len__(self) -> int:
         return len(self.timestamps)

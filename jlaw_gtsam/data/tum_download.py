@@ -267,11 +267,11 @@ class DepthStream:
 
 
 def read_depth_stream(root: str | os.PathLike, scale: float = DEFAULT_DEPTH_SCALE) -> DepthStream:
-    """The depth stream of a TUM directory (every line of depth.txt; files checked to exist)."""
+    """The depth stream of a TUM directory (every line of depth.txt; a missing file fails when it is read)."""
     root = Path(root)
     path = root / "depth.txt"
     check_inside(root, path)
-    lf = read_image_list(path, check_files=True, what="depth list")
+    lf = read_image_list(path, check_files=False, what="depth list")
     if len(lf.stamps) < 2:
         raise JlawError(f"{path}: odometry needs at least 2 depth images, found {len(lf.stamps)}")
     return DepthStream(lf.stamps, [root / f[0] for f in lf.fields], float(scale))
@@ -289,8 +289,11 @@ def stream_fingerprint(root: str | os.PathLike, names=("rgb.txt", "depth.txt")) 
         h.update(p.read_bytes() if p.is_file() else b"")
     stream = read_depth_stream(root)
     for f in stream.files:
-        with open(f, "rb") as fh:
-            h.update(hashlib.sha256(fh.read()).digest())
+        try:
+            with open(f, "rb") as fh:
+                h.update(hashlib.sha256(fh.read()).digest())
+        except OSError:
+            h.update(b"missing")
     return h.hexdigest()
 
 

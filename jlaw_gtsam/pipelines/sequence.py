@@ -78,6 +78,7 @@ from jlaw_gtsam.models.checkpoint import load_checkpoint
 from jlaw_gtsam.models.encoder import encode
 from jlaw_gtsam.models.networks import PoseFeatureDecoder
 from jlaw_gtsam.models.places import PlaceModel
+from jlaw_gtsam.pipelines.recording_odometry import with_computed_odometry
 from jlaw_gtsam.pipelines.sequence_train import KIND
 from jlaw_gtsam.slam.loop_closure import LoopVerifier, VerifyOptions
 from jlaw_gtsam.solvers.alternating import alternating
@@ -215,6 +216,7 @@ class Prepared:
     loop_relative: np.ndarray  # (K, 4, 4)
     landmarks: np.ndarray  # (A, 2) frame, landmark id
     anchor_source: str = "identity"
+    odometry_covariance: np.ndarray | None = None  # (N-1, 6, 6) per step when computed from depth, else None
 
     def arrays(self) -> dict:
         return {k: v for k, v in asdict(self).items() if isinstance(v, np.ndarray)}
@@ -274,6 +276,7 @@ def prepare(seq: Sequence, model: SequenceModel, opts: SequenceOptions, say: Say
         loop_relative=np.asarray(rel, float).reshape(-1, 4, 4),
         landmarks=np.asarray(landmark_assignments(props) if opts.landmarks else [], np.int64).reshape(-1, 2),
         anchor_source="groundtruth (first pose)" if use_gt else "identity",
+        odometry_covariance=seq.odometry_covariance,
     )
     if say:
         why = "" if seq.has_depth else " (no depth: no pose loops)"
@@ -370,6 +373,8 @@ class FrameGraph:
                     entries.append((j, of[j], False))
                 self.lmk_at.setdefault(j, []).extend(entries)
         self.n = n
+        cov = prep.odometry_covariance  # computed odometry: a noise model per step
+        self.mot_at = None if cov is None else [gtsam.noiseModel.Gaussian.Covariance(np.asarray(c, float)) for c in cov]
 
     def step(self, t: int, graph: Graph, values: gtsam.Values, pose_guess: np.ndarray | None = None) -> None:
         """Add frame t's factors to ``graph`` and its new variables to ``values``."""
@@ -378,7 +383,8 @@ class FrameGraph:
         if t == 0:
             graph.add(pose_prior(X(0), p.anchor, noise_model=tm.prior), "prior")
         else:
-            graph.add(motion_factor(X(t - 1), X(t), p.odometry[t - 1], noise_model=tm.mot), "mot")
+            mot = tm.mot if self.mot_at is None else self.mot_at[t - 1]
+            graph.add(motion_factor(X(t - 1), X(t), p.odometry[t - 1], noise_model=mot), "mot")
         for k in self.loops_at.get(t, []):
             i = int(p.pose_loops[k, 0])
             graph.add(pose_loop_factor(X(i), X(t), p.loop_relative[k], noise_model=tm.loop_x), "loop_x")
@@ -673,6 +679,7 @@ def _run_key(seq: Sequence, model: SequenceModel, opts: SequenceOptions) -> str:
             "checkpoint": str(model.path.resolve()),
             "weights": os.path.getmtime(model.path / "weights.safetensors"),
             "options": asdict(opts),
+            **({"odometry": seq.odometry_info["key"]} if seq.odometry_info else {}),
         },
         sort_keys=True,
         default=str,
@@ -708,16 +715,21 @@ def smooth_sequence(
     force: bool = False,
     progress: bool = False,
     say: Say | None = None,
+    camera: str | None = None,
 ) -> dict:
     """Smooth the sequence in ``input_dir`` into ``output_path`` (HDF5) and optionally a TUM trajectory file;
-    returns a summary dict (see the module docstring for the graph and the datasets)."""
+    returns a summary dict (see the module docstring for the graph and the datasets). Without odometry.txt the
+    odometry is computed from the depth stream (`jlaw_gtsam.pipelines.recording_odometry`; ``camera``:
+    ``--camera``), cached beside the output."""
     torch.set_num_threads(1)
     say = say or (lambda m: None)
     opts = (options or SequenceOptions()).validate()
     inp, out = Path(input_dir), Path(output_path)
     traj = Path(trajectory) if trajectory is not None else None
     check_outputs(out, traj, force, resume, [inp])
-    seq = load_sequence(inp)
+    seq = with_computed_odometry(
+        load_sequence(inp, require_odometry=False), cache_dir=out.resolve().parent, camera=camera, say=say
+    )
     model = load_sequence_model(checkpoint)
     t_start = time.perf_counter()
     key = _run_key(seq, model, opts)
@@ -810,6 +822,8 @@ def _smooth_locked(seq, model, opts, key, side, inp, out, traj, resume, progress
         "seconds": time.perf_counter() - t_start,
         "metrics": metrics,
         "sigmas": fg.terms.sigmas,
+        "odometry_source": (seq.odometry_info or {}).get("source", "odometry.txt"),
+        **({"computed_odometry": seq.odometry_info} if seq.odometry_info else {}),
     }
     _write_h5(out, seq, model, opts, prep, sol, extra, pose_sigma, latent_sigma, summary, key)
     if traj is not None:
@@ -883,6 +897,7 @@ def smooth_job(item: dict) -> dict:
         force=item["force"],
         progress=False,
         say=None,
+        camera=item.get("camera"),
     )
 
 

@@ -4,7 +4,9 @@
   jointly with the JEPA loss + SIGReg (`jlaw_gtsam.training.jepa.train_jepa`) on
   every frame; the action a_t is the **measured odometry** between frames t and
   t + 1 as a twist ``se3_log(T_t^-1 T_t+1) = [omega, v]`` (from ``odometry.txt``;
-  a sequence without one uses its ground-truth relative poses instead).
+  without one, computed from ``depth.txt`` as `jlaw smooth` does,
+  `jlaw_gtsam.pipelines.recording_odometry`, cached beside the checkpoint; a
+  sequence with neither uses its ground-truth relative poses instead).
 - **Phase 2**: the pose decoder h(x) (an MLP on the 12 pose features,
   translation + rotation entries) fitted to the frozen encoder's embeddings at
   the ground-truth poses (`train_decoder`). Its error on frames it was not
@@ -47,6 +49,7 @@ from jlaw_gtsam.models.encoder import encode
 from jlaw_gtsam.models.networks import PoseFeatureDecoder, pose_features
 from jlaw_gtsam.models.places import PlaceModel, fit_place_model
 from jlaw_gtsam.models.world_model import build_world_model
+from jlaw_gtsam.pipelines.recording_odometry import with_computed_odometry
 from jlaw_gtsam.slam.loop_closure import LoopVerifier, VerifyOptions
 from jlaw_gtsam.training.decoder import train_decoder
 from jlaw_gtsam.training.jepa import train_jepa
@@ -104,12 +107,19 @@ class TrainSequence:
     targets: np.ndarray | None = None  # (N, D) after Phase 1
 
 
-def load_training_sequences(dirs, image_size: int, say: Say | None = None) -> list[TrainSequence]:
-    """Every directory as a training sequence: all frames need a ground-truth pose."""
+def load_training_sequences(
+    dirs, image_size: int, say: Say | None = None, *, camera: str | None = None, cache_dir=None
+) -> list[TrainSequence]:
+    """Every directory as a training sequence: all frames need a ground-truth pose. Without odometry.txt the
+    odometry is computed from depth.txt into ``cache_dir`` (``camera``: ``--camera``)."""
     out = []
     names = set()
     for d in dirs:
         s = load_sequence(d, require_odometry=False, require_groundtruth=True)
+        if camera is not None or (s.odometry is None and (s.root / "depth.txt").is_file()):
+            if cache_dir is None:
+                raise JlawError(f"{d}: no odometry.txt: computing it from depth.txt needs a cache directory")
+            s = with_computed_odometry(s, cache_dir=cache_dir, camera=camera, say=say)
         if s.name in names:
             raise JlawError(f"{d}: two training sequences are named {s.name!r}")
         names.add(s.name)
@@ -120,7 +130,7 @@ def load_training_sequences(dirs, image_size: int, say: Say | None = None) -> li
                 "tolerance; training needs a pose for every frame"
             )
         if s.odometry is not None:
-            odo, src = s.odometry, "odometry.txt"
+            odo, src = s.odometry, (s.odometry_info or {}).get("source", "odometry.txt")
         else:
             odo = np.stack([relative(s.groundtruth[k], s.groundtruth[k + 1]) for k in range(len(s) - 1)])
             src = "groundtruth.txt (no odometry.txt)"
@@ -323,7 +333,7 @@ def motion_sigmas(data: list[TrainSequence]) -> tuple[tuple, str]:
     res = [
         se3_log(relative(d.odometry[k], relative(d.poses[k], d.poses[k + 1])))
         for d in data
-        if d.odometry_source == "odometry.txt"
+        if not d.odometry_source.startswith("groundtruth")
         for k in range(len(d.odometry))
     ]
     if len(res) < 10:
@@ -341,13 +351,15 @@ def train_tum(
     progress: bool = True,
     say: Say | None = None,
     threads: int = 1,
+    camera: str | None = None,
 ) -> dict:
-    """Train everything on the sequences in ``dirs`` and write the checkpoint directory ``out``; returns its meta."""
+    """Train everything on the sequences in ``dirs`` and write the checkpoint directory ``out``; returns its meta.
+    Computed odometry (sequences without odometry.txt) is cached in the directory of ``out``."""
     cfg = (config or TumTrainConfig()).validate()
     verify = verify or VerifyOptions()
     torch.set_num_threads(int(threads))
     t0 = time.perf_counter()
-    data = load_training_sequences(dirs, cfg.image_size, say)
+    data = load_training_sequences(dirs, cfg.image_size, say, camera=camera, cache_dir=Path(out).resolve().parent)
     frames = np.concatenate([d.frames for d in data])
     acts = np.concatenate([np.r_[d.actions, np.zeros((1, 6))] for d in data]).astype(np.float32)
     ep_len = np.array([len(d.frames) for d in data])
