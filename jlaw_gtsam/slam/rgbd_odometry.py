@@ -32,6 +32,7 @@ the RGB stamps are interpolated from the depth-stamp poses
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -70,6 +71,16 @@ class OdometryOptions:
     weight_depth: float = 2.5  # ... but at least the sigma at this depth [m] (else near objects dominate)
     smooth: int = 2  # normals from depth averaged over (2 smooth + 1)^2 pixels of one surface
     normal_step: int = 2  # and differences over +- this many pixels
+
+    def for_size(self, width: int, height: int) -> OdometryOptions:
+        """These options for images of ``width`` x ``height``: a smaller base while the coarsest level would be
+        narrower than 40 pixels, and at most an eighth of its pixels asked for as pairs."""
+        base = self.base
+        while base > 1 and width // (base * 2 ** (self.levels - 1)) < 40:
+            base //= 2
+        f = base * 2 ** (self.levels - 1)
+        pairs = min(self.min_pairs, max(30, (width // f) * (height // f) // 8))
+        return dataclasses.replace(self, base=base, min_pairs=pairs)
 
     def key(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
@@ -389,6 +400,7 @@ def depth_odometry(
             continue
         if shape is None:
             shape = d.shape
+            opts = opts.for_size(shape[1], shape[0])
         elif d.shape != shape:
             skipped.append((k, f"image size {d.shape[1]}x{d.shape[0]} differs from {shape[1]}x{shape[0]}"))
             continue
