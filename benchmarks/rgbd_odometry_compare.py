@@ -122,6 +122,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, help="first N associated frames only")
     ap.add_argument("--camera", help="fr1|fr2|fr3|FILE|fx,fy,cx,cy (default: from the directory name)")
     ap.add_argument("--no-open3d", action="store_true")
+    ap.add_argument("--no-ours", action="store_true", help="Open3D only")
     ap.add_argument("--open3d-8m", action="store_true", help="also Open3D with its depth cut-offs at 8 m")
     ap.add_argument("--cache", metavar="DIR", help="ours as jlaw smooth computes it (whole stream), cached in DIR")
     ap.add_argument("--json", metavar="OUT.json")
@@ -136,12 +137,15 @@ def main(argv=None) -> int:
         gt_t, gt_p = read_trajectory(root / "groundtruth.txt")
         G = interpolate_poses(gt_t, gt_p, stamps)
         G = np.stack([relative(G[0], g) for g in G])
-        if a.cache and not a.frames:
+        if a.no_ours:
+            pass
+        elif a.cache and not a.frames:
             P, info = ours_cached(root, a.camera, Path(a.cache), [i for i, _ in pairs])
         else:
             P, info = ours(root, K, scale, stamps, dl.stamps[pairs[-1][1]], OdometryOptions())
-        rows.append({"dir": root.name, "method": "ours", "frames": len(stamps), **metrics(P, G), **info})
-        print(json.dumps(rows[-1]), flush=True)
+        if not a.no_ours:
+            rows.append({"dir": root.name, "method": "ours", "frames": len(stamps), **metrics(P, G), **info})
+            print(json.dumps(rows[-1]), flush=True)
         if not a.no_open3d:
             P, info = open3d_chain(root, K, scale, rgb, dl, pairs)
             rows.append(

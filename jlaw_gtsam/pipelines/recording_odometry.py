@@ -41,7 +41,7 @@ from jlaw_gtsam.data.tum_download import check_inside, interpolate_poses, read_d
 from jlaw_gtsam.slam.rgbd_odometry import OdometryOptions, StreamOdometry, depth_odometry
 
 #: bump when the odometry's output changes for the same input (invalidates caches)
-VERSION = 1
+VERSION = 2
 Say = Callable[[str], None]
 
 

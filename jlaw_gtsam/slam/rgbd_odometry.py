@@ -11,15 +11,19 @@ hand-held Kinect gives:
 - **constant-velocity start**: each step starts from the previous step scaled
   by the ratio of the stamp intervals (the camera's motion is smooth at
   30 Hz), so the association starts near the answer;
-- **noise-aware, robust weights**: a residual is divided by the sensor's
-  sigma at its depth (Kinect noise grows with z^2), then Tukey's biweight
-  with a MAD scale, and pairs farther apart than a shrinking distance gate
-  are dropped: points on moving objects (people, boxes crossing the view) do
-  not agree with the camera's motion and get weight 0;
+- **robust weights**: Tukey's biweight (constant 3) on the residual divided
+  by the sensor's sigma at its depth (Kinect noise grows with z^2), with a
+  MAD scale, and pairs farther apart than a shrinking distance gate are
+  dropped: points on moving objects (people, boxes crossing the view) do not
+  agree with the camera's motion and get weight 0. The weights themselves
+  are not divided by that sigma (``depth_weight=False``): on the stand-in
+  rooms, where person-sized boxes move at 1-2.5 m, weighting by the sensor
+  noise gave the near movers most of the weight and about twice the
+  per-step error (segments of 25 frames: 9-26 mm against 4-11 mm);
 - **covariance**: the Gauss-Newton ``s^2 H^-1`` in GTSAM's tangent of the
   measurement (``X_k^-1 X_k+1 = T Exp(eps)``), floored (`COVARIANCE_FLOOR`);
 - **failure**: fewer than `OdometryOptions.min_valid` of the pixels with depth,
-  too few pairs, no convergence, or a step no camera makes in 1/30 s
+  too few pairs, no convergence (a last update above 5e-3), or a step no camera makes in 1/30 s
   (`OdometryOptions.max_step`): the step is the constant-velocity
   prediction with the wide `FAILED_SIGMA`, and its reason is reported.
 
@@ -61,13 +65,13 @@ class OdometryOptions:
     levels: int = 3  # pyramid levels above and including the base
     iterations: tuple[int, ...] = (12, 8, 6)  # Gauss-Newton iterations, coarsest level first
     gates: tuple[float, ...] = (0.15, 0.06, 0.03)  # pairing distance gate per level [m]
-    tukey: float = 4.685  # Tukey's constant in MAD units
+    tukey: float = 3.0  # Tukey's constant in MAD units (3.0 measured better than the usual 4.685 here)
     min_valid: float = 0.05  # fewer pixels with depth than this fraction: failed
     min_pairs: int = 300
     max_step: tuple[float, float] = (0.35, 0.25)  # rad, m a step can be in 1/30 s (scaled by dt)
     converged_step: float = 1e-4  # GN update norm that ends a level early
     motion_gate: float = 0.004  # a point this far (+ 3 sigma(z)) off the starting estimate is moving: masked [m]
-    depth_weight: bool = True  # divide residuals by the sensor sigma at their depth, ...
+    depth_weight: bool = False  # divide residuals by the sensor sigma at their depth (off: see the docstring), ...
     weight_depth: float = 2.5  # ... but at least the sigma at this depth [m] (else near objects dominate)
     smooth: int = 2  # normals from depth averaged over (2 smooth + 1)^2 pixels of one surface
     normal_step: int = 2  # and differences over +- this many pixels
@@ -314,7 +318,7 @@ def align(
             if np.linalg.norm(x) < opts.converged_step:
                 converged = True
                 break
-    if not converged and np.linalg.norm(x) > 10 * opts.converged_step:
+    if not converged and np.linalg.norm(x) > 50 * opts.converged_step:
         return Step(T, failed_covariance(), False, f"no convergence (last update {np.linalg.norm(x):.1e})", n_pairs)
     wsum = float(w.sum())
     dof = max(1.0, wsum - 6.0)
