@@ -11,8 +11,9 @@
   image of ``depth.txt`` (the depth stream has its own clock), its poses interpolated to the RGB stamps
   (`interpolate_poses`), one relative pose per consecutive pair of RGB frames; the covariance of an RGB
   step is the sum of the depth steps' covariances weighted by the share of each depth interval the RGB
-  interval covers (the small-step approximation: no adjoint between neighbouring steps); a failed depth
-  step (the constant-velocity prediction, `FAILED_SIGMA`) makes its RGB steps wide;
+  interval covers (the small-step approximation: no adjoint between neighbouring steps), its sigmas scaled
+  per axis by `COVARIANCE_INFLATION`; a failed depth step (the constant-velocity prediction,
+  `FAILED_SIGMA`) makes its RGB steps wide;
 - **bad input**: a list whose paths leave the directory is refused; a depth image that cannot be read
   (missing, corrupt, another size, almost empty) is skipped by the odometry, counted and reported, and
   dropped from the frames the loop verifier may read;
@@ -42,6 +43,11 @@ from jlaw_gtsam.slam.rgbd_odometry import OdometryOptions, StreamOdometry, depth
 
 #: bump when the odometry's output changes for the same input (invalidates caches)
 VERSION = 2
+#: per-axis factors (rad x3, m x3 of GTSAM's tangent) on the sigmas of a step that aligned: the Gauss-Newton
+#: covariance assumes independent pixels and is too confident. Measured on the training directory of
+#: docs/sequences.md (seed 0 scene 0, 300 frames; not on the evaluated ones): the RMS of the step error over
+#: its sigma, per axis, against ground truth interpolated to the RGB stamps
+COVARIANCE_INFLATION = (3.0, 6.5, 1.6, 10.0, 3.4, 5.0)
 Say = Callable[[str], None]
 
 
@@ -174,6 +180,8 @@ def with_computed_odometry(
         _save(cache, odo)
         say(f"{seq.name}: depth odometry in {odo.seconds:.1f} s ({1000 * odo.seconds / len(stream):.0f} ms a frame)")
     rel, covs, ok = rgb_steps(odo, seq.timestamps)
+    D = np.diag(COVARIANCE_INFLATION)
+    covs[ok] = D @ covs[ok] @ D
     report = odo.report()
     info = {
         "source": f"computed from depth.txt (camera {where})",
@@ -213,4 +221,4 @@ def with_computed_odometry(
     )
 
 
-__all__ = ["with_computed_odometry", "rgb_steps", "VERSION"]
+__all__ = ["with_computed_odometry", "rgb_steps", "VERSION", "COVARIANCE_INFLATION"]
