@@ -253,8 +253,9 @@ def prepare(seq: Sequence, model: SequenceModel, opts: SequenceOptions, say: Say
     props = model.places.propose(targets, dr)
     stages, loops, rel = [], [], []
     if opts.pose_loops and seq.has_depth:
-        K = seq.camera.for_image(*_image_size(seq)).K
-        ver = LoopVerifier(K, seq.depth, dr, model.verify)
+        size = _image_size(seq)
+        K = seq.camera.for_image(*size).K
+        ver = LoopVerifier(K, seq.depth, dr, model.verify.for_width(size[0]))
         for i, j, _ in props:
             c = ver.check(i, j)
             stages.append(c.stage)

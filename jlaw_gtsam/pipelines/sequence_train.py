@@ -286,8 +286,9 @@ def calibrate_loops(data: list[TrainSequence], model: PlaceModel, opts: VerifyOp
         props = model.propose(d.targets, dr)
         rep = proposal_quality(props, d.poses, model)
         if s.has_depth and s.odometry is not None:
-            K = s.camera.for_image(*_depth_size(s)).K
-            ver = LoopVerifier(K, s.depth, dr, opts)
+            size = _depth_size(s)
+            K = s.camera.for_image(*size).K
+            ver = LoopVerifier(K, s.depth, dr, opts.for_width(size[0]))
             acc = []
             for i, j, _ in props:
                 c = ver.check(i, j)

@@ -24,7 +24,7 @@ Pure numpy; the caller hands in depth images (or a function reading them).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -46,6 +46,11 @@ class VerifyOptions:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+    def for_width(self, width: int) -> VerifyOptions:
+        """These options for depth images ``width`` pixels wide: ICP on every (width // 160)-th pixel at least
+        (a 640 x 480 download is verified at 160 x 120, as the 64-128 px stand-in scenes are at full size)."""
+        return replace(self, stride=max(int(self.stride), int(width) // 160))
 
 
 @dataclass
