@@ -230,3 +230,18 @@ def test_smooth_names_the_camera_option_when_it_cannot_know(download, ckpt, tmp_
     (d / "depth.txt").unlink()
     rc, _, err = cli(["smooth", d, "--checkpoint", ckpt, "-o", tmp_path / "o.h5", "--camera", "fr1"])
     one_line_error(rc, err, "no odometry.txt and no depth.txt", command="smooth")
+
+
+def test_train_tum_reads_a_download_with_computed_odometry(download, tmp_path):
+    from jlaw_gtsam.pipelines.sequence_train import load_training_sequences, motion_sigmas
+
+    before = tree_digest(download)
+    (d,) = load_training_sequences([download], 16, camera="fr1", cache_dir=tmp_path)
+    assert d.odometry_source.startswith("computed from depth.txt (camera --camera fr1)")
+    assert d.actions.shape == (len(d.seq) - 1, 6) and np.isfinite(d.actions).all()
+    assert len(list(tmp_path.glob("*.odometry-*.npz"))) == 1 and tree_digest(download) == before
+    # the checkpoint's motion sigmas are measured on the computed odometry (not the defaults)
+    sig, source = motion_sigmas([d] * 2)
+    assert source.startswith("per-axis RMS") and max(sig[3:]) > 2e-4
+    with pytest.raises(JlawError, match="cache directory"):
+        load_training_sequences([download], 16)
