@@ -245,3 +245,29 @@ def test_train_tum_reads_a_download_with_computed_odometry(download, tmp_path):
     assert source.startswith("per-axis RMS") and max(sig[3:]) > 2e-4
     with pytest.raises(JlawError, match="cache directory"):
         load_training_sequences([download], 16)
+
+
+def test_the_odometry_factors_use_each_steps_covariance(download, ckpt, tmp_path):
+    import gtsam
+
+    from jlaw_gtsam.core.keys import X
+    from jlaw_gtsam.pipelines.sequence import FrameGraph, SequenceOptions, load_sequence_model, prepare
+
+    seq = with_computed_odometry(load_sequence(download, require_odometry=False), cache_dir=tmp_path)
+    model = load_sequence_model(ckpt)
+    opts = SequenceOptions(solver="pose-graph").validate()
+    fg = FrameGraph(prepare(seq, model, opts), model, opts)
+    graph, _ = fg.whole()
+    mot = [graph.at(k) for k, t in enumerate(graph.terms) if t == "mot"]
+    assert len(mot) == len(seq) - 1
+    rng = np.random.default_rng(1)
+    for k in (0, 5, len(mot) - 1):
+        eps = 0.01 * rng.standard_normal(6)
+        x0 = se3_exp(0.1 * rng.standard_normal(6))
+        x1 = x0 @ seq.odometry[k] @ se3_exp(eps)
+        v = gtsam.Values()
+        v.insert(X(k), gtsam.Pose3(x0))
+        v.insert(X(k + 1), gtsam.Pose3(x1))
+        # a BetweenFactor's error is 0.5 eps^T C^-1 eps for X_k^-1 X_k+1 = odometry * Exp(eps)
+        want = 0.5 * eps @ np.linalg.solve(seq.odometry_covariance[k], eps)
+        assert mot[k].error(v) == pytest.approx(want, rel=1e-6)
