@@ -80,6 +80,7 @@ from jlaw_gtsam.models.checkpoint import load_checkpoint
 from jlaw_gtsam.models.encoder import encode
 from jlaw_gtsam.models.networks import PoseFeatureDecoder
 from jlaw_gtsam.models.places import PlaceModel
+from jlaw_gtsam.pipelines.recording_odometry import with_computed_odometry
 from jlaw_gtsam.pipelines.sequence_train import KIND
 from jlaw_gtsam.slam.loop_closure import LoopVerifier, VerifyOptions
 from jlaw_gtsam.solvers.alternating import alternating
@@ -217,6 +218,7 @@ class Prepared:
     loop_relative: np.ndarray  # (K, 4, 4)
     landmarks: np.ndarray  # (A, 2) frame, landmark id
     anchor_source: str = "identity"
+    odometry_covariance: np.ndarray | None = None  # (N-1, 6, 6) per step when computed from depth, else None
 
     def arrays(self) -> dict:
         return {k: v for k, v in asdict(self).items() if isinstance(v, np.ndarray)}
@@ -253,8 +255,8 @@ def prepare(seq: Sequence, model: SequenceModel, opts: SequenceOptions, say: Say
     props = model.places.propose(targets, dr)
     stages, loops, rel = [], [], []
     if opts.pose_loops and seq.has_depth:
-        K = depth_camera(seq).K
-        ver = LoopVerifier(K, seq.depth, dr, model.verify)
+        cam = depth_camera(seq)
+        ver = LoopVerifier(cam.K, seq.depth, dr, model.verify.for_width(cam.width))
         for i, j, _ in props:
             c = ver.check(i, j)
             stages.append(c.stage)
@@ -276,6 +278,7 @@ def prepare(seq: Sequence, model: SequenceModel, opts: SequenceOptions, say: Say
         loop_relative=np.asarray(rel, float).reshape(-1, 4, 4),
         landmarks=np.asarray(landmark_assignments(props) if opts.landmarks else [], np.int64).reshape(-1, 2),
         anchor_source="groundtruth (first pose)" if use_gt else "identity",
+        odometry_covariance=seq.odometry_covariance,
     )
     if say:
         why = "" if seq.has_depth else " (no depth: no pose loops)"
@@ -364,6 +367,8 @@ class FrameGraph:
                     entries.append((j, of[j], False))
                 self.lmk_at.setdefault(j, []).extend(entries)
         self.n = n
+        cov = prep.odometry_covariance  # computed odometry: a noise model per step
+        self.mot_at = None if cov is None else [gtsam.noiseModel.Gaussian.Covariance(np.asarray(c, float)) for c in cov]
 
     def step(self, t: int, graph: Graph, values: gtsam.Values, pose_guess: np.ndarray | None = None) -> None:
         """Add frame t's factors to ``graph`` and its new variables to ``values``."""
@@ -372,7 +377,8 @@ class FrameGraph:
         if t == 0:
             graph.add(pose_prior(X(0), p.anchor, noise_model=tm.prior), "prior")
         else:
-            graph.add(motion_factor(X(t - 1), X(t), p.odometry[t - 1], noise_model=tm.mot), "mot")
+            mot = tm.mot if self.mot_at is None else self.mot_at[t - 1]
+            graph.add(motion_factor(X(t - 1), X(t), p.odometry[t - 1], noise_model=mot), "mot")
         for k in self.loops_at.get(t, []):
             i = int(p.pose_loops[k, 0])
             graph.add(pose_loop_factor(X(i), X(t), p.loop_relative[k], noise_model=tm.loop_x), "loop_x")
@@ -670,8 +676,11 @@ def run_key_parts(seq: Sequence, model: SequenceModel, opts: SequenceOptions) ->
     file of the checkpoint directory, every option and the package version (see docs/sequences.md)."""
     from jlaw_gtsam.pipelines.smooth import checkpoint_digest
 
+    inp = seq.fingerprint()
+    if seq.odometry_info:  # computed from the depth stream: its options and code version too
+        inp = {"files": inp, "computed_odometry": seq.odometry_info["key"]}
     parts = {
-        "input": seq.fingerprint(),
+        "input": inp,
         "checkpoint": checkpoint_digest(model.path),
         "options": asdict(opts),
         "version": package_version(),
@@ -733,9 +742,12 @@ def smooth_sequence(
     force: bool = False,
     progress: bool = False,
     say: Say | None = None,
+    camera: str | None = None,
 ) -> dict:
     """Smooth the sequence in ``input_dir`` into ``output_path`` (HDF5) and optionally a TUM trajectory file;
-    returns a summary dict (see the module docstring for the graph and the datasets)."""
+    returns a summary dict (see the module docstring for the graph and the datasets). Without odometry.txt the
+    odometry is computed from the depth stream (`jlaw_gtsam.pipelines.recording_odometry`; ``camera``:
+    ``--camera``), cached beside the output."""
     torch.set_num_threads(1)
     say = say or (lambda m: None)
     opts = (options or SequenceOptions()).validate()
@@ -743,9 +755,11 @@ def smooth_sequence(
     traj = Path(trajectory) if trajectory is not None else None
     if out.suffix not in (".h5", ".hdf5"):
         raise JlawError(f"-o {out}: the output must end in .h5 or .hdf5")
-    seq = load_sequence(inp)
+    seq = load_sequence(inp, require_odometry=False)
     model = load_sequence_model(checkpoint)
     check_outputs(out, traj, force, resume, [inp], Path(checkpoint), output_bytes(len(seq), model.latent_dim))
+    # after the output checks: computing the odometry is the long part of a download's preparation
+    seq = with_computed_odometry(seq, cache_dir=out.resolve().parent, camera=camera, say=say)
     t_start = time.perf_counter()
     parts = run_key_parts(seq, model, opts)
     key = _run_key(parts)
@@ -840,6 +854,8 @@ def _smooth_locked(seq, model, opts, key_parts, side, inp, out, traj, resume, pr
         "seconds": time.perf_counter() - t_start,
         "metrics": metrics,
         "sigmas": fg.terms.sigmas,
+        "odometry_source": (seq.odometry_info or {}).get("source", "odometry.txt"),
+        **({"computed_odometry": seq.odometry_info} if seq.odometry_info else {}),
     }
     text = None
     if traj is not None:  # every output made in memory first, then written and renamed together
@@ -920,6 +936,7 @@ def smooth_job(item: dict) -> dict:
         force=item["force"],
         progress=False,
         say=None,
+        camera=item.get("camera"),
     )
 
 
