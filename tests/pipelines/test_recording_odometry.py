@@ -180,9 +180,8 @@ def test_bad_input_is_a_reported_skip_or_a_clear_error(download, tmp_path):
     text = (d / "rgb.txt").read_text().splitlines()
     text[3] = text[3].split()[0] + " ../x.png"
     (d / "rgb.txt").write_text("\n".join(text) + "\n")
-    seq = load_sequence(d, require_odometry=False, check_files=False)
-    with pytest.raises(JlawError, match="points outside the sequence directory"):
-        with_computed_odometry(seq, cache_dir=tmp_path)
+    with pytest.raises(JlawError, match="lies outside the sequence directory"):  # refused where the list is read
+        with_computed_odometry(load_sequence(d, require_odometry=False, check_files=False), cache_dir=tmp_path)
 
 
 @pytest.fixture(scope="module")
