@@ -31,9 +31,10 @@ factors alone, z_t = h(x_t)), ``pose-graph`` (prior + odometry + verified pose
 loops: the classical baseline on the same data, no latents). ``online``
 feeds the frames one at a time to `IncrementalSmoother` (iSAM2, or its
 fixed-lag smoother with ``lag``), keeps the estimate of every frame as it was
-when the frame arrived, and ends with batch LM on the whole graph started at
-iSAM2's last estimate (the joint optimum: compare it with ``--solver joint``;
-with a lag, each frame's last estimate before it left the window).
+when the frame arrived, and ends with the batch solve of the options' solver
+on the whole graph started at iSAM2's last estimate (`solve_whole`: the batch
+optimum of the same options; with a lag, each frame's last estimate before it
+left the window).
 
 Uncertainty: ``pose_sigma`` (N, 6: rad, rad, rad, m, m, m in the pose's own
 frame, GTSAM's tangent) and ``latent_sigma`` (N, D): marginal standard
