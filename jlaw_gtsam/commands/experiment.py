@@ -56,7 +56,7 @@ def register(sub) -> None:
     )
     p.add_argument("--no-plot", action="store_true", help="skip the PNG figure")
     p.add_argument("--quiet", action="store_true", help="print only the table")
-    add_settings_arguments(p, scenes=True)
+    add_settings_arguments(p, scenes=True, workers_default="one per core")
     p.set_defaults(handler=run)
 
 
@@ -65,7 +65,7 @@ def run(args) -> int:
     from jlaw_gtsam.experiments import load
 
     module = load(args.name)
-    settings = settings_from(args)
+    settings = settings_from(args, workers=0)  # every core unless --workers / JLAW_WORKERS say otherwise
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise JlawError(f"--output {out} exists and is not a directory")
