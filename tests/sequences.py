@@ -101,3 +101,12 @@ def shared_data(tmp_path_factory) -> Path:
             make_sequence(root / f"s{i}", index=i)
     train_tum([root / "s1", root / "s2"], root / "ckpt", tiny_train_config(), progress=False)
     return root
+
+
+def private_copy(tmp_path_factory, name: str) -> Path:
+    """A writable copy of the shared sequence (``seq``) and its checkpoint (``ck``) for tests that change them."""
+    root = shared_data(tmp_path_factory)
+    w = tmp_path_factory.mktemp(name)
+    shutil.copytree(root / "s0", w / "seq")
+    shutil.copytree(root / "ckpt", w / "ck")
+    return w

@@ -296,18 +296,7 @@ def check_outputs(
         parent = os.path.dirname(r)
         if not os.path.isdir(parent):
             raise JlawError(f"output directory {os.path.dirname(os.path.abspath(path))} does not exist")
-        try:
-            fd, tmp = create_temp_beside(r, suffix=".probe")
-        except OSError as exc:
-            raise JlawError(f"cannot write {path}: {os.strerror(exc.errno or 0)} ({parent})") from None
-        os.close(fd)
-        _unlink_quietly(tmp)
-        if need_bytes:
-            free = shutil.disk_usage(parent).free
-            if free < need_bytes:
-                raise JlawError(
-                    f"cannot write {path}: {size_text(free)} free in {parent}, about {size_text(need_bytes)} needed"
-                )
+        check_writable_dir(parent, str(path), need_bytes)
 
 
 def check_writable_dir(directory: str | os.PathLike, what: str, need_bytes: int = 0) -> None:

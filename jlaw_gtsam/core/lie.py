@@ -88,12 +88,27 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     return np.r_[w, Vinv @ t]
 
 
+def rigid_inverse(T: np.ndarray) -> np.ndarray:
+    """T^-1 of one 4x4 rigid transform (R^T, -R^T t)."""
+    inv = np.eye(4)
+    inv[:3, :3] = T[:3, :3].T
+    inv[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return inv
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """GTSAM's Pose3 AdjointMap [[R, 0], [t^ R, R]] in the [omega, v] order."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = hat(np.r_[t, 0.0, 0.0, 0.0])[:3, :3] @ R
+    return A
+
+
 def relative(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
     """Ta^-1 Tb for 4x4 rigid transforms."""
-    inv = np.eye(4)
-    inv[:3, :3] = Ta[:3, :3].T
-    inv[:3, 3] = -Ta[:3, :3].T @ Ta[:3, 3]
-    return inv @ Tb
+    return rigid_inverse(Ta) @ Tb
 
 
 def dead_reckon(start: np.ndarray, relatives: np.ndarray) -> np.ndarray:

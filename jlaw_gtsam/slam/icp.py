@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.core.lie import hat, se3_exp
+from jlaw_gtsam.core.lie import adjoint, rigid_inverse, se3_exp
 
 #: sigma floor (rad, m) added to every measured covariance, and the largest sigma kept (a direction ICP
 #: cannot see gets this much instead of an unbounded variance)
@@ -90,23 +90,6 @@ def normal_map(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     valid &= ok_x & ok_y
     n = np.where(valid[..., None], n / np.maximum(norm, 1e-12)[..., None], 0.0)
     return n, valid
-
-
-def _adjoint(T: np.ndarray) -> np.ndarray:
-    """GTSAM's Pose3 AdjointMap [[R, 0], [t^ R, R]] in the [omega, v] order."""
-    R, t = T[:3, :3], T[:3, 3]
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[3:, 3:] = R
-    A[3:, :3] = hat(np.r_[t, 0.0, 0.0, 0.0])[:3, :3] @ R
-    return A
-
-
-def _inverse(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
 
 
 def icp(
@@ -175,7 +158,7 @@ def icp(
     seen = evals > 1e-9 * max(float(evals[-1]), 1e-300)  # directions the geometry constrains at all
     inv = np.where(seen, s2 / np.maximum(evals, 1e-300), MAX_SIGMA**2)
     cov_left = (evecs * inv) @ evecs.T
-    Ad = _adjoint(_inverse(T))
+    Ad = adjoint(rigid_inverse(T))
     cov = Ad @ cov_left @ Ad.T
     cov = 0.5 * (cov + cov.T) + np.diag(np.square(COVARIANCE_FLOOR))
     ce, cv = np.linalg.eigh(cov)

@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
-from jlaw_gtsam.core.lie import hat, se3_exp, se3_log
+from jlaw_gtsam.core.lie import adjoint, rigid_inverse, se3_exp, se3_log
 
 #: per-axis sigma floor (rad, rad, rad, m, m, m) of a step's covariance: the Hessian alone is too confident
 COVARIANCE_FLOOR = (2e-4, 2e-4, 2e-4, 5e-4, 5e-4, 5e-4)
@@ -209,22 +209,6 @@ def build_pyramid(depth: np.ndarray, K: np.ndarray, opts: OdometryOptions) -> li
 # ---------------------------------------------------------------- one step
 
 
-def _adjoint(T: np.ndarray) -> np.ndarray:
-    R, t = T[:3, :3], T[:3, 3]
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[3:, 3:] = R
-    A[3:, :3] = hat(np.r_[t, 0.0, 0.0, 0.0])[:3, :3] @ R
-    return A
-
-
-def _inverse(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
 def failed_covariance() -> np.ndarray:
     return np.diag(np.square(FAILED_SIGMA))
 
@@ -326,7 +310,7 @@ def align(
     evals, evecs = np.linalg.eigh(H)
     inv = np.where(evals > 1e-9 * max(float(evals[-1]), 1e-300), s2 / np.maximum(evals, 1e-300), 1.0)
     cov_left = (evecs * inv) @ evecs.T
-    Ad = _adjoint(_inverse(T))
+    Ad = adjoint(rigid_inverse(T))
     cov = Ad @ cov_left @ Ad.T
     cov = 0.5 * (cov + cov.T) + np.diag(np.square(COVARIANCE_FLOOR))
     rms = float(np.sqrt(np.sum(w * (r * wg[idx]) ** 2) / max(wsum, 1e-12)))

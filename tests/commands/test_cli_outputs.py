@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from sequences import shared_data  # noqa: E402
+from sequences import private_copy, shared_data  # noqa: E402
 
 from jlaw_gtsam.cli import main  # noqa: E402
 
@@ -26,9 +26,7 @@ ASSETS = Path(__file__).resolve().parents[2] / "jlaw_gtsam" / "assets"
 def world(tmp_path_factory):
     """A private copy of a sequence, its checkpoint, a trajectory, a PushT recording and checkpoint."""
     root = shared_data(tmp_path_factory)
-    w = tmp_path_factory.mktemp("outputs")
-    shutil.copytree(root / "s0", w / "seq")
-    shutil.copytree(root / "ckpt", w / "ck")
+    w = private_copy(tmp_path_factory, "outputs")
     shutil.copy(root / "s0" / "groundtruth.txt", w / "traj.txt")
     shutil.copy(ASSETS / "pusht_sample.h5", w / "rec.h5")
     shutil.copytree(ASSETS / "pusht_ckpt", w / "pck")

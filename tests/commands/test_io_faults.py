@@ -9,7 +9,6 @@ from __future__ import annotations
 import errno
 import os
 import resource
-import shutil
 import subprocess
 import sys
 import time
@@ -21,7 +20,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from clitools import CKPT, SUB_ENV, cli_subprocess, cut_sample, one_line_error  # noqa: E402
-from sequences import shared_data  # noqa: E402
+from sequences import private_copy  # noqa: E402
 
 from jlaw_gtsam.data.tum import read_trajectory  # noqa: E402
 
@@ -51,11 +50,7 @@ def hidden(d: Path) -> list[str]:
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    root = shared_data(tmp_path_factory)
-    w = tmp_path_factory.mktemp("faults")
-    shutil.copytree(root / "s0", w / "seq")
-    shutil.copytree(root / "ckpt", w / "ck")
-    return w
+    return private_copy(tmp_path_factory, "faults")
 
 
 @pytest.mark.parametrize("online", [False, True])

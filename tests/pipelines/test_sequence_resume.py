@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import sys
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from sequences import shared_data  # noqa: E402
+from sequences import private_copy  # noqa: E402
 
 from jlaw_gtsam.core.errors import JlawError  # noqa: E402
 from jlaw_gtsam.core.lie import se3_log  # noqa: E402
@@ -30,10 +29,7 @@ OPTS = sq.SequenceOptions(solver="joint", online=True)
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    root = shared_data(tmp_path_factory)
-    w = tmp_path_factory.mktemp("resume")
-    shutil.copytree(root / "s0", w / "seq")
-    shutil.copytree(root / "ckpt", w / "ck")
+    w = private_copy(tmp_path_factory, "resume")
     whole = sq.smooth_sequence(w / "seq", w / "whole.h5", checkpoint=w / "ck", options=OPTS)
     assert whole["solve"]["resumed_at"] == 0
     return w
