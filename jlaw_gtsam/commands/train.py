@@ -289,7 +289,8 @@ def register_tum(envs) -> None:
         "actions; depth.txt and intrinsics for calibrating loop verification; the layout 'jlaw scenes "
         "generate' writes). Phase 1: a CNN encoder and an MLP predictor with the JEPA loss + SIGReg, "
         "actions = measured odometry twists. Phase 2: h(x), an MLP from the camera pose to the frozen "
-        "embedding; its held-out error (leave one sequence out) becomes the coupling sigma. Then a "
+        "embedding; its error on the last sequence (held out of all training; with one sequence, its last "
+        "quarter), inflated by that error's autocorrelation time, becomes the coupling sigma. Then a "
         "place-recognition model (logistic, on latent pairs) from the sequences' ground-truth revisits, "
         "which 'jlaw smooth' uses on latents and odometry only. Writes a checkpoint directory "
         "(config.json + weights.safetensors) whose meta holds the training metrics and sigmas.",
@@ -302,6 +303,20 @@ def register_tum(envs) -> None:
     t.add_argument("--image-size", type=int, default=64, help="encoder input size in pixels (default 64)")
     t.add_argument("--latent-dim", type=int, default=32, help="latent dimension D (default 32)")
     t.add_argument("--min-gap", type=int, default=90, help="frames between a revisit's two views (default 90)")
+    t.add_argument(
+        "--pose-weight",
+        type=float,
+        default=1.0,
+        help="weight of the pose-aware encoder term, which makes the embedding a smooth function of the camera "
+        "pose so that h(x) transfers to new paths of the room; the last sequence's poses stay unused to measure "
+        "h's held-out error (0: plain JEPA + SIGReg; default 1)",
+    )
+    t.add_argument(
+        "--no-augment",
+        action="store_true",
+        help="no colour / occlusion augmentation of the training clips (on by default: it keeps lighting and "
+        "moving objects out of the embedding)",
+    )
     t.add_argument("--seed", type=int, default=0, help="seed of initialisation and batches (default 0)")
     t.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     t.add_argument("--device", default="auto", help="auto (cuda when available), cpu or cuda (default auto)")
@@ -344,6 +359,8 @@ def run_tum(args) -> int:
         image_size=args.image_size,
         latent_dim=args.latent_dim,
         place_min_gap=args.min_gap,
+        pose_weight=args.pose_weight,
+        augment=not args.no_augment,
         seed=args.seed,
         device=args.device,
     ).validate()

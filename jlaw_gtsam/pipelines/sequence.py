@@ -313,7 +313,12 @@ def term_models(model: SequenceModel, opts: SequenceOptions) -> Terms:
     D = model.latent_dim
     pred = float(s["pred"])
     obs = opts.obs_sigma or 0.5 * pred
-    couple = opts.couple_sigma or float(s["couple"])
+    if opts.couple_sigma:
+        couple = float(opts.couple_sigma)
+    elif s.get("couple_per_dim") and len(s["couple_per_dim"]) == D:  # calibrated (factors.calibration)
+        couple = [float(v) for v in s["couple_per_dim"]]
+    else:  # checkpoints written before the calibration: the held-out RMS
+        couple = float(s["couple"])
     loop = float(s.get("loop") or 1.0)
     sig = {
         "obs": obs,
@@ -331,7 +336,7 @@ def term_models(model: SequenceModel, opts: SequenceOptions) -> Terms:
         obs=maybe_robust(D, obs, opts.obs_cauchy),
         pred=gaussian(D, pred),
         mot=gaussian(6, np.asarray(s["mot"], float)),
-        couple=gaussian(D, couple),
+        couple=gaussian(D, np.asarray(couple, float)),
         loop=maybe_robust(D, loop, opts.loop_cauchy),
         loop_x=gaussian(6, np.asarray(s["loop_x"], float)),
         lmk=gaussian(D, sig["lmk"]),

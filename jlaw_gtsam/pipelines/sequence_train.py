@@ -2,18 +2,27 @@
 
 - **Phase 1**: a CNN encoder E(o) and a residual MLP predictor P(z, a) trained
   jointly with the JEPA loss + SIGReg (`jlaw_gtsam.training.jepa.train_jepa`) on
-  every frame; the action a_t is the **measured odometry** between frames t and
+  every frame but the held-out ones (below); the action a_t is the **measured odometry** between frames t and
   t + 1 as a twist ``se3_log(T_t^-1 T_t+1) = [omega, v]`` (from ``odometry.txt``;
   without one, computed from ``depth.txt`` as `jlaw smooth` does,
   `jlaw_gtsam.pipelines.recording_odometry`, cached beside the checkpoint; a
-  sequence with neither uses its ground-truth relative poses instead).
+  sequence with neither uses its ground-truth relative poses instead). Two
+  additions make the embedding a function of where the camera is rather than of
+  the recording (docs/sequences.md, "h(x) transfer"): the **pose-aware term**
+  (``pose_weight``, default 1: the fraction of the embedding's variance that an
+  MLP of the ground-truth pose features does not explain) and **augmentation**
+  (``augment``: per clip a colour gain / offset and random occluding rectangles,
+  as lighting and moving objects change between recordings).
 - **Phase 2**: the pose decoder h(x) (an MLP on the 12 pose features,
   translation + rotation entries) fitted to the frozen encoder's embeddings at
-  the ground-truth poses (`train_decoder`). Its error on frames it was not
-  fitted on is measured by leave-one-sequence-out refits (or, with one
-  sequence, a fit on the first 75 % of it): that held-out RMS is the coupling
-  sigma smoothing uses, as the train RMS would be far too confident in a room
-  h has not seen.
+  the ground-truth poses (`train_decoder`). Its error on a new recording is
+  measured on **held-out frames** (`heldout_rows`: the last sequence, or the last
+  25 % of a single one) that neither Phase 1 nor that h saw; the coupling sigma
+  smoothing uses is that error per dimension inflated by its autocorrelation
+  time (`jlaw_gtsam.factors.calibration`: the error of h is nearly the same from
+  one frame to the next, so N coupling factors carry the information of N / tau
+  independent ones), as the train RMS would be far too confident in a room h
+  has not seen.
 - **Place model** (`jlaw_gtsam.models.places`): revisit pairs of the training
   sequences (`find_pose_revisits` on their ground truth) against random non-revisit
   pairs (half of them near in space, the hard ones), a logistic pair classifier
@@ -22,7 +31,7 @@
   (`jlaw_gtsam.slam.loop_closure`, when they have depth and intrinsics), and the
   per-axis spread of the accepted loops against ground truth gives the loop sigmas.
 - **Sigmas** the smoother reads from the checkpoint: prediction (train RMS of
-  P(z_t, a_t) - z_t+1), coupling (held-out h RMS), latent loop (RMS of z_i - z_j
+  P(z_t, a_t) - z_t+1), coupling (held-out h RMS; per dimension, calibrated), latent loop (RMS of z_i - z_j
   at revisits), odometry (per-axis RMS of the odometry against ground-truth
   relative poses), pose loop (above).
 
@@ -45,6 +54,7 @@ from jlaw_gtsam.core.lie import dead_reckon, relative, se3_log
 from jlaw_gtsam.data.calibration import depth_camera
 from jlaw_gtsam.data.revisits import find_pose_revisits
 from jlaw_gtsam.data.sequence import Sequence, load_sequence
+from jlaw_gtsam.factors.calibration import calibrated_sigmas
 from jlaw_gtsam.models.checkpoint import save_checkpoint
 from jlaw_gtsam.models.encoder import encode
 from jlaw_gtsam.models.networks import PoseFeatureDecoder, pose_features
@@ -81,6 +91,8 @@ class TumTrainConfig:
     place_min_gap: int = 90
     place_stride: int = 5
     negatives_per_sequence: int = 400
+    pose_weight: float = 1.0  # the pose-aware encoder term (training.jepa); 0: plain JEPA + SIGReg
+    augment: bool = True  # colour and occlusion augmentation of Phase 1's clips (training.jepa.augment_clips)
     seed: int = 0
     device: str = "auto"
 
@@ -94,6 +106,8 @@ class TumTrainConfig:
             raise JlawError(f"--image-size must be between 16 and 512, got {self.image_size}")
         if self.latent_dim < 1:
             raise JlawError(f"--latent-dim must be positive, got {self.latent_dim}")
+        if not (self.pose_weight >= 0 and np.isfinite(self.pose_weight)):
+            raise JlawError(f"--pose-weight must be a non-negative number, got {self.pose_weight}")
         return self
 
 
@@ -162,31 +176,46 @@ def _rms(x) -> float:
     return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
 
 
-def heldout_decoder_error(data: list[TrainSequence], cfg: TumTrainConfig, progress: bool) -> dict:
-    """RMS per dimension of h on frames it was not fitted on: leave one sequence out, or the last 25 % of one."""
-    res, per = [], {}
+def heldout_rows(data: list[TrainSequence]) -> list[slice]:
+    """Per sequence, the frames no part of Phase 1 or of h's fit may see, so that h's error on them is the error
+    on a new recording of the room: the whole last sequence, or with a single sequence its last 25 %."""
     if len(data) >= 2:
-        method = "leave-one-sequence-out"
-        folds = [([d for m, d in enumerate(data) if m != k], data[k], slice(None)) for k in range(len(data))]
+        return [slice(0, 0)] * (len(data) - 1) + [slice(None)]
+    return [slice(max(2, int(0.75 * len(data[0].poses))), None)]
+
+
+def phase1_rows(data: list[TrainSequence]) -> list[slice]:
+    """The complement of `heldout_rows`: the frames Phase 1 trains on."""
+    if len(data) >= 2:
+        return [slice(None)] * (len(data) - 1) + [slice(0, 0)]
+    return [slice(0, heldout_rows(data)[0].start)]
+
+
+def heldout_decoder_error(data: list[TrainSequence], cfg: TumTrainConfig, progress: bool) -> dict:
+    """Per dimension, the error of h on the held-out frames (`heldout_rows`: never seen by the encoder, the
+    pose-aware term or h): h fitted on the other frames, with its calibration (`factors.calibration`)."""
+    held = heldout_rows(data)
+    if len(data) >= 2:
+        method = f"h fitted on the other sequences, tested on {data[-1].seq.name} (held out of all training)"
+        fit = [(d, slice(None)) for d in data[:-1]]
+        test = data[-1], slice(None)
     else:
-        method = "first 75 % of the one sequence against its last 25 %"
-        n = len(data[0].poses)
-        cut = max(1, int(0.75 * n))
-        folds = [(None, data[0], slice(cut, None))]
-    for rest, held, sl in folds:
-        if rest is None:
-            feats = pose_features(torch.as_tensor(held.poses[: sl.start])).numpy()
-            tg = held.targets[: sl.start]
-        else:
-            feats = pose_features(torch.as_tensor(np.concatenate([d.poses for d in rest]))).numpy()
-            tg = np.concatenate([d.targets for d in rest])
-        dec = _fit_decoder(feats, tg, cfg, progress).double().eval()
-        with torch.no_grad():
-            pred = PoseFeatureDecoder(dec)(torch.as_tensor(held.poses[sl])).numpy()
-        r = pred - held.targets[sl]
-        res.append(r)
-        per[held.seq.name] = _rms(r)
-    return {"method": method, "rms": _rms(np.concatenate(res)), "per_sequence": per}
+        method = "h fitted on the first 75 % of the one sequence, tested on its last 25 % (held out of all training)"
+        fit = [(data[0], slice(0, held[0].start))]
+        test = data[0], held[0]
+    feats = pose_features(torch.as_tensor(np.concatenate([d.poses[sl] for d, sl in fit]))).numpy()
+    dec = _fit_decoder(feats, np.concatenate([d.targets[sl] for d, sl in fit]), cfg, progress).double().eval()
+    d, sl = test
+    with torch.no_grad():
+        r = PoseFeatureDecoder(dec)(torch.as_tensor(d.poses[sl])).numpy() - d.targets[sl]
+    cal = calibrated_sigmas([r])
+    return {
+        "method": method,
+        "rms": _rms(r),
+        "per_sequence": {d.seq.name: _rms(r)},
+        "target_std": float(d.targets[sl].std(axis=0).mean()),
+        "calibration": cal.as_dict(),
+    }
 
 
 def place_pairs(d: TrainSequence, cfg: TumTrainConfig, rng: np.random.Generator, label_distance, label_angle):
@@ -353,9 +382,13 @@ def train_tum(
     torch.set_num_threads(int(threads))
     t0 = time.perf_counter()
     data = load_training_sequences(dirs, cfg.image_size, say, camera=camera, cache_dir=Path(out).resolve().parent)
-    frames = np.concatenate([d.frames for d in data])
-    acts = np.concatenate([np.r_[d.actions, np.zeros((1, 6))] for d in data]).astype(np.float32)
-    ep_len = np.array([len(d.frames) for d in data])
+    used = [(d, sl) for d, sl in zip(data, phase1_rows(data)) if len(d.frames[sl])]
+    frames = np.concatenate([d.frames[sl] for d, sl in used])
+    acts = np.concatenate([np.r_[d.actions, np.zeros((1, 6))][sl] for d, sl in used]).astype(np.float32)
+    ep_len = np.array([len(d.frames[sl]) for d, sl in used])
+    feats = None
+    if cfg.pose_weight > 0:
+        feats = np.concatenate([pose_features(torch.as_tensor(d.poses[sl])).numpy() for d, sl in used])
     model = build_world_model(
         6,
         encoder={
@@ -369,7 +402,11 @@ def train_tum(
         seed=cfg.seed,
     )
     if say:
-        say(f"phase 1: JEPA + SIGReg, {cfg.steps} steps on {len(frames)} frames of {len(data)} sequence(s)")
+        pose = f" + pose-aware term (weight {cfg.pose_weight:g})" if cfg.pose_weight > 0 else ""
+        say(
+            f"phase 1: JEPA + SIGReg{pose}, {cfg.steps} steps on {len(frames)} frames of {len(used)} sequence(s) "
+            f"({sum(len(d.frames) for d in data) - len(frames)} frames held out to measure h(x)'s error)"
+        )
     res = train_jepa(
         model,
         frames,
@@ -385,6 +422,9 @@ def train_tum(
         seed=cfg.seed,
         eval_every=max(cfg.steps, 1),
         warmup_steps=min(50, cfg.steps // 4),
+        pose_weight=cfg.pose_weight,
+        augment=cfg.augment,
+        frame_features=feats,
     )
     t1 = time.perf_counter()
     enc = res.model.encoder.to("cpu").eval()
@@ -418,6 +458,7 @@ def train_tum(
         "train": {
             "sequences": [str(d.seq.root.resolve()) for d in data],
             "frames": [len(d.frames) for d in data],
+            "phase1_frames": int(len(frames)),
             "odometry_source": [d.odometry_source for d in data],
             "phase1_seconds": t1 - t0,
             "phase2_seconds": t2 - t1,
@@ -429,6 +470,9 @@ def train_tum(
             "pred": stats["pred_rms"],
             "couple": held["rms"],
             "couple_source": f"held-out h(x) RMS ({held['method']})",
+            "couple_per_dim": held["calibration"]["sigmas"],
+            "couple_per_dim_source": "held-out h(x) RMS per dimension x sqrt(its autocorrelation time in frames) "
+            "(factors.calibration)",
             "loop": stats["loop_rms"] if stats["loop_rms"] == stats["loop_rms"] else 1.0,
             "mot": list(mot),
             "mot_source": mot_source,

@@ -7,7 +7,17 @@ each next embedding from the frames so far and its action, and
     loss = MSE(P(E(o_<=t), a_<=t), E(o_t+1)) + sigreg_weight * SIGReg(E(o))
 
 with SIGReg applied per time step over the batch (LeWM: weight 0.09, 1024
-projections, 17 knots on [0, 3]). The target goes through the same encoder
+projections, 17 knots on [0, 3]). With ``frame_features`` (N, F) (e.g. the
+ground-truth pose features of every frame, NaN rows where a frame must not be
+used) and ``pose_weight > 0`` a **pose-aware term** is added:
+``pose_weight * MSE(E(o), g(f)) / Var(E(o))`` (the fraction of the batch's embedding variance that
+``g``, a small MLP trained jointly, does not explain; scale-free, so it cannot be lowered by shrinking
+the embedding), so the
+embedding becomes a smooth function of what the frame's features say (where the
+camera is) on top of what JEPA keeps predictable; SIGReg still keeps it spread.
+Why: a pure JEPA embedding also encodes lighting and the moving distractors of
+each recording, and a decoder h(x) fitted on some paths of a room then does not
+transfer to others (docs/sequences.md, "h(x) transfer"). The target goes through the same encoder
 with gradients (LeWM) unless ``stop_grad_target``. There is no reconstruction
 term; SIGReg alone keeps the embeddings from collapsing.
 
@@ -80,6 +90,9 @@ class TrainConfig:
     num_threads: int | None = None  # torch CPU threads while training (restored after); None: leave as is
     seed: int = 0
     progress: bool = True
+    pose_weight: float = 0.0  # weight of the pose-aware term (needs frame_features); 0: plain JEPA
+    pose_hidden: int = 128
+    augment: bool = False  # per clip: colour gain / offset and random occluding rectangles (see `augment_clips`)
 
     @classmethod
     def lewm(cls, **kw) -> TrainConfig:
@@ -96,6 +109,7 @@ class TrainResult:
     history: dict[str, list[float]] = field(default_factory=dict)
     final: dict[str, float] = field(default_factory=dict)
     config: dict[str, Any] = field(default_factory=dict)
+    pose_head: nn.Module | None = None  # g of the pose-aware term, when it was on
 
 
 def resolve_device(device) -> torch.device:
@@ -221,23 +235,72 @@ def _batch_tensors(batch, device):
 # One JEPA step
 
 
+def augment_clips(pix: torch.Tensor, generator: torch.Generator, max_boxes: int = 2) -> torch.Tensor:
+    """(B, T+1, H, W, 3) uint8 -> float in [0, 1], the same change on every frame of a clip: a colour gain
+    (0.6-1.4 overall, +-15 % per channel) and offset (+-0.08), and 0-``max_boxes`` rectangles (10-45 % of each
+    side) filled with one random colour. Why: recordings of one room differ in lighting and in the objects that
+    move through the view; an encoder that has seen those changes on its training clips keeps them out of what
+    it says about the view (docs/sequences.md, "h(x) transfer")."""
+    B, T1, H, W, _ = pix.shape
+    g = generator
+    x = pix.float() / 255.0
+    gain = (0.6 + 0.8 * torch.rand(B, 1, 1, 1, 1, generator=g)) * (0.85 + 0.3 * torch.rand(B, 1, 1, 1, 3, generator=g))
+    x = x * gain + 0.16 * (torch.rand(B, 1, 1, 1, 1, generator=g) - 0.5)
+    rows, cols = torch.arange(H).view(1, H, 1), torch.arange(W).view(1, 1, W)
+    for _ in range(max_boxes):
+        on = torch.rand(B, generator=g) < 0.5
+        h = (H * (0.1 + 0.35 * torch.rand(B, generator=g))).long().clamp(min=1)
+        w = (W * (0.1 + 0.35 * torch.rand(B, generator=g))).long().clamp(min=1)
+        r0 = (torch.rand(B, generator=g) * (H - h + 1)).long()
+        c0 = (torch.rand(B, generator=g) * (W - w + 1)).long()
+        inside = (
+            (rows >= r0.view(B, 1, 1))
+            & (rows < (r0 + h).view(B, 1, 1))
+            & (cols >= c0.view(B, 1, 1))
+            & (cols < (c0 + w).view(B, 1, 1))
+            & on.view(B, 1, 1)
+        )  # (B, H, W)
+        colour = torch.rand(B, 1, 1, 1, 3, generator=g)
+        x = torch.where(inside.view(B, 1, H, W, 1), colour, x)
+    return x.clamp(0.0, 1.0)
+
+
 def jepa_losses(
-    model: WorldModel, pix: torch.Tensor, act: torch.Tensor, cfg: TrainConfig, generator: torch.Generator | None = None
+    model: WorldModel,
+    pix: torch.Tensor,
+    act: torch.Tensor,
+    cfg: TrainConfig,
+    generator: torch.Generator | None = None,
+    pose: tuple[nn.Module, torch.Tensor] | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Prediction MSE, SIGReg and total loss for one batch (B, T+1, ...) of frames and (B, T, A) actions."""
+    """Prediction MSE, SIGReg and total loss for one batch (B, T+1, ...) of frames and (B, T, A) actions;
+    ``pose``: (g, features (B, T+1, F) with NaN rows to skip) adds the pose-aware term."""
     B, T1 = pix.shape[:2]
     emb = model.encoder(pix.reshape(B * T1, *pix.shape[2:])).reshape(B, T1, -1)
     target = emb[:, 1:].detach() if cfg.stop_grad_target else emb[:, 1:]
     pred = model.predictor.forward_sequence(emb[:, :-1], act)
     pred_loss = F.mse_loss(pred, target)
     reg = sigreg(emb.transpose(0, 1), cfg.num_projections, cfg.knots, cfg.t_max, generator)
-    return {
+    out = {
         "loss": pred_loss + cfg.sigreg_weight * reg,
         "pred_loss": pred_loss,
         "sigreg": reg,
         "identity_loss": F.mse_loss(emb[:, :-1], emb[:, 1:]),
         "emb_std": emb.detach().std(dim=0).mean(),
     }
+    if pose is not None:
+        head, feats = pose
+        f = feats.reshape(B * T1, -1)
+        use = torch.isfinite(f).all(dim=1)
+        if int(use.sum()) >= 2:
+            e = emb.reshape(B * T1, -1)[use]
+            # the unexplained fraction of the embedding's variance: shrinking the embedding does not lower it
+            pose_loss = F.mse_loss(e, head(f[use])) / (e.var(dim=0).mean() + 1e-6)
+        else:
+            pose_loss = emb.sum() * 0.0
+        out["loss"] = out["loss"] + cfg.pose_weight * pose_loss
+        out["pose_loss"] = pose_loss
+    return out
 
 
 def _check_action_dim(model: WorldModel, actions: np.ndarray, k: int):
@@ -342,6 +405,7 @@ def train_jepa(
     batches: Iterable[Mapping[str, Any]] | None = None,
     action_stats=None,
     config: TrainConfig | None = None,
+    frame_features=None,
     **overrides,
 ) -> TrainResult:
     """Train encoder and predictor jointly (JEPA + SIGReg); see the module docstring.
@@ -351,7 +415,8 @@ def train_jepa(
     ``loss``, ``pred_loss``, ``sigreg``, ``identity_loss`` and ``emb_std`` (the
     mean over dimensions of the batch std of the embeddings), and every
     ``eval_every`` steps ``val_step``, ``val_pred_mse``, ``val_identity_mse``,
-    ``val_emb_std``; ``final`` the last held-out metrics and the speed.
+    ``val_emb_std``; ``final`` the last held-out metrics and the speed. ``frame_features`` (N, F), with
+    ``pose_weight > 0``: the pose-aware term (plain arrays only; ``pose_loss`` in the history).
     """
     cfg = config or TrainConfig()
     if overrides:
@@ -368,9 +433,24 @@ def train_jepa(
     history = int(cfg.history or model.history)
     if history > model.history:
         raise JlawError(f"history {history} exceeds the predictor's {model.history}")
+    if cfg.pose_weight < 0 or not math.isfinite(cfg.pose_weight):
+        raise JlawError(f"pose_weight must be a non-negative number, got {cfg.pose_weight}")
+    if cfg.pose_weight > 0:
+        if frame_features is None or pixels is None:
+            raise JlawError("pose_weight > 0 needs frame_features (N, F) beside plain pixel arrays")
+        frame_features = np.asarray(frame_features, dtype=np.float32)
+        n = np.asarray(pixels).shape[0] if np.asarray(pixels).ndim == 4 else -1
+        if frame_features.ndim != 2 or frame_features.shape[0] != n:
+            raise JlawError(f"frame_features must have shape ({n}, F) to match pixels, got {frame_features.shape}")
+        if not np.isfinite(frame_features).all(axis=1).any():
+            raise JlawError("frame_features has no finite row: the pose-aware term would see no frame")
+    else:
+        frame_features = None
     device = resolve_device(cfg.device)
     with torch_threads(cfg.num_threads):
-        return _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, cfg, history, device)
+        return _train_jepa(
+            model, pixels, actions, ep_len, windows, batches, action_stats, cfg, history, device, frame_features
+        )
 
 
 class torch_threads:
@@ -390,7 +470,26 @@ class torch_threads:
             torch.set_num_threads(self.old)
 
 
-def _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, cfg, history, device) -> TrainResult:
+def _pose_head(features: np.ndarray, latent_dim: int, hidden: int) -> nn.Module:
+    """g of the pose-aware term: an MLP on the z-scored features of the rows that may be used."""
+    from jlaw_gtsam.models.predictor import build_decoder
+
+    ok = features[np.isfinite(features).all(axis=1)]
+    std = ok.std(axis=0)
+    return build_decoder(
+        kind="mlp_decoder",
+        input_dim=features.shape[1],
+        latent_dim=latent_dim,
+        hidden=hidden,
+        depth=2,
+        input_mean=ok.mean(axis=0),
+        input_std=np.where(std < 1e-8, 1.0, std),
+    )
+
+
+def _train_jepa(
+    model, pixels, actions, ep_len, windows, batches, action_stats, cfg, history, device, frame_features=None
+) -> TrainResult:
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -425,7 +524,13 @@ def _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, 
         model.predictor.set_action_stats(*action_stats)
 
     model.to(device).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    params = list(model.parameters())
+    head = feats_t = None
+    if frame_features is not None:
+        head = _pose_head(frame_features, model.encoder.latent_dim, cfg.pose_hidden).to(device).train()
+        params += list(head.parameters())
+        feats_t = torch.from_numpy(frame_features).to(device)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     def lr_at(step):
         if step < cfg.warmup_steps:
@@ -445,6 +550,7 @@ def _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, 
             "sigreg",
             "identity_loss",
             "emb_std",
+            "pose_loss",
             "val_step",
             "val_pred_mse",
             "val_identity_mse",
@@ -459,9 +565,17 @@ def _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, 
     bar = progress_bar(range(cfg.steps), cfg.progress, "jepa", cfg.steps)
     done = 0
     for step in bar:
+        pose = None
         if source is None:
-            pix_np, act_np = train_w.get(rng.choice(train_w.starts, cfg.batch_size, replace=True))
-            pix, act = torch.from_numpy(pix_np).to(device), torch.from_numpy(act_np).to(device)
+            starts = rng.choice(train_w.starts, cfg.batch_size, replace=True)
+            pix_np, act_np = train_w.get(starts)
+            pix_t = torch.from_numpy(pix_np)
+            if cfg.augment:
+                pix_t = augment_clips(pix_t, gen)
+            pix, act = pix_t.to(device), torch.from_numpy(act_np).to(device)
+            if head is not None:
+                frames = torch.from_numpy(starts[:, None] + train_w.frameskip * np.arange(history + 1)[None])
+                pose = (head, feats_t[frames.to(device)])
         else:
             try:
                 pix, act = _batch_tensors(next(source), device)
@@ -472,11 +586,11 @@ def _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, 
                 std = np.where(flat.std(0) < 1e-8, 1.0, flat.std(0))
                 model.predictor.set_action_stats(flat.mean(0), std)
                 first_stats_pending = False
-        losses = jepa_losses(model, pix, act, cfg, gen)
+        losses = jepa_losses(model, pix, act, cfg, gen, pose)
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
         if cfg.grad_clip:
-            nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
         sched.step()
         done = step + 1
@@ -492,8 +606,9 @@ def _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, 
             )
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             hist["step"].append(step + 1)
-            for key in ("loss", "pred_loss", "sigreg", "identity_loss", "emb_std"):
-                hist[key].append(acc[key] / n_acc)
+            for key in ("loss", "pred_loss", "sigreg", "identity_loss", "emb_std", "pose_loss"):
+                if key in acc:
+                    hist[key].append(acc[key] / n_acc)
             if cfg.progress and hasattr(bar, "set_postfix"):
                 bar.set_postfix(
                     loss=f"{hist['loss'][-1]:.4f}",
@@ -513,8 +628,9 @@ def _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, 
         raise JlawError("no training batch: the batches iterable was empty")
     if n_acc:  # an iterator that ran out between log points
         hist["step"].append(done)
-        for key in ("loss", "pred_loss", "sigreg", "identity_loss", "emb_std"):
-            hist[key].append(acc[key] / n_acc)
+        for key in ("loss", "pred_loss", "sigreg", "identity_loss", "emb_std", "pose_loss"):
+            if key in acc:
+                hist[key].append(acc[key] / n_acc)
     model.eval()
     final = {"steps": float(done), "seconds": seconds, "samples_per_s": samples / max(seconds, 1e-9)}
     if val_w is not None:
@@ -524,7 +640,9 @@ def _train_jepa(model, pixels, actions, ep_len, windows, batches, action_stats, 
                 for key, v in evaluate_jepa(model, windows=val_w, max_windows=cfg.eval_windows, seed=cfg.seed).items()
             }
         )
-    return TrainResult(model, hist, final, asdict(cfg))
+    if head is not None:
+        head.eval()
+    return TrainResult(model, hist, final, asdict(cfg), head)
 
 
 __all__ = [

@@ -39,10 +39,15 @@ def test_checkpoint_meta_has_training_metrics_and_calibration(data):
     m = meta["metrics"]
     for k in ("pred_rms", "identity_rms", "decoder_rms", "heldout_decoder_rms", "loop_rms", "target_std"):
         assert np.isfinite(m[k]), k
-    assert meta["metrics"]["heldout_decoder"]["method"] == "leave-one-sequence-out"
-    assert set(meta["metrics"]["heldout_decoder"]["per_sequence"]) == {"s1", "s2"}
+    held = meta["metrics"]["heldout_decoder"]
+    assert "tested on s2 (held out of all training)" in held["method"]
+    assert set(held["per_sequence"]) == {"s2"}
+    assert meta["train"]["phase1_frames"] == meta["train"]["frames"][0]  # s2 took no part in Phase 1
     s = meta["sigmas"]
     assert s["couple"] == m["heldout_decoder_rms"] and len(s["mot"]) == 6 and len(s["loop_x"]) == 6
+    cal = held["calibration"]
+    np.testing.assert_allclose(s["couple_per_dim"], np.asarray(cal["rms"]) * np.sqrt(cal["tau"]), rtol=1e-12)
+    assert np.all(np.asarray(cal["tau"]) >= 1) and len(s["couple_per_dim"]) == 4
     assert meta["places"]["min_gap"] == 10 and 0 < meta["places"]["loop"]["threshold"] < 1
 
 
