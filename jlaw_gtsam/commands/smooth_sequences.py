@@ -81,7 +81,8 @@ def add_sequence_arguments(p) -> None:
         "--couple-sigma",
         type=float,
         metavar="SIGMA",
-        help="coupling sigma (default: the checkpoint's held-out h(x) RMS)",
+        help="one coupling sigma for every dimension (default: the checkpoint's calibrated per-dimension sigmas, h(x)'s "
+        "held-out error inflated by its autocorrelation time; older checkpoints: its held-out RMS)",
     )
     g.add_argument(
         "--ray",

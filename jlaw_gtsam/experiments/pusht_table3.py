@@ -24,8 +24,13 @@ proprio predictor z_t = h(s_t) on the outage frames; paired coupling
 (`ProprioCouplingFactor` at every outage frame, h of the window's own proprio);
 permuted coupling control (h of the proprio of a window from another test
 episode). w_couple is chosen on validation windows by the paired advantage
-over the permuted control (as the paper). Metric: latent RMSE over the outage
-frames.
+over the permuted control (as the paper). **Calibrated coupling** (our row,
+beside the paper's): the coupling's sigma per dimension is h's residual on the
+validation windows inflated by its autocorrelation time
+(`jlaw_gtsam.factors.calibration`), and its weight s (information x s, so
+sigma / sqrt(s)) is chosen on validation by the outage error itself over a grid
+that holds s = 0, no coupling: it can only be chosen where it helps there.
+Metric: latent RMSE over the outage frames.
 
 Robust terms use the paper's form (`jlaw_gtsam.factors.noise.robust_term`: weight outside the Cauchy
 kernel, c on the raw latent distance; robust observations with c = 1). The masked rows are repeated for
@@ -39,6 +44,7 @@ test windows are only reported. 95 % intervals of paired differences come from a
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -50,6 +56,7 @@ from jlaw_gtsam.core.settings import Settings
 from jlaw_gtsam.data.windows import outage_mask, random_mask
 from jlaw_gtsam.eval.metrics import latent_rmse
 from jlaw_gtsam.experiments import markdown_table
+from jlaw_gtsam.factors.calibration import calibrated_sigmas, choose_scale
 from jlaw_gtsam.factors.noise import DEFAULT_CAUCHY, KERNELS
 from jlaw_gtsam.models.loops import LoopModel, choose_threshold, fit_loop_model, precision_recall, propose_loops
 from jlaw_gtsam.pipelines.places import LOOP_GAP, loop_pairs
@@ -74,10 +81,18 @@ OBS_CAUCHY = DEFAULT_CAUCHY
 LOOP_WEIGHTS, LOOP_CAUCHY = (0.1, 1.0, 10.0, 100.0), (0.1, 0.5, 2.5)
 LMK_FACTORS = (1.0, 3.0, 10.0, 30.0)
 COUPLE_WEIGHTS = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
+#: information multipliers of the calibrated coupling (0: no coupling)
+CALIBRATED_SCALES = (0.0, 0.1, 0.3, 1.0, 3.0)
 MASKED = ["No loop", "Learned loops", "Learned loops + landmarks", "GT-state loops + landmarks (oracle)"]
 ABLATION_KERNELS = ("outside", "inside")
 ABLATION = [f"ablation ({k}): {m}" for k in ABLATION_KERNELS for m in ("Learned loops", "Learned loops + landmarks")]
-OUTAGE_METHODS = ["No coupling", "Direct proprio predictor", "Paired coupling", "Permuted coupling control"]
+OUTAGE_METHODS = [
+    "No coupling",
+    "Direct proprio predictor",
+    "Paired coupling",
+    "Permuted coupling control",
+    "Calibrated coupling",
+]
 #: the paper's Table III (latent RMSE)
 PAPER = {
     ("Masked", "No loop"): 1.411,
@@ -120,11 +135,23 @@ def masked_window(item) -> dict:
 
 
 def outage_window(item) -> dict:
-    ckpt, w, wd, outage, perm_proprio, couple_weights = item
+    """Outage methods on one window; ``calibrated`` (sigmas (D,), scales): the calibrated coupling at each
+    information scale, ``calibrated@s`` (s = 0 is the no-coupling solve)."""
+    ckpt, w, wd, outage, perm_proprio, couple_weights, *rest = item
+    calibrated = rest[0] if rest else None
     model = load_model(ckpt)
     mask = outage_mask(w.length, outage)
     hid = ~mask
     out = {"No coupling": latent_rmse(solve_window(model, w, mask, pusht_weights(**wd))[0], w.targets, hid)}
+    if calibrated is not None:
+        sig, scales = calibrated
+        for sc in scales:
+            if sc <= 0:
+                out[f"calibrated@{sc}"] = out["No coupling"]
+                continue
+            wts = replace(pusht_weights(**wd), couple_sigma=np.asarray(sig, float) / np.sqrt(sc))
+            z = solve_window(model, w, mask, wts, coupling_proprio=w.proprio, coupling_steps=np.flatnonzero(hid))[0]
+            out[f"calibrated@{sc}"] = latent_rmse(z, w.targets, hid)
     direct = np.where(mask[:, None], w.targets, decode_proprio(model, w.proprio))
     out["Direct proprio predictor"] = latent_rmse(direct, w.targets, hid)
     for cw in couple_weights:
@@ -295,14 +322,33 @@ def run(
     )
     cw = couple_sel.best["couple_weight"]
     say(f"  val paired advantage over permuted: best w={cw:g} ({couple_sel.score:.4f}); at edge: {couple_sel.at_edge}")
+    # calibrated coupling: sigma from h's validation residuals, its scale chosen on validation (0 in the grid)
+    cal = calibrated_sigmas([decode_proprio(d.model, w.proprio) - w.targets for w in val])
+    vcal = map_items(
+        outage_window,
+        [(ckpt, w, wd, OUTAGE, val[j].proprio, (), (cal.sigmas, CALIBRATED_SCALES)) for w, j in zip(val, vpart)],
+    )
+    cal_val = {sc: float(np.mean([p[f"calibrated@{sc}"] for p in vcal])) for sc in CALIBRATED_SCALES}
+    cal_json = {f"{sc:g}": v for sc, v in cal_val.items()}
+    cal_scale = choose_scale(cal_val)
+    say(
+        f"  calibrated coupling: h's validation RMS {float(np.sqrt(np.mean(cal.rms**2))):.4f}, autocorrelation "
+        f"{float(np.median(cal.tau)):.1f} frames (median); val outage RMSE by scale "
+        + ", ".join(f"{sc:g}: {v:.4f}" for sc, v in cal_val.items())
+        + f" -> {cal_scale:g}"
+    )
     tpart = permuted_partner(d.test)
-    say(f"outage: {len(d.test)} test windows, w_couple {cw:g}")
-    out = map_items(outage_window, [(ckpt, w, wd, OUTAGE, d.test[j].proprio, (cw,)) for w, j in zip(d.test, tpart)])
+    say(f"outage: {len(d.test)} test windows, w_couple {cw:g}, calibrated scale {cal_scale:g}")
+    out = map_items(
+        outage_window,
+        [(ckpt, w, wd, OUTAGE, d.test[j].proprio, (cw,), (cal.sigmas, (cal_scale,))) for w, j in zip(d.test, tpart)],
+    )
     vals = {
         "No coupling": np.array([p["No coupling"] for p in out]),
         "Direct proprio predictor": np.array([p["Direct proprio predictor"] for p in out]),
         "Paired coupling": np.array([p[f"paired@{cw}"] for p in out]),
         "Permuted coupling control": np.array([p[f"permuted@{cw}"] for p in out]),
+        "Calibrated coupling": np.array([p[f"calibrated@{cal_scale}"] for p in out]),
     }
     for name in OUTAGE_METHODS:
         rows.append(
@@ -319,6 +365,9 @@ def run(
         diffs[f"Paired coupling - {other}"] = bootstrap_ci(
             vals["Paired coupling"] - vals[other], seed=seed, units=units
         )
+    diffs["Calibrated coupling - No coupling"] = bootstrap_ci(
+        vals["Calibrated coupling"] - vals["No coupling"], seed=seed, units=units
+    )
     cfg = dict(d.config)
     cfg.update(
         {
@@ -329,12 +378,18 @@ def run(
             "hide_prob": HIDE_PROB,
             "outage": OUTAGE,
             "loop_model": {"threshold": lm.threshold, "test": loop_stats},
-            "selections": {**selections, "couple_weight": couple_sel.as_dict()},
+            "selections": {
+                **selections,
+                "couple_weight": couple_sel.as_dict(),
+                "calibrated_scale": {"grid": list(CALIBRATED_SCALES), "val_rmse": cal_json, "chosen": cal_scale},
+            },
+            "calibrated_coupling": cal.as_dict(),
             "selected": {
                 "loop_weight": loop_over["loop_weight"],
                 "loop_cauchy": loop_over["loop_cauchy"],
                 "lmk_sigma": lmk_over["lmk_sigma"],
                 "couple_weight": cw,
+                "calibrated_scale": cal_scale,
                 "ablation": {k: {**chosen[k][0], **chosen[k][1]} for k in ABLATION_KERNELS},
             },
             "paired_differences": {k: {"mean": m, "ci95": [lo, hi]} for k, (m, lo, hi) in diffs.items()},

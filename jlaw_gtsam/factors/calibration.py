@@ -75,4 +75,16 @@ def calibrated_sigmas(runs: Sequence[np.ndarray], floor: float = 1e-6) -> Calibr
     return Calibration(rms, tau, np.maximum(rms * np.sqrt(tau), floor), len(allr))
 
 
-__all__ = ["autocorrelation_time", "calibrated_sigmas", "Calibration"]
+def choose_scale(validation_error: dict[float, float]) -> float:
+    """The information scale s (sigma / sqrt(s)) of a learned term with the lowest validation error; the grid must
+    hold s = 0 (the term left out), so a term that does not help on validation is not used; ties go to the smaller
+    scale."""
+    if 0.0 not in validation_error:
+        raise JlawError("the grid of coupling scales must hold 0 (no coupling), so that it is compared against")
+    bad = [s for s, e in validation_error.items() if s < 0 or not np.isfinite(e)]
+    if bad:
+        raise JlawError(f"scales must be >= 0 with finite validation errors, got {bad}")
+    return float(min(validation_error, key=lambda s: (validation_error[s], s)))
+
+
+__all__ = ["autocorrelation_time", "calibrated_sigmas", "choose_scale", "Calibration"]

@@ -9,7 +9,8 @@ a latent z_t; the graph holds
 - **Φ_obs**: z_t against the frozen encoder's embedding E(o_t) (Cauchy-robust);
 - **Φ_pred**: z_t+1 - P(z_t, a_t), a_t the measured odometry twist;
 - **Φ_mot**: x_t+1 against x_t ∘ odometry_t (sigmas from the checkpoint);
-- **Φ_couple**: z_t - h(x_t) (sigma: the held-out h(x) error of the checkpoint);
+- **Φ_couple**: z_t - h(x_t) (sigma: the checkpoint's calibrated per-dimension sigmas, h(x)'s held-out error
+  inflated by its autocorrelation time, `jlaw_gtsam.factors.calibration`);
 - **Φ_loop**: z_i = z_j for every revisit the checkpoint's place model
   proposes from latents and odometry alone (`jlaw_gtsam.models.places`; Cauchy);
 - **Φ_loop^X**: x_i^-1 x_j = T for the proposals that pass geometric
@@ -115,7 +116,7 @@ class SequenceOptions:
     obs_cauchy: float = 2.0
     loop_cauchy: float = 1.0
     obs_sigma: float | None = None  # None: 0.5 x the checkpoint's prediction sigma
-    couple_sigma: float | None = None  # None: the checkpoint's held-out h(x) RMS
+    couple_sigma: float | None = None  # None: the checkpoint's calibrated per-dimension sigmas
     #: iSAM2's relinearization threshold: the latents are of unit scale, and at GTSAM's usual 0.01 every step
     #: relinearizes nearly every learned factor of the chain (each one a Python callback)
     relinearize_threshold: float = 0.1

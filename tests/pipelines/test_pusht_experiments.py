@@ -57,7 +57,10 @@ def test_table3_quick_rows(few):
     }
     assert "Paired differences" in pusht_table3.markdown(r)
     sel = r["config"]["selections"]
-    assert set(sel) == {"paper", "outside", "inside", "couple_weight"}
+    assert set(sel) == {"paper", "outside", "inside", "couple_weight", "calibrated_scale"}
+    cs = sel["calibrated_scale"]  # chosen on validation by the outage error, no coupling (0) in the grid
+    assert 0.0 in cs["grid"] and cs["val_rmse"][f"{cs['chosen']:g}"] <= cs["val_rmse"]["0"]
+    assert out["Calibrated coupling"] == out["No coupling"] or cs["chosen"] > 0
     for k in ("paper", "outside", "inside"):  # every loop / landmark choice comes from a validation grid
         assert sel[k]["loops"]["best"]["loop_weight"] in sel[k]["loops"]["grid"]["loop_weight"]
     assert (
