@@ -38,7 +38,8 @@ def register(sub) -> None:
     p.add_argument(
         "--checkpoint",
         metavar="DIR",
-        help="pusht-table1 / pusht-table3: a checkpoint written by `jlaw train pusht` (default: the shipped one)",
+        help="pusht-table1 / pusht-table3: a checkpoint written by `jlaw train pusht` (default: the shipped one); "
+        "se3-posegraph: a `jlaw train tum` checkpoint of the room of --scenes (required)",
     )
     p.add_argument(
         "--max-test",

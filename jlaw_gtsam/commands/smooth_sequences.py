@@ -81,8 +81,15 @@ def add_sequence_arguments(p) -> None:
         "--couple-sigma",
         type=float,
         metavar="SIGMA",
-        help="one coupling sigma for every dimension (default: the checkpoint's calibrated per-dimension sigmas, h(x)'s "
-        "held-out error inflated by its autocorrelation time; older checkpoints: its held-out RMS)",
+        help="one coupling sigma for every dimension (default: the checkpoint's calibrated per-dimension "
+        "sigmas, h(x)'s held-out error inflated by its autocorrelation time; older checkpoints: its held-out RMS)",
+    )
+    g.add_argument(
+        "--couple-scale",
+        type=float,
+        metavar="S",
+        help="weigh the calibrated coupling's information by S (sigmas / sqrt(S); 0: no coupling; default: the "
+        "scale `jlaw train tum` chose by smoothing its held-out sequence)",
     )
     g.add_argument(
         "--ray",
@@ -117,6 +124,7 @@ def sequence_options(args) -> SequenceOptions:
         marginals=not args.no_marginals,
         anchor=args.anchor,
         couple_sigma=args.couple_sigma,
+        couple_scale=args.couple_scale,
         relinearize_threshold=args.relinearize_threshold,
         relinearize_skip=args.relinearize_skip,
         max_iterations=100 if args.max_iterations is None else args.max_iterations,

@@ -22,6 +22,7 @@ EXPERIMENTS = {
     "wildgs-table4": "jlaw_gtsam.experiments.wildgs_table4",
     "wildgs-fig2": "jlaw_gtsam.experiments.wildgs_fig2",
     "wildgs-slam": "jlaw_gtsam.experiments.wildgs_slam",
+    "se3-posegraph": "jlaw_gtsam.experiments.se3_posegraph",
 }
 
 

@@ -117,6 +117,7 @@ class SequenceOptions:
     loop_cauchy: float = 1.0
     obs_sigma: float | None = None  # None: 0.5 x the checkpoint's prediction sigma
     couple_sigma: float | None = None  # None: the checkpoint's calibrated per-dimension sigmas
+    couple_scale: float | None = None  # information x scale of the calibrated coupling; None: the checkpoint's
     #: iSAM2's relinearization threshold: the latents are of unit scale, and at GTSAM's usual 0.01 every step
     #: relinearizes nearly every learned factor of the chain (each one a Python callback)
     relinearize_threshold: float = 0.1
@@ -140,6 +141,8 @@ class SequenceOptions:
             v = getattr(self, name)
             if v is not None and not (v > 0 and math.isfinite(v)):
                 raise JlawError(f"--{name.replace('_', '-')} must be positive, got {v}")
+        if self.couple_scale is not None and not (self.couple_scale >= 0 and math.isfinite(self.couple_scale)):
+            raise JlawError(f"--couple-scale must be >= 0 (0: no coupling), got {self.couple_scale}")
         if not self.relinearize_threshold >= 0:
             raise JlawError(f"--relinearize-threshold must be >= 0, got {self.relinearize_threshold}")
         if int(self.relinearize_skip) < 1:
@@ -314,10 +317,12 @@ def term_models(model: SequenceModel, opts: SequenceOptions) -> Terms:
     D = model.latent_dim
     pred = float(s["pred"])
     obs = opts.obs_sigma or 0.5 * pred
+    scale = 1.0  # the checkpoint's choice on its held-out sequence, or --couple-scale; 0: no coupling
     if opts.couple_sigma:
         couple = float(opts.couple_sigma)
     elif s.get("couple_per_dim") and len(s["couple_per_dim"]) == D:  # calibrated (factors.calibration)
-        couple = [float(v) for v in s["couple_per_dim"]]
+        scale = float(s.get("couple_scale", 1.0) if opts.couple_scale is None else opts.couple_scale)
+        couple = [float(v) / math.sqrt(scale) if scale > 0 else float(v) for v in s["couple_per_dim"]]
     else:  # checkpoints written before the calibration: the held-out RMS
         couple = float(s["couple"])
     loop = float(s.get("loop") or 1.0)
@@ -326,6 +331,7 @@ def term_models(model: SequenceModel, opts: SequenceOptions) -> Terms:
         "obs_cauchy": opts.obs_cauchy,
         "pred": pred,
         "couple": couple,
+        "couple_scale": scale,
         "loop": loop,
         "loop_cauchy": opts.loop_cauchy,
         "lmk": loop / math.sqrt(2.0),
@@ -337,7 +343,7 @@ def term_models(model: SequenceModel, opts: SequenceOptions) -> Terms:
         obs=maybe_robust(D, obs, opts.obs_cauchy),
         pred=gaussian(D, pred),
         mot=gaussian(6, np.asarray(s["mot"], float)),
-        couple=gaussian(D, np.asarray(couple, float)),
+        couple=None if scale == 0 else gaussian(D, np.asarray(couple, float)),
         loop=maybe_robust(D, loop, opts.loop_cauchy),
         loop_x=gaussian(6, np.asarray(s["loop_x"], float)),
         lmk=gaussian(D, sig["lmk"]),
@@ -395,7 +401,8 @@ class FrameGraph:
         graph.add(observation_factor(Z(t), p.targets[t], noise_model=tm.obs), "obs")
         if t > 0:
             graph.add(TransitionFactor(self.model.predictor, Z(t - 1), Z(t), p.actions[t - 1], tm.pred), "pred")
-        graph.add(CouplingFactor(self.model.decoder, X(t), Z(t), tm.couple), "couple")
+        if tm.couple is not None:  # None: the checkpoint's validation chose no coupling (scale 0)
+            graph.add(CouplingFactor(self.model.decoder, X(t), Z(t), tm.couple), "couple")
         D = self.model.latent_dim
         for i in self.latent_loops_at.get(t, []):
             graph.add(latent_loop_factor(Z(i), Z(t), D, noise_model=tm.loop), "loop")
@@ -444,6 +451,9 @@ def solve_whole(fg: FrameGraph, graph, initial: gtsam.Values, say: Say | None = 
         est, rep = joint(graph, initial, params)
     elif opts.solver == "pose-only":
         est, rep = pose_only(graph, initial, params)
+    elif fg.terms.couple is None:  # no coupling: poses and latents are two separate problems, one LM solves both
+        est, rep = joint(graph, initial, params)
+        rep.method = "joint LM (no coupling: scale 0 chosen on the checkpoint's held-out sequence)"
     else:
 
         def tick(k, err):

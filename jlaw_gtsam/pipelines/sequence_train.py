@@ -54,7 +54,7 @@ from jlaw_gtsam.core.lie import dead_reckon, relative, se3_log
 from jlaw_gtsam.data.calibration import depth_camera
 from jlaw_gtsam.data.revisits import find_pose_revisits
 from jlaw_gtsam.data.sequence import Sequence, load_sequence
-from jlaw_gtsam.factors.calibration import calibrated_sigmas
+from jlaw_gtsam.factors.calibration import calibrated_sigmas, choose_scale
 from jlaw_gtsam.models.checkpoint import save_checkpoint
 from jlaw_gtsam.models.encoder import encode
 from jlaw_gtsam.models.networks import PoseFeatureDecoder, pose_features
@@ -215,7 +215,7 @@ def heldout_decoder_error(data: list[TrainSequence], cfg: TumTrainConfig, progre
         "per_sequence": {d.seq.name: _rms(r)},
         "target_std": float(d.targets[sl].std(axis=0).mean()),
         "calibration": cal.as_dict(),
-    }
+    }, dec
 
 
 def place_pairs(d: TrainSequence, cfg: TumTrainConfig, rng: np.random.Generator, label_distance, label_angle):
@@ -351,6 +351,61 @@ def calibrate_loops(data: list[TrainSequence], model: PlaceModel, opts: VerifyOp
     return sigmas, {"source": source, "per_sequence": report}
 
 
+#: information scales of the calibrated coupling tried on the held-out sequence (0: no coupling)
+COUPLE_SCALES = (0.0, 0.3, 1.0, 3.0)
+
+
+def choose_coupling_scale(data, encoder, predictor, held_decoder, places, verify, sigmas: dict, image_size, say=None):
+    """Smooth the held-out sequence (`heldout_rows`) as `jlaw smooth` does, with h fitted without it and the
+    calibrated coupling at each scale of `COUPLE_SCALES` (0 = no coupling), and keep the scale of the lowest ATE
+    (`factors.calibration.choose_scale`): coupling enters only where it helped on a recording h had not seen.
+    Returns (scale, report); scale 1 without a held-out sequence (one training sequence)."""
+    from jlaw_gtsam.factors.jacobians import fast_tangents
+    from jlaw_gtsam.pipelines.sequence import (
+        FrameGraph,
+        SequenceModel,
+        SequenceOptions,
+        prepare,
+        solve_batch,
+        trajectory_metrics,
+    )
+
+    if len(data) < 2:
+        return 1.0, {"source": "not chosen (one training sequence: no held-out sequence to smooth)"}
+    held = data[-1]
+    model = SequenceModel(
+        Path("."),
+        encoder,
+        fast_tangents(predictor),
+        fast_tangents(PoseFeatureDecoder(held_decoder).eval()),
+        places,
+        verify,
+        dict(sigmas),
+        image_size,
+        {},
+    )
+    opts = SequenceOptions(marginals=False).validate()
+    prep = prepare(held.seq, model, opts)
+    ate = {}
+    for sc in COUPLE_SCALES:
+        model.sigmas = {**sigmas, "couple_scale": sc}
+        sol = solve_batch(FrameGraph(prep, model, opts))
+        ate[sc] = float(trajectory_metrics(sol.poses, held.seq)["ate"])
+    scale = choose_scale(ate)
+    if say:
+        say(
+            f"coupling scale on the held-out {held.seq.name}: ATE "
+            + ", ".join(f"{sc:g}: {v:.4f} m" for sc, v in ate.items())
+            + f" -> {scale:g}"
+        )
+    return scale, {
+        "source": f"lowest ATE of `jlaw smooth` on the held-out {held.seq.name} (h fitted without it)",
+        "ate": {f"{sc:g}": v for sc, v in ate.items()},
+        "odometry_ate": float(trajectory_metrics(prep.dead_reckoned, held.seq)["ate"]),
+        "chosen": scale,
+    }
+
+
 def motion_sigmas(data: list[TrainSequence]) -> tuple[tuple, str]:
     res = [
         se3_log(relative(d.odometry[k], relative(d.poses[k], d.poses[k + 1])))
@@ -435,7 +490,7 @@ def train_tum(
         say(f"phase 1 done in {t1 - t0:.0f} s; phase 2: pose decoder h(x), {cfg.decoder_steps} steps")
     feats = pose_features(torch.as_tensor(np.concatenate([d.poses for d in data]))).numpy()
     dec = _fit_decoder(feats, np.concatenate([d.targets for d in data]), cfg, progress).double().eval()
-    held = heldout_decoder_error(data, cfg, progress)
+    held, held_dec = heldout_decoder_error(data, cfg, progress)
     t2 = time.perf_counter()
     stats = residual_stats(predictor, PoseFeatureDecoder(dec), data, cfg.place_min_gap)
     stats["heldout_decoder_rms"] = held["rms"]
@@ -447,7 +502,29 @@ def train_tum(
     places, place_eval = train_places(data, cfg, say)
     loop_sigmas, loop_report = calibrate_loops(data, places, verify, say)
     mot, mot_source = motion_sigmas(data)
+    sigmas = {
+        "pred": stats["pred_rms"],
+        "couple": held["rms"],
+        "couple_source": f"held-out h(x) RMS ({held['method']})",
+        "couple_per_dim": held["calibration"]["sigmas"],
+        "couple_per_dim_source": "held-out h(x) RMS per dimension x sqrt(its autocorrelation time in frames) "
+        "(factors.calibration)",
+        "loop": stats["loop_rms"] if stats["loop_rms"] == stats["loop_rms"] else 1.0,
+        "mot": list(mot),
+        "mot_source": mot_source,
+        "loop_x": list(loop_sigmas),
+        "loop_x_source": loop_report["source"],
+    }
     t3 = time.perf_counter()
+    if data[-1].seq.odometry is not None:
+        scale, scale_report = choose_coupling_scale(
+            data, enc, predictor, held_dec, places, verify, sigmas, cfg.image_size, say
+        )
+    else:
+        scale, scale_report = 1.0, {"source": "not chosen (the held-out sequence has no odometry)"}
+    sigmas["couple_scale"] = scale
+    sigmas["couple_scale_source"] = scale_report["source"]
+    t4 = time.perf_counter()
     meta = {
         "kind": KIND,
         "frameskip": 1,
@@ -463,22 +540,11 @@ def train_tum(
             "phase1_seconds": t1 - t0,
             "phase2_seconds": t2 - t1,
             "places_seconds": t3 - t2,
+            "coupling_scale_seconds": t4 - t3,
             "jepa_final": {k: float(v) for k, v in res.final.items()},
         },
-        "metrics": {**stats, "heldout_decoder": held},
-        "sigmas": {
-            "pred": stats["pred_rms"],
-            "couple": held["rms"],
-            "couple_source": f"held-out h(x) RMS ({held['method']})",
-            "couple_per_dim": held["calibration"]["sigmas"],
-            "couple_per_dim_source": "held-out h(x) RMS per dimension x sqrt(its autocorrelation time in frames) "
-            "(factors.calibration)",
-            "loop": stats["loop_rms"] if stats["loop_rms"] == stats["loop_rms"] else 1.0,
-            "mot": list(mot),
-            "mot_source": mot_source,
-            "loop_x": list(loop_sigmas),
-            "loop_x_source": loop_report["source"],
-        },
+        "metrics": {**stats, "heldout_decoder": held, "coupling_scale": scale_report},
+        "sigmas": sigmas,
         "places": places.to_dict(),
         "places_eval": {"pairs": place_eval, "proposals": loop_report["per_sequence"]},
         "verify": verify.as_dict(),

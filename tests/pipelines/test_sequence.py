@@ -28,6 +28,9 @@ def data(tmp_path_factory):
 
 
 def _prepared(root, **opts):
+    """``couple_scale`` defaults to 1 here: these tests check the coupled graph, whatever scale the tiny
+    checkpoint's validation chose."""
+    opts.setdefault("couple_scale", 1.0)
     seq = load_sequence(root / "s0")
     model = sq.load_sequence_model(root / "ckpt")
     o = sq.SequenceOptions(**opts).validate()
@@ -48,7 +51,26 @@ def test_checkpoint_meta_has_training_metrics_and_calibration(data):
     cal = held["calibration"]
     np.testing.assert_allclose(s["couple_per_dim"], np.asarray(cal["rms"]) * np.sqrt(cal["tau"]), rtol=1e-12)
     assert np.all(np.asarray(cal["tau"]) >= 1) and len(s["couple_per_dim"]) == 4
+    sc = m["coupling_scale"]  # chosen by smoothing the held-out s2, no coupling (0) among the candidates
+    assert "0" in sc["ate"] and s["couple_scale"] == sc["chosen"]
+    assert sc["ate"][f"{sc['chosen']:g}"] == min(sc["ate"].values())
     assert meta["places"]["min_gap"] == 10 and 0 < meta["places"]["loop"]["threshold"] < 1
+
+
+def test_coupling_scale_zero_leaves_the_poses_to_the_pose_graph(data):
+    """With scale 0 (validation found the coupling does not help) the graph has no coupling factor, and the
+    poses are the classical pose graph's (solved independently, without latents)."""
+    root, _ = data
+    seq, model, opts, prep = _prepared(root, couple_scale=0.0)
+    fg = sq.FrameGraph(prep, model, opts)
+    graph, _ = fg.whole()
+    assert "couple" not in graph.terms and "obs" in graph.terms
+    sol = sq.solve_batch(fg)
+    assert sol.report["method"].startswith("joint LM (no coupling")
+    pg = sq.solve_batch(sq.FrameGraph(prep, model, sq.SequenceOptions(solver="pose-graph")))
+    np.testing.assert_allclose(sol.poses, pg.poses, atol=1e-6)
+    with_coupling = sq.solve_batch(sq.FrameGraph(prep, model, sq.SequenceOptions(couple_scale=1.0)))
+    assert np.abs(with_coupling.poses - pg.poses).max() > 1e-5  # the comparison can tell coupling apart
 
 
 def test_the_graph_has_every_term_and_joint_matches_gtsam_lm(data):
@@ -91,8 +113,8 @@ def test_online_final_is_the_batch_optimum_of_the_default_solver(data):
     seq, model, opts, prep = _prepared(root, online=True)
     assert opts.solver == "alternating"
     sol, _ = sq.solve_online(sq.FrameGraph(prep, model, opts))
-    batch = sq.solve_batch(sq.FrameGraph(prep, model, sq.SequenceOptions()))
-    joint = sq.solve_batch(sq.FrameGraph(prep, model, sq.SequenceOptions(solver="joint")))
+    batch = sq.solve_batch(sq.FrameGraph(prep, model, sq.SequenceOptions(couple_scale=1.0)))
+    joint = sq.solve_batch(sq.FrameGraph(prep, model, sq.SequenceOptions(solver="joint", couple_scale=1.0)))
     d = np.linalg.norm(sol.poses[:, :3, 3] - batch.poses[:, :3, 3], axis=1)
     dj = np.linalg.norm(joint.poses[:, :3, 3] - batch.poses[:, :3, 3], axis=1)
     assert sol.report["finish_method"] == batch.report["method"] == "alternating+irls"
@@ -194,6 +216,7 @@ def test_options_are_validated():
         ({"online": True, "solver": "pose-only"}, "batch only"),
         ({"anchor": "moon"}, "--anchor"),
         ({"couple_sigma": -1.0}, "--couple-sigma"),
+        ({"couple_scale": -0.5}, "--couple-scale"),
     ):
         with pytest.raises(JlawError, match=match):
             sq.SequenceOptions(**bad).validate()
