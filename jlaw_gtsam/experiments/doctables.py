@@ -253,7 +253,10 @@ def pusht_table3_main(res: dict) -> str:
         table(["setting", "method", "paper", "ours", "windows"], out)
         + f"\n\nLatent RMSE over hidden frames. Selected on validation episodes: loops w={s['loop_weight']:g}, "
         f"c={s['loop_cauchy']:g} (paper form, raw), landmark sigma {s['lmk_sigma']:.4f}, "
-        f"w_couple={s['couple_weight']:g}. " + run_line(c)
+        f"w_couple={s['couple_weight']:g}"
+        + (f", calibrated coupling scale {s['calibrated_scale']:g}" if "calibrated_scale" in s else "")
+        + ". "
+        + run_line(c)
     )
 
 
@@ -695,6 +698,25 @@ def posegraph_main(res: dict) -> str:
     return table(head, out) + "\n\n" + run_line(res["config"])
 
 
+def se3_posegraph_main(res: dict) -> str:
+    c = res["config"]
+    rows = [r for r in res["rows"] if r["setting"] == "mean"] + [r for r in res["rows"] if r["setting"] != "mean"]
+    out = [
+        [r["setting"], r["method"], num(r["ate"], 4), num(r.get("rpe_trans"), 4), num(r.get("rpe_rot_deg"), 4)]
+        for r in rows
+    ]
+    diffs = []
+    for k, v in c["paired_differences_ate"].items():
+        rel = f"{100 * v['relative_mean']:+.1f} %"
+        diffs.append([k, sgn(v["mean"]), ci(*v["ci95"]), rel, f"{v['better_on']} of {v['sequences']}"])
+    return (
+        table(["sequence", "method", "ATE m", "RPE m", "RPE deg"], out)
+        + "\n\n"
+        + table(["ATE difference", "mean m", "95 % CI (sequences)", "relative", "lower on"], diffs)
+        + f"\n\nCheckpoint `{Path(c['checkpoint']).name}`; sequences {', '.join(c['sequences'])}."
+    )
+
+
 RENDERERS: dict[str, Callable[[dict], str]] = {
     "pusht-table1:main": pusht_table1_main,
     "pusht-table1:ablation": pusht_table1_ablation,
@@ -711,6 +733,7 @@ RENDERERS: dict[str, Callable[[dict], str]] = {
     "wildgs-slam:main": wildgs_slam_main,
     "robustness:main": robustness_main,
     "posegraph-benchmarks:main": posegraph_main,
+    "se3-posegraph:main": se3_posegraph_main,
 }
 
 
