@@ -74,6 +74,14 @@ def add_sequence_arguments(p) -> None:
         "frame h(x) was trained in; else the identity), groundtruth, identity",
     )
     g.add_argument("--no-pose-loops", action="store_true", help="no verified pose loops (Φ_loop^X)")
+    g.add_argument(
+        "--loop-proposals",
+        default="both",
+        metavar="SOURCE",
+        help="whose loop proposals depth verification sees: both (default: the checkpoint's place model and "
+        "geometric ones from the dead-reckoned poses, within a radius growing with the path length), place, "
+        "geometric",
+    )
     g.add_argument("--no-latent-loops", action="store_true", help="no latent loops z_i = z_j (Φ_loop)")
     g.add_argument("--no-landmarks", action="store_true", help="no latent landmarks (Φ_lmk)")
     g.add_argument("--no-marginals", action="store_true", help="skip pose_sigma / latent_sigma")
@@ -119,6 +127,7 @@ def sequence_options(args) -> SequenceOptions:
         relinearize_threshold=args.relinearize_threshold,
         relinearize_skip=args.relinearize_skip,
         max_iterations=100 if args.max_iterations is None else args.max_iterations,
+        loop_proposals=args.loop_proposals,
     ).validate()
 
 
@@ -293,6 +302,9 @@ def _print_summary(s: dict, quiet: bool) -> None:
         f"{s['landmarks']} landmarks, {s['seconds']:.1f} s"
     )
     m = s.get("metrics") or {}
+    if m.get("loops"):
+        e = m["loops"]
+        line += f"; loop error vs ground truth median {1000 * e['median']:.1f} mm, max {1000 * e['max']:.1f} mm"
     if m.get("smoothed"):
         line += f"; ATE {m['smoothed']['ate']:.4f} m (odometry {m['odometry']['ate']:.4f} m"
         if m.get("online"):

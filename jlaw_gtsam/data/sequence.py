@@ -14,6 +14,8 @@ truth at all. The directory holds
   frames without a pose within ``max_difference`` have ``gt_mask`` False;
 - ``depth.txt`` (optional): depth images associated with the RGB stamps, in
   ``depth_scale`` units per metre (5000 unless ``scene.json`` says otherwise);
+  ``depth_files`` one to one as associate.py does, and ``nearest_depth`` the
+  nearest image within `LOOP_DEPTH_TOLERANCE` (what the loop verifier reads);
 - camera intrinsics for depth (optional): ``scene.json``'s ``intrinsics``
   (written by ``jlaw scenes generate``) or ``intrinsics.txt`` with one data line
   ``fx fy cx cy [width height]`` in pixels of the stored images.
@@ -42,6 +44,9 @@ from jlaw_gtsam.data.tum import (
     read_trajectory,
 )
 
+#: the loop verifier reads the depth image nearest an RGB frame up to this far in time [s] (1.5 frames at 30 Hz;
+#: the pose difference between the two stamps is corrected through the odometry)
+LOOP_DEPTH_TOLERANCE = 0.05
 SEQUENCE_FILES = ("rgb.txt", "odometry.txt", "groundtruth.txt", "depth.txt", "intrinsics.txt", "scene.json")
 
 
@@ -84,6 +89,9 @@ class Sequence:
     #: set by jlaw_gtsam.pipelines.recording_odometry when the odometry was computed from the depth stream
     odometry_covariance: np.ndarray | None = None  # (N-1, 6, 6) per step, GTSAM's [omega, v] tangent
     odometry_info: dict | None = None
+    #: every entry of depth.txt, in order (a file set to None when the odometry skipped it as unreadable)
+    depth_stream_stamps: np.ndarray | None = None
+    depth_stream_files: list[Path | None] | None = None
 
     def __len__(self) -> int:
         return len(self.timestamps)
@@ -112,6 +120,33 @@ class Sequence:
         if self.depth_files is None or self.depth_files[i] is None:
             return None
         return read_depth(self.depth_files[i], self.depth_scale)
+
+    def nearest_depth(self, tolerance: float = LOOP_DEPTH_TOLERANCE) -> tuple[list[Path | None], np.ndarray]:
+        """(file, stamp) per frame: the usable depth image of depth.txt nearest to the RGB stamp within
+        ``tolerance`` seconds (None, NaN where none), not one-to-one as `depth_files`: what the loop verifier
+        reads, with the stamp so that the pose difference between the two clocks can be corrected."""
+        n = len(self)
+        files: list[Path | None] = [None] * n
+        stamps = np.full(n, np.nan)
+        if self.depth_stream_stamps is None or self.depth_stream_files is None:
+            return list(self.depth_files or files), np.where(
+                [f is not None for f in (self.depth_files or files)], self.timestamps, np.nan
+            )
+        keep = np.asarray([f is not None for f in self.depth_stream_files], bool)
+        ds = np.asarray(self.depth_stream_stamps, float)[keep]
+        df = [f for f in self.depth_stream_files if f is not None]
+        if not len(ds):
+            return files, stamps
+        order = np.argsort(ds, kind="stable")
+        ds, df = ds[order], [df[k] for k in order]
+        k = np.clip(np.searchsorted(ds, self.timestamps), 1, max(1, len(ds) - 1))
+        lo = np.maximum(k - 1, 0)
+        hi = np.minimum(k, len(ds) - 1)
+        pick = np.where(np.abs(ds[lo] - self.timestamps) <= np.abs(ds[hi] - self.timestamps), lo, hi)
+        for i, m in enumerate(pick):
+            if abs(ds[m] - self.timestamps[i]) <= tolerance:
+                files[i], stamps[i] = df[m], ds[m]
+        return files, stamps
 
     def fingerprint(self) -> dict:
         """What a resume key holds of the input: the sha256 of every list / calibration file of the directory
@@ -223,6 +258,7 @@ def load_sequence(
     elif require_groundtruth:
         raise JlawError(f"{gt_path}: missing ground-truth file (training needs the poses of its frames)")
     depth_files = None
+    stream_stamps, stream_files = None, None
     camera, scale = read_camera(root)
     d_path = root / "depth.txt"
     if depth and d_path.is_file():
@@ -230,6 +266,7 @@ def load_sequence(
         depth_files = [None] * n
         for i, j in associate(stamps, dl.stamps, max_difference):
             depth_files[i] = root / dl.fields[j][0]
+        stream_stamps, stream_files = np.asarray(dl.stamps, float), [root / f[0] for f in dl.fields]
     return Sequence(
         root=root,
         timestamps=stamps,
@@ -240,7 +277,17 @@ def load_sequence(
         depth_files=depth_files,
         camera=camera,
         depth_scale=scale,
+        depth_stream_stamps=stream_stamps,
+        depth_stream_files=stream_files,
     )
 
 
-__all__ = ["Camera", "Sequence", "load_sequence", "is_sequence_dir", "read_camera", "SEQUENCE_FILES"]
+__all__ = [
+    "LOOP_DEPTH_TOLERANCE",
+    "Camera",
+    "Sequence",
+    "load_sequence",
+    "is_sequence_dir",
+    "read_camera",
+    "SEQUENCE_FILES",
+]

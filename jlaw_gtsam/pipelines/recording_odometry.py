@@ -16,7 +16,7 @@
   `FAILED_SIGMA`) makes its RGB steps wide;
 - **bad input**: a list whose paths leave the directory is refused; a depth image that cannot be read
   (missing, corrupt, another size, almost empty) is skipped by the odometry, counted and reported, and
-  dropped from the frames the loop verifier may read;
+  dropped from the frames the loop verifier may read (`Sequence.depth_files` and `depth_stream_files`);
 - **cache**: the depth-stamp odometry is saved as ``CACHE_DIR/NAME.odometry-KEY.npz`` (``CACHE_DIR`` is
   the directory of the output: never the input directory), KEY the sha256 of the lists, every depth
   image's bytes, the intrinsics, the depth scale, the options and `VERSION`; a second run with the same
@@ -206,10 +206,13 @@ def with_computed_odometry(
         say(f"  {line}")
     if len(report) > 10:
         say(f"  ... {len(report) - 10} more in {cache.with_suffix('.json')}")
-    depth_files = seq.depth_files
-    if depth_files is not None and odo.skipped:
+    depth_files, stream_files = seq.depth_files, seq.depth_stream_files
+    if odo.skipped:
         bad = {stream.files[k].resolve() for k, _ in odo.skipped}
-        depth_files = [None if (f is not None and f.resolve() in bad) else f for f in depth_files]
+        if depth_files is not None:
+            depth_files = [None if (f is not None and f.resolve() in bad) else f for f in depth_files]
+        if stream_files is not None:
+            stream_files = [None if (f is not None and f.resolve() in bad) else f for f in stream_files]
     return dataclasses.replace(
         seq,
         odometry=rel,
@@ -218,6 +221,7 @@ def with_computed_odometry(
         camera=cam,
         depth_scale=scale,
         depth_files=depth_files,
+        depth_stream_files=stream_files,
     )
 
 

@@ -13,7 +13,13 @@ a latent z_t; the graph holds
 - **Φ_loop**: z_i = z_j for every revisit the checkpoint's place model
   proposes from latents and odometry alone (`jlaw_gtsam.models.places`; Cauchy);
 - **Φ_loop^X**: x_i^-1 x_j = T for the proposals that pass geometric
-  verification on depth (`jlaw_gtsam.slam.loop_closure`; no depth, no pose loops);
+  verification on depth (`jlaw_gtsam.slam.loop_closure`; no depth, no pose loops).
+  ``loop_proposals`` says whose proposals are verified: ``both`` (default: the
+  place model's and the geometric ones of `jlaw_gtsam.slam.proposals`, from the
+  dead-reckoned poses alone), ``place`` or ``geometric``. The geometric ones
+  enter the pose loops only (a latent loop or landmark needs the place model);
+  the depth image nearest each RGB frame (`Sequence.nearest_depth`) is
+  verified, its clock offset corrected by the odometry step at that frame;
 - **Φ_lmk**: latent landmarks m_k that persist over the whole sequence, one per
   group of frames the proposals tie together (a proposal (i, j) puts j in i's
   landmark, or starts a new one);
@@ -62,11 +68,12 @@ from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.io import Sidecar, atomic_path, package_version, write_outputs
 from jlaw_gtsam.core.io import check_outputs as guard_outputs
 from jlaw_gtsam.core.keys import M, X, Z
-from jlaw_gtsam.core.lie import dead_reckon, se3_log
+from jlaw_gtsam.core.lie import dead_reckon, relative, se3_log
 from jlaw_gtsam.core.values import stack_poses, stack_vectors
 from jlaw_gtsam.data.calibration import depth_camera
 from jlaw_gtsam.data.sequence import Sequence, load_sequence
-from jlaw_gtsam.data.tum import trajectory_text
+from jlaw_gtsam.data.tum import read_depth, trajectory_text
+from jlaw_gtsam.data.tum_download import interpolate_poses
 from jlaw_gtsam.eval.metrics import ate_rmse
 from jlaw_gtsam.eval.rpe import rpe
 from jlaw_gtsam.factors.coupling import CouplingFactor
@@ -84,6 +91,7 @@ from jlaw_gtsam.models.places import PlaceModel
 from jlaw_gtsam.pipelines.recording_odometry import with_computed_odometry
 from jlaw_gtsam.pipelines.sequence_train import KIND
 from jlaw_gtsam.slam.loop_closure import LoopVerifier, VerifyOptions
+from jlaw_gtsam.slam.proposals import SOURCES, GeometricProposals, union
 from jlaw_gtsam.solvers.alternating import alternating
 from jlaw_gtsam.solvers.baselines import joint, pose_only
 from jlaw_gtsam.solvers.incremental import IncrementalSmoother
@@ -121,12 +129,15 @@ class SequenceOptions:
     relinearize_threshold: float = 0.1
     relinearize_skip: int = 1
     max_iterations: int = 100
+    loop_proposals: str = "both"  # whose proposals are verified: both, place (the learned model), geometric
 
     def validate(self) -> SequenceOptions:
         if self.solver not in SOLVERS:
             raise JlawError(f"--solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         if self.anchor not in ANCHORS:
             raise JlawError(f"--anchor must be one of {', '.join(ANCHORS)}, got {self.anchor!r}")
+        if self.loop_proposals not in SOURCES:
+            raise JlawError(f"--loop-proposals must be one of {', '.join(SOURCES)}, got {self.loop_proposals!r}")
         if self.lag is not None and not self.online:
             raise JlawError("--lag needs --online")
         if self.lag is not None and int(self.lag) < 2:
@@ -220,6 +231,13 @@ class Prepared:
     landmarks: np.ndarray  # (A, 2) frame, landmark id
     anchor_source: str = "identity"
     odometry_covariance: np.ndarray | None = None  # (N-1, 6, 6) per step when computed from depth, else None
+    proposal_source: np.ndarray | None = None  # (P,) "place", "geometric" or "both"; None: all the place model's
+
+    def place_proposals(self) -> np.ndarray:
+        """The proposals the place model made (those the latent loops and landmarks use)."""
+        if self.proposal_source is None:
+            return self.proposals
+        return self.proposals[np.asarray(self.proposal_source) != "geometric"].reshape(-1, 3)
 
     def arrays(self) -> dict:
         return {k: v for k, v in asdict(self).items() if isinstance(v, np.ndarray)}
@@ -253,11 +271,21 @@ def prepare(seq: Sequence, model: SequenceModel, opts: SequenceOptions, say: Say
     t0 = time.perf_counter()
     targets = encode(model.encoder, seq.frames(model.image_size))
     dr = dead_reckon(anchor, seq.odometry)
-    props = model.places.propose(targets, dr)
+    place = model.places.propose(targets, dr) if opts.loop_proposals in ("both", "place") else []
+    geometric = []
+    if opts.loop_proposals in ("both", "geometric") and opts.pose_loops and seq.has_depth:
+        geometric = geometric_proposals(model).propose(dr)
+    props, sources = union(place, geometric)
     stages, loops, rel = [], [], []
     if opts.pose_loops and seq.has_depth:
         cam = depth_camera(seq)
-        ver = LoopVerifier(cam.K, seq.depth, dr, model.verify.for_width(cam.width))
+        files, dstamps = seq.nearest_depth()
+
+        def depth_of(k: int):
+            return None if files[k] is None else read_depth(files[k], seq.depth_scale)
+
+        offsets = depth_offsets(seq.timestamps, dr, dstamps)
+        ver = LoopVerifier(cam.K, depth_of, dr, model.verify.for_width(cam.width), depth_offsets=offsets)
         for i, j, _ in props:
             c = ver.check(i, j)
             stages.append(c.stage)
@@ -277,17 +305,40 @@ def prepare(seq: Sequence, model: SequenceModel, opts: SequenceOptions, say: Say
         stages=np.asarray(stages, dtype="U16"),
         pose_loops=np.asarray(loops, np.int64).reshape(-1, 2),
         loop_relative=np.asarray(rel, float).reshape(-1, 4, 4),
-        landmarks=np.asarray(landmark_assignments(props) if opts.landmarks else [], np.int64).reshape(-1, 2),
+        landmarks=np.asarray(landmark_assignments(place) if opts.landmarks else [], np.int64).reshape(-1, 2),
         anchor_source="groundtruth (first pose)" if use_gt else "identity",
         odometry_covariance=seq.odometry_covariance,
+        proposal_source=np.asarray(sources, dtype="U10"),
     )
     if say:
         why = "" if seq.has_depth else " (no depth: no pose loops)"
+        n_geo = sum(s != "place" for s in sources)
         say(
-            f"{seq.name}: {len(seq)} frames encoded, {len(props)} loop proposals, {len(loops)} verified pose "
-            f"loops{why}, {len({int(k) for _, k in prep.landmarks})} landmarks ({time.perf_counter() - t0:.1f} s)"
+            f"{seq.name}: {len(seq)} frames encoded, {len(props)} loop proposals ({len(place)} place model, "
+            f"{n_geo} geometric), {len(loops)} verified pose loops{why}, "
+            f"{len({int(k) for _, k in prep.landmarks})} landmarks ({time.perf_counter() - t0:.1f} s)"
         )
     return prep
+
+
+def geometric_proposals(model: SequenceModel) -> GeometricProposals:
+    """The geometric proposals' rules: the place model's query stride and minimum gap, the defaults otherwise."""
+    return GeometricProposals(min_gap=int(model.places.min_gap), stride=int(model.places.stride))
+
+
+def depth_offsets(stamps: np.ndarray, poses: np.ndarray, depth_stamps: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) ``X_k^-1 X_d(k)``: the pose of frame k's depth image (taken at ``depth_stamps[k]``, NaN: none)
+    in its camera, from ``poses`` at frames k - 1 and k only (constant-velocity extrapolation past frame k), so
+    a loop verified at frame j uses no later frame; identity where the stamps agree."""
+    out = np.tile(np.eye(4), (len(stamps), 1, 1))
+    for k, s in enumerate(np.asarray(depth_stamps, float)):
+        if not np.isfinite(s) or abs(s - stamps[k]) < 1e-9 or len(stamps) < 2:
+            continue
+        a = max(0, k - 1) if k > 0 else 0
+        b = a + 2
+        Q = interpolate_poses(stamps[a:b], poses[a:b], np.array([s]))[0]
+        out[k] = relative(poses[k], Q)
+    return out
 
 
 # ---------------------------------------------------------------- the graph, frame by frame
@@ -351,14 +402,15 @@ class FrameGraph:
         for k, (_, j) in enumerate(prep.pose_loops):
             self.loops_at.setdefault(int(j), []).append(k)
         self.latent_loops_at: dict[int, list[int]] = {}
+        place = prep.place_proposals()
         if opts.with_latents and opts.latent_loops:
-            for i, j, _ in prep.proposals:
+            for i, j, _ in place:
                 self.latent_loops_at.setdefault(int(j), []).append(int(i))
         #: frame j -> (frame, landmark, new) of the landmark factors that arrive with j (see landmark_assignments)
         self.lmk_at: dict[int, list[tuple[int, int, bool]]] = {}
         if opts.with_latents and opts.landmarks:
             of: dict[int, int] = {}
-            for i, j in ((int(q[0]), int(q[1])) for q in prep.proposals):
+            for i, j in ((int(q[0]), int(q[1])) for q in place):
                 entries = []
                 if i not in of:
                     of[i] = len(set(of.values()))
@@ -654,6 +706,38 @@ def trajectory_metrics(est: np.ndarray, seq: Sequence) -> dict | None:
     return out
 
 
+def proposal_counts(prep: Prepared) -> dict:
+    """Proposals and accepted pose loops per source ("place", "geometric", "both")."""
+    src = prep.proposal_source if prep.proposal_source is not None else np.full(len(prep.proposals), "place")
+    src = np.asarray(src, str)
+    acc = np.asarray(prep.stages, str) == "accepted"
+    return {
+        k: {"proposed": int((src == k).sum()), "accepted": int(((src == k) & acc).sum())}
+        for k in ("place", "geometric", "both")
+    }
+
+
+def loop_errors(prep: Prepared, seq: Sequence) -> dict | None:
+    """The accepted pose loops against the ground-truth relative poses (frames with a ground-truth pose only):
+    translation errors [m] (median, max, how many above 2 cm), for the report only."""
+    if not seq.has_groundtruth or not len(prep.pose_loops):
+        return None
+    m, G = seq.gt_mask, seq.groundtruth
+    e = [
+        float(np.linalg.norm(se3_log(relative(T, relative(G[i], G[j])))[3:]))
+        for (i, j), T in zip(prep.pose_loops, prep.loop_relative)
+        if m[i] and m[j]
+    ]
+    if not e:
+        return None
+    return {
+        "loops": len(e),
+        "median": float(np.median(e)),
+        "max": float(np.max(e)),
+        "above_2cm": int(np.sum(np.asarray(e) > 0.02)),
+    }
+
+
 # ---------------------------------------------------------------- the command's work
 
 
@@ -836,6 +920,7 @@ def _smooth_locked(seq, model, opts, key_parts, side, inp, out, traj, resume, pr
         say(f"{seq.name}: marginals of {n} poses{' and latents' if opts.with_latents else ''} in {marg_s:.1f} s")
     metrics = {}
     if seq.has_groundtruth:
+        metrics["loops"] = loop_errors(prep, seq)
         metrics["smoothed"] = trajectory_metrics(sol.poses, seq)
         metrics["odometry"] = trajectory_metrics(prep.dead_reckoned, seq)
         if opts.online:
@@ -847,6 +932,9 @@ def _smooth_locked(seq, model, opts, key_parts, side, inp, out, traj, resume, pr
         "frames": n,
         "solver": sol.report["method"],
         "proposals": int(len(prep.proposals)),
+        "proposals_by_source": proposal_counts(prep),
+        "loop_proposals": opts.loop_proposals,
+        "geometric_proposals": geometric_proposals(model).as_dict(),
         "pose_loops": int(len(prep.pose_loops)),
         "landmarks": int(len({int(k) for _, k in prep.landmarks})),
         "anchor": prep.anchor_source,
@@ -893,6 +981,8 @@ def _h5_image(out, seq, model, opts, prep: Prepared, sol: Solution, extra, pose_
         g.create_dataset("proposals", data=prep.proposals[:, :2].astype(np.int64))
         g.create_dataset("probability", data=prep.proposals[:, 2])
         g.create_dataset("stage", data=prep.stages.astype("S16"))
+        src = prep.proposal_source if prep.proposal_source is not None else ["place"] * len(prep.proposals)
+        g.create_dataset("source", data=np.asarray(src, dtype="S10"))
         g.create_dataset("pose_loops", data=prep.pose_loops)
         g.create_dataset("relative", data=prep.loop_relative)
         lg = f.create_group("landmarks")
