@@ -16,6 +16,18 @@ many, best first). Verification (`jlaw_gtsam.slam.loop_closure`) decides;
 the proposals use frames <= j only, so batch and online smoothing see the same
 ones.
 
+**Short hops** (``skip``, default 15 frames): every query frame j is also
+proposed with frame j - skip. This is not a revisit but the same measurement:
+the two depth images overlap, and their alignment is far closer to the truth
+than the frame-to-frame odometry composed over the hop. Measured on a
+640 x 480 generated download (jlaw0_1, every 20th frame): over 10 frames the
+odometry was 16.8 mm off (median) and the alignment 2.3 mm; over 20 frames
+33.3 against 3.4 mm; over 40 frames 61.3 against 34.9 mm (the overlap runs
+out). The odometry's errors are correlated from frame to frame (a path 2-5 %
+too long on one camera path), which loops between laps cannot observe; the
+hops bound it. Verification (forward-backward, consistency) applies to them as
+to every proposal.
+
 `union` merges them with the place model's proposals (i, j, probability):
 sorted by j then i, a pair proposed by both kept once with the place model's
 probability, the source of each recorded ("place", "geometric", "both").
@@ -43,6 +55,9 @@ class GeometricProposals:
     max_radius: float = 1.5  # [m]
     angle_deg: float = 30.0
     per_query: int = 1
+    #: also propose (j - skip, j) for every query frame (0: off): a short hop whose depth images overlap, measured
+    #: by alignment instead of the frame-to-frame odometry (which drifts over it; see the module docstring)
+    skip: int = 15
 
     def __post_init__(self):
         if int(self.min_gap) < 1 or int(self.stride) < 1 or int(self.per_query) < 1:
@@ -51,6 +66,8 @@ class GeometricProposals:
         if not (self.radius > 0 and self.drift >= 0 and self.max_radius >= self.radius):
             raise JlawError(f"need radius > 0, drift >= 0, max_radius >= radius, got {self.radius}, {self.drift}, "
                             f"{self.max_radius}")  # fmt: skip
+        if int(self.skip) < 0 or (int(self.skip) and int(self.skip) >= int(self.min_gap)):
+            raise JlawError(f"need 0 <= skip < min_gap, got {self.skip}")
         if not 0 < self.angle_deg <= 180:
             raise JlawError(f"need 0 < angle_deg <= 180, got {self.angle_deg}")
 
@@ -62,12 +79,13 @@ class GeometricProposals:
         return np.minimum(self.max_radius, self.radius + self.drift * np.asarray(path_length, float))
 
     def propose_at(self, poses: np.ndarray, j: int, path: np.ndarray | None = None) -> list[tuple[int, int, float]]:
-        """(i, j, nan) proposed for query frame j (best first; empty when none), from ``poses[: j + 1]``."""
+        """(i, j, nan) proposed for query frame j (revisits best first, then the short hop), from ``poses[: j + 1]``."""
         if j % int(self.stride):
             return []
+        hop = [(j - int(self.skip), int(j), math.nan)] if int(self.skip) and j >= int(self.skip) else []
         last = j - int(self.min_gap) + 1
         if last <= 0:
-            return []
+            return hop
         P = np.asarray(poses, float)
         if path is None:
             path = path_lengths(P[: j + 1])
@@ -77,10 +95,10 @@ class GeometricProposals:
         r = self.radius_at(path[j] - path[:last])
         ok = np.nonzero((d <= r) & (ang <= self.angle_deg))[0]
         if not len(ok):
-            return []
+            return hop
         score = d[ok] / r[ok] + ang[ok] / self.angle_deg
         best = ok[np.argsort(score, kind="stable")[: int(self.per_query)]]
-        return [(int(i), int(j), math.nan) for i in best]
+        return sorted([(int(i), int(j), math.nan) for i in best]) + hop
 
     def propose(self, poses: np.ndarray) -> list[tuple[int, int, float]]:
         """(i, j, nan) for every query frame, sorted by j (and by score within one j)."""
