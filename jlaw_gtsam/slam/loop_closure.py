@@ -7,18 +7,32 @@ three checks pass, in this order:
 1. **alignment** of depth image j onto depth image i converges. The default
    ``method="pyramid"`` is the odometry's coarse-to-fine robust aligner
    (`jlaw_gtsam.slam.rgbd_odometry.align`: a depth pyramid, Tukey weights, a
-   shrinking pairing gate) with one more, coarser level (`VerifyOptions.levels`,
-   widest gate `VerifyOptions.coarse_gate`) and **several starts**: the
+   shrinking pairing gate) with up to 4 levels (`VerifyOptions.pyramid_options`:
+   40 to 320 px wide for 640 x 480, 32 and 64 px for the 64 px stand-in scenes;
+   the coarsest with the widest gate, `VerifyOptions.coarse_gate`) and **several starts**: the
    dead-reckoned relative pose and that pose shifted by ``+-start_offset`` and
    ``+-2 start_offset`` metres along each axis (a revisit after a long path is
    off by tens of centimetres, mostly in translation). Every start is aligned
    on the two coarsest levels; the one that pairs the most points within 2 cm
    there is refined over the whole pyramid. ``method="icp"`` is the earlier
-   single-level ICP of `jlaw_gtsam.slam.icp` from the dead-reckoned pose alone;
-2. **forward-backward**: the alignment of i onto j, started at the inverse of
+   single-level ICP of `jlaw_gtsam.slam.icp` from the dead-reckoned pose alone.
+   ``method="auto"`` (the default) takes the pyramid for images at least
+   `PYRAMID_MIN_WIDTH` (320) pixels wide and ICP below: on a rendered revisit
+   (14 cm, 2.4 degrees apart; aligned from the true pose) the pyramid came
+   within 4-5 mm at 320 x 240 with Kinect-like noise but 3-5 cm at 64 x 48 on
+   clean depth (its normals are smoothed over 5 x 5 pixels, too wide there),
+   where ICP is at a fraction of a millimetre on the 64 px stand-in scenes;
+2. **drift**: the result moves frame j from its dead-reckoned place (relative
+   to frame i) by at most ``max_correction + correction_per_metre * L``, ``L``
+   the dead-reckoned path length from i to j (5 cm + 5 % by default: the
+   odometry cannot have drifted more). Two wrong alignments that slide the same
+   way along a weakly constrained direction can agree with each other, so a
+   short hop (`jlaw_gtsam.slam.proposals`) moved 17 cm over its 0.7 m was
+   accepted without this check on one generated download;
+3. **forward-backward**: the alignment of i onto j, started at the inverse of
    that result, converges too and comes back within ``fb_translation`` metres
    of it (a slide along a wall or onto a moving object rarely does);
-3. **consistency** with an earlier verified proposal (i', j') at most
+4. **consistency** with an earlier verified proposal (i', j') at most
    ``window`` frames before it (``j - j' <= window``, ``|i - i'| <= window``):
    ``(odometry i->i') T' (odometry j'->j)`` agrees with T within
    ``consistency_translation`` metres and ``consistency_angle_deg`` (the
@@ -60,7 +74,9 @@ from jlaw_gtsam.core.lie import relative, se3_log
 from jlaw_gtsam.slam.icp import IcpResult, icp
 from jlaw_gtsam.slam.rgbd_odometry import Level, OdometryOptions, Step, align, build_pyramid
 
-METHODS = ("pyramid", "icp")
+METHODS = ("auto", "pyramid", "icp")
+#: ``method="auto"``: the pyramid aligner for depth images at least this wide, ICP below (see the docstring)
+PYRAMID_MIN_WIDTH = 320
 #: pyramids kept in memory by a verifier (a revisit's frames are asked for several times in a row)
 PYRAMID_CACHE = 48
 
@@ -75,15 +91,19 @@ class VerifyOptions:
     consistency_translation: float = 0.01
     consistency_angle_deg: float = 1.0
     stride: int = 1
-    method: str = "pyramid"
+    method: str = "auto"
     levels: int = 4  # pyramid levels (one above the odometry's three)
     coarse_gate: float = 0.4  # pairing gate of the coarsest level [m] (the odometry's gates below it)
     start_offset: float = 0.12  # [m]; 0: the dead-reckoned start only
-    min_coarsest: int = 16  # no pyramid level narrower than this many pixels
-    #: with method "pyramid": the frames i -> i' and j' -> j of the consistency check aligned directly (their
+    min_coarsest: int = 32  # no pyramid level narrower than this many pixels (at 20 too few have normals)
+    #: with the pyramid method: the frames i -> i' and j' -> j of the consistency check aligned directly (their
     #: depth images), not composed from the odometry (see the module docstring); at most this many earlier loops
     direct_consistency: bool = True
     consistency_checks: int = 4
+    #: the alignment may move frame j from its dead-reckoned place (relative to i) by at most this much plus
+    #: ``correction_per_metre`` times the dead-reckoned path length from i to j [m]: what the odometry can drift
+    max_correction: float = 0.05
+    correction_per_metre: float = 0.05
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -94,24 +114,31 @@ class VerifyOptions:
     def as_dict(self) -> dict:
         return asdict(self)
 
+    def method_for(self, width: int) -> str:
+        """The method used on images ``width`` pixels wide ("auto" resolved)."""
+        if self.method != "auto":
+            return self.method
+        return "pyramid" if int(width) >= PYRAMID_MIN_WIDTH else "icp"
+
     def for_width(self, width: int) -> VerifyOptions:
         """These options for depth images ``width`` pixels wide: ICP on every (width // 160)-th pixel at least
         (a 640 x 480 download is verified at 160 x 120, as the 64-128 px stand-in scenes are at full size)."""
         return replace(self, stride=max(int(self.stride), int(width) // 160))
 
     def pyramid_options(self, width: int, height: int) -> OdometryOptions:
-        """The aligner's options for ``width`` x ``height`` images: the odometry's base and levels, plus coarser
-        levels up to ``levels`` while the coarsest stays at least ``min_coarsest`` pixels wide."""
+        """The aligner's options for ``width`` x ``height`` images: the odometry's finest level (`OdometryOptions.
+        for_size`), and as many levels up to ``levels`` as keep the coarsest at least ``min_coarsest`` pixels wide
+        (at least 2); the coarsest level's gate is ``coarse_gate``, the finer ones the odometry's finest gates
+        (0.15, 0.06, 0.03 m for 4 levels)."""
         o = OdometryOptions().for_size(width, height)
-        extra = 0
-        while o.levels + extra < int(self.levels) and width // (o.base * 2 ** (o.levels + extra)) >= self.min_coarsest:
-            extra += 1
-        gates = (float(self.coarse_gate),) * extra + tuple(o.gates)
-        iterations = (15,) * extra + tuple(o.iterations)
-        levels = o.levels + extra
-        f = o.base * 2 ** (levels - 1)
+        n = 2
+        while n < int(self.levels) and width // (o.base * 2**n) >= int(self.min_coarsest):
+            n += 1
+        gates = (float(self.coarse_gate),) + tuple(o.gates)[-(n - 1) :]
+        iterations = (15,) + (12, 8, 6)[-(n - 1) :]
+        f = o.base * 2 ** (n - 1)
         pairs = min(OdometryOptions().min_pairs, max(30, (width // f) * (height // f) // 8))
-        return dataclasses.replace(o, levels=levels, gates=gates, iterations=iterations, min_pairs=pairs)
+        return dataclasses.replace(o, levels=n, gates=gates, iterations=iterations, min_pairs=pairs)
 
 
 @dataclass
@@ -119,7 +146,7 @@ class Candidate:
     i: int
     j: int
     relative: np.ndarray | None  # the aligned relative pose (None when it could not run: no depth)
-    stage: str  # "no-depth", "icp" (alignment failed), "forward-backward", "consistency", "accepted"
+    stage: str  # "no-depth", "icp" (alignment failed), "drift", "forward-backward", "consistency", "accepted"
     icp: IcpResult | Step | None = None
 
 
@@ -189,6 +216,7 @@ class LoopVerifier:
     depth_offsets: np.ndarray | None = None  # (N, 4, 4) X_i^-1 X_d(i), or None (depth on the RGB stamps)
     _pyramids: OrderedDict = field(default_factory=OrderedDict, repr=False)
     _hops: dict = field(default_factory=dict, repr=False)
+    _path: np.ndarray | None = field(default=None, repr=False)
 
     def _offset(self, k: int) -> np.ndarray:
         return np.eye(4) if self.depth_offsets is None else np.asarray(self.depth_offsets[k], float)
@@ -206,7 +234,7 @@ class LoopVerifier:
     def _align(self, i, j, di, dj, T0) -> tuple[bool, np.ndarray, object, np.ndarray | None]:
         """(converged, forward result, its record, backward result or None) between depth cameras i and j."""
         o = self.options
-        if o.method == "icp":
+        if o.method_for(di.shape[1]) == "icp":
             fwd = icp(di, dj, self.camera_K, T0, iterations=o.icp_iterations, max_distance=o.max_distance,
                       min_distance=o.min_distance, stride=o.stride)  # fmt: skip
             if not fwd.converged:
@@ -228,13 +256,13 @@ class LoopVerifier:
         D = self.odometry_poses
         odo = relative(D[a], D[b])
         o = self.options
-        if a == b or o.method != "pyramid" or not o.direct_consistency:
+        if a == b or not o.direct_consistency:
             return odo
         if (a, b) in self._hops:
             return self._hops[(a, b)]
         da, db = self.depth_of(a), self.depth_of(b)
         T = odo
-        if da is not None and db is not None:
+        if da is not None and db is not None and o.method_for(da.shape[1]) == "pyramid":
             oa, ob = self._offset(a), self._offset(b)
             popts = o.pyramid_options(da.shape[1], da.shape[0])
             pa, pb = self._pyramid(a, da, popts), self._pyramid(b, db, popts)
@@ -258,6 +286,12 @@ class LoopVerifier:
         T = oi @ Td @ np.linalg.inv(oj)
         if not ok:
             return Candidate(i, j, T, "icp", rec)
+        if self._path is None:
+            steps = np.linalg.norm(np.diff(np.asarray(D, float)[:, :3, 3], axis=0), axis=1)
+            self._path = np.concatenate([[0.0], np.cumsum(steps)])
+        moved = np.linalg.norm((np.linalg.inv(relative(D[i], D[j])) @ T)[:3, 3])
+        if moved > o.max_correction + o.correction_per_metre * abs(self._path[j] - self._path[i]):
+            return Candidate(i, j, T, "drift", rec)
         if back is None or np.linalg.norm(se3_log(Td @ back)[3:]) > o.fb_translation:
             return Candidate(i, j, T, "forward-backward", rec)
         agree = False

@@ -91,7 +91,7 @@ def test_verifier_keeps_consistent_loops_and_rejects_wrong_ones():
     assert np.linalg.norm(e[3:]) < 2e-3
     # a proposal between far places with a wrong start does not pass
     wrong = LoopVerifier(K, lambda k: depths[k], P @ se3_exp(np.r_[0, 0, 0.3, 0.4, 0, 0]))
-    assert wrong.check(0, 19).stage in ("icp", "forward-backward", "consistency")
+    assert wrong.check(0, 19).stage in ("icp", "drift", "forward-backward", "consistency")
     with pytest.raises(JlawError, match="order of j"):
         ver.check(1, 5)
     assert ver.check(0, 20).stage == "no-depth"
