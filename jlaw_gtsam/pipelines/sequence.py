@@ -322,8 +322,10 @@ def prepare(seq: Sequence, model: SequenceModel, opts: SequenceOptions, say: Say
 
 
 def geometric_proposals(model: SequenceModel) -> GeometricProposals:
-    """The geometric proposals' rules: the place model's query stride and minimum gap, the defaults otherwise."""
-    return GeometricProposals(min_gap=int(model.places.min_gap), stride=int(model.places.stride))
+    """The geometric proposals' rules: the place model's query stride and minimum gap, short hops of at most half
+    that gap, the defaults otherwise."""
+    gap = int(model.places.min_gap)
+    return GeometricProposals(min_gap=gap, stride=int(model.places.stride), skip=min(GeometricProposals.skip, gap // 2))
 
 
 def depth_offsets(stamps: np.ndarray, poses: np.ndarray, depth_stamps: np.ndarray) -> np.ndarray:

@@ -120,11 +120,43 @@ def test_learned_loops_never_use_groundtruth(data, tmp_path):
         )
         outs[name] = (out, s)
     with h5py.File(outs["with"][0]) as a, h5py.File(outs["without"][0]) as b:
-        for k in ("loops/proposals", "loops/pose_loops", "loops/relative", "landmarks/assignments", "pose"):
+        for k in (
+            "loops/proposals",
+            "loops/source",
+            "loops/pose_loops",
+            "loops/relative",
+            "landmarks/assignments",
+            "pose",
+        ):
             assert np.array_equal(a[k][()], b[k][()]), k
         assert len(a["loops/pose_loops"]) > 0
         assert "groundtruth" in a and "groundtruth" not in b
     assert outs["without"][1]["metrics"] == {} and outs["with"][1]["metrics"]["smoothed"]["frames"] == 48
+
+
+def test_geometric_proposals_join_the_place_models_for_pose_loops_only(data):
+    root, _ = data
+    _, model, _, place = _prepared(root, loop_proposals="place")
+    _, _, opts, both = _prepared(root, loop_proposals="both")
+    _, _, _, geo = _prepared(root, loop_proposals="geometric")
+    src = both.proposal_source
+    assert set(src) <= {"place", "geometric", "both"} and (src != "place").any()
+    # the union: the place model's proposals, in order of j, plus the geometric ones, each pair once
+    pairs = [tuple(p) for p in both.proposals[:, :2].astype(int)]
+    assert len(set(pairs)) == len(pairs) and [j for _, j in pairs] == sorted(j for _, j in pairs)
+    assert {tuple(p) for p in place.proposals[:, :2].astype(int)} == {p for p, s in zip(pairs, src) if s != "geometric"}
+    assert {tuple(p) for p in geo.proposals[:, :2].astype(int)} == {p for p, s in zip(pairs, src) if s != "place"}
+    assert np.isnan(both.proposals[src == "geometric", 2]).all()
+    # latent loops and landmarks stay the place model's: the same factors with or without the geometric ones
+    assert np.array_equal(both.place_proposals(), place.proposals)
+    assert np.array_equal(both.landmarks, place.landmarks) and len(geo.landmarks) == 0
+    g_both, _ = sq.FrameGraph(both, model, opts).whole()
+    g_place, _ = sq.FrameGraph(place, model, opts).whole()
+    for term in ("loop", "lmk"):
+        assert g_both.terms.count(term) == g_place.terms.count(term) > 0, term
+    assert g_both.terms.count("loop_x") == len(both.pose_loops)
+    with pytest.raises(JlawError, match="--loop-proposals"):
+        sq.SequenceOptions(loop_proposals="learned").validate()
 
 
 def test_smooth_writes_every_frame_and_resumes(data, tmp_path, monkeypatch):
