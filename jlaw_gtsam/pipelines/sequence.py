@@ -336,7 +336,7 @@ def depth_offsets(stamps: np.ndarray, poses: np.ndarray, depth_stamps: np.ndarra
     for k, s in enumerate(np.asarray(depth_stamps, float)):
         if not np.isfinite(s) or abs(s - stamps[k]) < 1e-9 or len(stamps) < 2:
             continue
-        a = max(0, k - 1) if k > 0 else 0
+        a = max(0, k - 1)
         b = a + 2
         Q = interpolate_poses(stamps[a:b], poses[a:b], np.array([s]))[0]
         out[k] = relative(poses[k], Q)

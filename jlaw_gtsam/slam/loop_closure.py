@@ -2,9 +2,9 @@
 
 A proposal (i, j) (from the learned place model or the geometric proposals of
 `jlaw_gtsam.slam.proposals`) becomes a metric loop ``X_i^-1 X_j = T`` when all
-three checks pass, in this order:
+four checks pass, in this order:
 
-1. **alignment** of depth image j onto depth image i converges. The default
+1. **alignment** of depth image j onto depth image i converges.
    ``method="pyramid"`` is the odometry's coarse-to-fine robust aligner
    (`jlaw_gtsam.slam.rgbd_odometry.align`: a depth pyramid, Tukey weights, a
    shrinking pairing gate) with up to 4 levels (`VerifyOptions.pyramid_options`:
@@ -25,10 +25,11 @@ three checks pass, in this order:
 2. **drift**: the result moves frame j from its dead-reckoned place (relative
    to frame i) by at most ``max_correction + correction_per_metre * L``, ``L``
    the dead-reckoned path length from i to j (5 cm + 5 % by default: the
-   odometry cannot have drifted more). Two wrong alignments that slide the same
-   way along a weakly constrained direction can agree with each other, so a
-   short hop (`jlaw_gtsam.slam.proposals`) moved 17 cm over its 0.7 m was
-   accepted without this check on one generated download;
+   odometry cannot have drifted more). An alignment that slid along a weakly
+   constrained direction moves the frame farther than that; on three generated
+   640 x 480 downloads this check rejected 17-32 proposals each, among them a
+   short hop (`jlaw_gtsam.slam.proposals`) 30 mm off that passed every other
+   check;
 3. **forward-backward**: the alignment of i onto j, started at the inverse of
    that result, converges too and comes back within ``fb_translation`` metres
    of it (a slide along a wall or onto a moving object rarely does);
@@ -45,7 +46,8 @@ three checks pass, in this order:
    odometry of a 640 x 480 Kinect-like stream was measured 15 mm off over 5
    frames (median; 34 mm at p90, errors correlated from frame to frame), so
    two true loops 5 frames apart disagreed by 1-15 cm through it, while the
-   depth images of frames 5-40 apart overlap and align to millimetres. This is a causal
+   depth images of nearby frames overlap and align to a few millimetres
+   (median 2.3 mm over 10 frames, 3.4 mm over 20). This is a causal
    version of pairwise consistency maximisation: the first loop of a revisit
    is not kept, and a proposal is judged only against earlier ones, so batch
    and online smoothing keep the same loops.

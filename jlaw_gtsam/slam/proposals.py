@@ -23,10 +23,11 @@ than the frame-to-frame odometry composed over the hop. Measured on a
 640 x 480 generated download (jlaw0_1, every 20th frame): over 10 frames the
 odometry was 16.8 mm off (median) and the alignment 2.3 mm; over 20 frames
 33.3 against 3.4 mm; over 40 frames 61.3 against 34.9 mm (the overlap runs
-out). The odometry's errors are correlated from frame to frame (a path 2-5 %
-too long on one camera path), which loops between laps cannot observe; the
-hops bound it. Verification (forward-backward, consistency) applies to them as
-to every proposal.
+out). The odometry's errors are correlated from frame to frame (its path was
+4.8 % too long on that camera path), which loops between laps cannot observe;
+the hops measure the motion over 15 frames directly (there the pose graph's
+ATE went from 0.108 to 0.093 m with them). Verification (drift,
+forward-backward, consistency) applies to them as to every proposal.
 
 `union` merges them with the place model's proposals (i, j, probability):
 sorted by j then i, a pair proposed by both kept once with the place model's
