@@ -420,7 +420,7 @@ def markdown(result: dict) -> str:
     edges = {
         f"{k}/{part}": sel["at_edge"]
         for k, v in c["selections"].items()
-        if k != "couple_weight"
+        if k not in ("couple_weight", "calibrated_scale")
         for part, sel in v.items()
         if sel["at_edge"]
     }
@@ -432,7 +432,8 @@ def markdown(result: dict) -> str:
         f"{t['precision']:.3f}, recall {t['recall']:.3f} (tp {t['tp']}, fp {t['fp']}, fn {t['fn']}; "
         f"threshold {c['loop_model']['threshold']:.2f}). Selected on validation: loop w={s['loop_weight']:g}, "
         f"c={s['loop_cauchy']:g} (paper form, raw), landmark sigma {s['lmk_sigma']:.4f}, "
-        f"w_couple={s['couple_weight']:g}; choices still at a grid edge after growing it: "
+        f"w_couple={s['couple_weight']:g}, calibrated coupling scale {s.get('calibrated_scale', 1.0):g}; choices "
+        "still at a grid edge after growing it: "
         f"{edges or 'none'}. {c['windows']['test']} test windows from {result['rows'][0]['episodes']} test "
         f"episodes of {c['recording']}; hide prob {c['hide_prob']}, outage {c['outage']} of "
         f"{c['window_length']} frames. paper: the paper's Table III.\n"
