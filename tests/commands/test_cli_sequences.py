@@ -106,8 +106,8 @@ def test_many_sequences_serial_and_on_local_ray_are_bitwise_equal(root, tmp_path
         s, r = _datasets(tmp_path / "serial" / f"{name}.h5"), _datasets(tmp_path / "ray" / f"{name}.h5")
         assert s.keys() == r.keys()
         for k in s:
-            if k not in TIMING:
-                assert np.array_equal(s[k], r[k]), k
+            if k not in TIMING:  # geometric loop proposals have no probability (NaN): NaN equals NaN here
+                assert np.array_equal(s[k], r[k], equal_nan=s[k].dtype.kind == "f"), k
         assert (tmp_path / "ray" / f"{name}.txt").read_text() == (tmp_path / "serial" / f"{name}.txt").read_text()
     # a finished directory is kept with --resume, refused without
     assert main(["smooth", *ins, "-o", str(tmp_path / "serial"), *common]) == 2
