@@ -308,8 +308,8 @@ def register_tum(envs) -> None:
         type=float,
         default=1.0,
         help="weight of the pose-aware encoder term, which makes the embedding a smooth function of the camera "
-        "pose so that h(x) transfers to new paths of the room; the last sequence's poses stay unused to measure "
-        "h's held-out error (0: plain JEPA + SIGReg; default 1)",
+        "pose so that h(x) transfers to new paths of the room (0: plain JEPA + SIGReg; default 1). The last "
+        "sequence (with one sequence, its last quarter) is held out of all training to measure h's error",
     )
     t.add_argument(
         "--no-augment",
