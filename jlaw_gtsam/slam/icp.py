@@ -92,6 +92,23 @@ def normal_map(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return n, valid
 
 
+def projective_pairs(K: np.ndarray, ok: np.ndarray, points: np.ndarray, T: np.ndarray):
+    """Projective data association: the points (P, 3) moved by ``T`` into the target camera, and the indices of
+    those that land in front of it, inside its (H, W) image and on a valid target pixel, with that pixel's
+    column and row. Returns (moved points (P, 3), idx, u, v)."""
+    H, W = ok.shape[:2]
+    p = points @ T[:3, :3].T + T[:3, 3]
+    z = p[:, 2]
+    front = z > 1e-3
+    zs = np.where(front, z, 1.0)
+    u = np.round(K[0, 0] * p[:, 0] / zs + K[0, 2]).astype(np.int64)
+    v = np.round(K[1, 1] * p[:, 1] / zs + K[1, 2]).astype(np.int64)
+    idx = np.nonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))[0]
+    uu, vv = u[idx], v[idx]
+    has = ok[vv, uu]
+    return p, idx[has], uu[has], vv[has]
+
+
 def icp(
     depth_i: np.ndarray,
     depth_j: np.ndarray,
@@ -118,22 +135,13 @@ def icp(
     Ni, ok_i = normal_map(Vi)
     dj = np.asarray(depth_j, float)[:: int(stride), :: int(stride)]
     Vj = vertex_map(np.asarray(depth_j, float), K)[:: int(stride), :: int(stride)][dj > 0]
-    H_img, W_img = Vi.shape[:2]
     n_valid = max(1, len(Vj))
     failed = IcpResult(T, np.diag(np.full(6, MAX_SIGMA**2)), 0.0, float("inf"), 0, False, 0)
     converged = False
     it = 0
     for it in range(1, int(iterations) + 1):
-        p = Vj @ T[:3, :3].T + T[:3, 3]
-        z = p[:, 2]
-        front = z > 1e-3
-        zs = np.where(front, z, 1.0)
-        u = np.round(K[0, 0] * p[:, 0] / zs + K[0, 2]).astype(np.int64)
-        v = np.round(K[1, 1] * p[:, 1] / zs + K[1, 2]).astype(np.int64)
-        inside = front & (u >= 0) & (u < W_img) & (v >= 0) & (v < H_img)
-        uu, vv, ps = u[inside], v[inside], p[inside]
-        has = ok_i[vv, uu]
-        ps, q, n = ps[has], Vi[vv[has], uu[has]], Ni[vv[has], uu[has]]
+        p, idx, uu, vv = projective_pairs(K, ok_i, Vj, T)
+        ps, q, n = p[idx], Vi[vv, uu], Ni[vv, uu]
         gate = max(min_distance, max_distance * GATE_DECAY ** (it - 1))
         keep = np.linalg.norm(ps - q, axis=1) < gate
         ps, q, n = ps[keep], q[keep], n[keep]

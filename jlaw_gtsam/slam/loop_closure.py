@@ -73,7 +73,7 @@ import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.lie import relative, se3_log
-from jlaw_gtsam.slam.icp import IcpResult, icp
+from jlaw_gtsam.slam.icp import IcpResult, icp, projective_pairs
 from jlaw_gtsam.slam.rgbd_odometry import Level, OdometryOptions, Step, align, build_pyramid
 
 METHODS = ("auto", "pyramid", "icp")
@@ -155,18 +155,7 @@ class Candidate:
 def inlier_count(target: Level, source: Level, T: np.ndarray, distance: float = 0.02) -> int:
     """Source points of one pyramid level that, moved by ``T``, land within ``distance`` of their projective
     partner in the target (point-to-plane, and within 3 ``distance`` point to point)."""
-    K = target.K
-    H, W = target.V.shape[:2]
-    p = source.points @ T[:3, :3].T + T[:3, 3]
-    z = p[:, 2]
-    zs = np.where(z > 1e-3, z, 1.0)
-    u = np.round(K[0, 0] * p[:, 0] / zs + K[0, 2]).astype(np.int64)
-    v = np.round(K[1, 1] * p[:, 1] / zs + K[1, 2]).astype(np.int64)
-    inside = (z > 1e-3) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    idx = np.nonzero(inside)[0]
-    uu, vv = u[idx], v[idx]
-    has = target.ok[vv, uu]
-    idx, uu, vv = idx[has], uu[has], vv[has]
+    p, idx, uu, vv = projective_pairs(target.K, target.ok, source.points, T)
     q, n = target.V[vv, uu], target.N[vv, uu]
     r = np.abs(np.sum(n * (p[idx] - q), axis=1))
     d = np.linalg.norm(p[idx] - q, axis=1)

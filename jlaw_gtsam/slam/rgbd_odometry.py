@@ -46,6 +46,7 @@ import numpy as np
 
 from jlaw_gtsam.core.errors import JlawError
 from jlaw_gtsam.core.lie import adjoint, rigid_inverse, se3_exp, se3_log
+from jlaw_gtsam.slam.icp import projective_pairs
 
 #: per-axis sigma floor (rad, rad, rad, m, m, m) of a step's covariance: the Hessian alone is too confident
 COVARIANCE_FLOOR = (2e-4, 2e-4, 2e-4, 5e-4, 5e-4, 5e-4)
@@ -216,19 +217,8 @@ def failed_covariance() -> np.ndarray:
 def _moving(tl: Level, sl: Level, T: np.ndarray, threshold: np.ndarray) -> np.ndarray:
     """(P,) bool: source points whose point-to-plane distance to their projective partner under ``T`` exceeds
     ``threshold`` (points without a partner are not called moving)."""
-    K = tl.K
-    Ht, Wt = tl.V.shape[:2]
-    p = sl.points @ T[:3, :3].T + T[:3, 3]
-    z = p[:, 2]
-    zs = np.where(z > 1e-3, z, 1.0)
-    u = np.round(K[0, 0] * p[:, 0] / zs + K[0, 2]).astype(np.int64)
-    v = np.round(K[1, 1] * p[:, 1] / zs + K[1, 2]).astype(np.int64)
-    inside = (z > 1e-3) & (u >= 0) & (u < Wt) & (v >= 0) & (v < Ht)
+    p, idx, uu, vv = projective_pairs(tl.K, tl.ok, sl.points, T)
     out = np.zeros(len(p), bool)
-    idx = np.nonzero(inside)[0]
-    uu, vv = u[idx], v[idx]
-    has = tl.ok[vv, uu]
-    idx, uu, vv = idx[has], uu[has], vv[has]
     r = np.abs(np.sum(tl.N[vv, uu] * (p[idx] - tl.V[vv, uu]), axis=1))
     out[idx] = r > threshold[idx]
     return out
@@ -255,8 +245,6 @@ def align(
     n_pairs = 0
     converged = False
     for li, (tl, sl) in enumerate(zip(target, source)):
-        Ht, Wt = tl.V.shape[:2]
-        K = tl.K
         gate = opts.gates[li]
         converged = False
         pts, sg = sl.points, sl.sigma
@@ -269,17 +257,7 @@ def align(
             pts, sg, wg = pts[~moving], sg[~moving], wg[~moving]
         for _ in range(opts.iterations[li]):
             its += 1
-            p = pts @ T[:3, :3].T + T[:3, 3]
-            z = p[:, 2]
-            front = z > 1e-3
-            zs = np.where(front, z, 1.0)
-            u = np.round(K[0, 0] * p[:, 0] / zs + K[0, 2]).astype(np.int64)
-            v = np.round(K[1, 1] * p[:, 1] / zs + K[1, 2]).astype(np.int64)
-            inside = front & (u >= 0) & (u < Wt) & (v >= 0) & (v < Ht)
-            idx = np.nonzero(inside)[0]
-            uu, vv = u[idx], v[idx]
-            has = tl.ok[vv, uu]
-            idx, uu, vv = idx[has], uu[has], vv[has]
+            p, idx, uu, vv = projective_pairs(tl.K, tl.ok, pts, T)
             ps, q, n = p[idx], tl.V[vv, uu], tl.N[vv, uu]
             keep = np.sum((ps - q) ** 2, axis=1) < gate * gate
             idx, ps, q, n = idx[keep], ps[keep], q[keep], n[keep]
